@@ -84,6 +84,13 @@ def delta_align(xmat_cube: jax.Array) -> jax.Array:
   return 0.5 * (n_e[..., 2] + 1.0)
 
 
+def delta_align_quat(quat: jax.Array) -> jax.Array:
+  """The same from the cube's (w, x, y, z) quaternion [..., 4]: z-row of R times local +x."""
+  w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+  n = w * w + x * x + y * y + z * z
+  return 0.5 * (2.0 * (x * z - w * y) / n + 1.0)
+
+
 class HandCubeFlip(Env):
   """MJX hand-cube flip in Brax's `Env` interface. One instance; vmap it for batches."""
 
@@ -108,7 +115,11 @@ class HandCubeFlip(Env):
     self._coupled_ratio = jnp.array([v[1] for v in COUPLED_JOINTS.values()])
     self._cube_body = m.body("cube").id
     self._cube_qadr = m.jnt_qposadr[m.joint("cube").id]
-    self._palm_site = m.site("palm_center").id
+    # The palm is fixed to the world: its frame is a constant, read once on the host.
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    self._palm_pos = jnp.array(d.site_xpos[m.site("palm_center").id])
+    self._palm_rot = jnp.array(d.site_xmat[m.site("palm_center").id].reshape(3, 3))
     self._init_q = jnp.array(m.qpos0)
 
   # --- Brax Env interface -------------------------------------------------------------------
@@ -148,11 +159,14 @@ class HandCubeFlip(Env):
     qpos = qpos.at[self._cube_qadr:self._cube_qadr + 3].set(cube_pos)
     qpos = qpos.at[self._cube_qadr + 3:self._cube_qadr + 7].set(quat)
     ctrl = jnp.concatenate([q_act, jnp.zeros(6)])
+    # No mjx.forward here: mjx.step recomputes kinematics, contacts and forces from qpos/qvel,
+    # and the observation below needs only qpos (actuator torques are exactly 0 at rest with
+    # targets = positions). Skipping it halves the MJX compile of a training update. Run
+    # mjx.forward on state.pipeline_state before reading derived fields such as xpos.
     data = mjx.make_data(self.mjx_model, impl="jax").replace(qpos=qpos, ctrl=ctrl)
-    data = mjx.forward(self.mjx_model, data)
 
-    align = delta_align(data.xmat[self._cube_body])
-    info = {"rng": rng, "align_prev": align, "align_target": jnp.asarray(c.align_target, jnp.float32),
+    align = delta_align_quat(quat)
+    info = {"rng": rng, "align_target": jnp.asarray(c.align_target, jnp.float32),
             "success": jnp.zeros(()), "dropped": jnp.zeros(()), "unstable": jnp.zeros(())}
     metrics = {f"reward/{k}": jnp.zeros(()) for k in c.reward_config.scales}
     metrics.update(delta_align=align, success=jnp.zeros(()), dropped=jnp.zeros(()),
@@ -174,18 +188,22 @@ class HandCubeFlip(Env):
                  & (jnp.max(jnp.abs(data.qvel)) < c.unstable_qvel))
     data = jax.tree.map(lambda new, old: jnp.where(unstable, old, new), data, data0)
 
-    align = delta_align(data.xmat[self._cube_body])
+    # From qpos, not xmat: after mjx.step, xmat still holds the last substep's start pose.
+    align = delta_align_quat(self._cube_quat(data))
     cube_pos = self._cube_pos_palm(data)
     dropped = ((cube_pos[2] < c.drop.min_z) | (jnp.linalg.norm(cube_pos[:2]) > c.drop.max_dist)) & ~unstable
     success = (align > state.info["align_target"]) & ~dropped & ~unstable
 
-    scaled = self.reward_terms(align, state.info["align_prev"], success, dropped)
+    # align_prev comes from the pre-step physics state rather than from info, so that it is right
+    # after any auto-reset wrapper (Brax's swaps pipeline_state but keeps the old info).
+    align_prev = delta_align_quat(self._cube_quat(data0))
+    scaled = self.reward_terms(align, align_prev, success, dropped)
     scaled = jax.tree.map(lambda t: jnp.where(unstable, 0.0, t), scaled)
     reward = sum(scaled.values())
     done = (success | dropped | unstable).astype(jnp.float32)
 
     obs = self._obs(data, align, dropped.astype(jnp.float32))
-    info = dict(state.info, align_prev=align, success=success.astype(jnp.float32),
+    info = dict(state.info, success=success.astype(jnp.float32),
                 dropped=dropped.astype(jnp.float32), unstable=unstable.astype(jnp.float32))
     metrics = dict(state.metrics, delta_align=align, success=info["success"],
                    dropped=info["dropped"], unstable=info["unstable"])
@@ -205,15 +223,16 @@ class HandCubeFlip(Env):
     return {k: v * self._config.reward_config.scales[k] for k, v in terms.items()}
 
   def _cube_pos_palm(self, data: mjx.Data) -> jax.Array:
-    rot = data.site_xmat[self._palm_site]
-    return rot.T @ (data.xpos[self._cube_body] - data.site_xpos[self._palm_site])
+    return self._palm_rot.T @ (data.qpos[self._cube_qadr:self._cube_qadr + 3] - self._palm_pos)
+
+  def _cube_quat(self, data: mjx.Data) -> jax.Array:
+    return data.qpos[self._cube_qadr + 3:self._cube_qadr + 7]
 
   def _obs(self, data: mjx.Data, align: jax.Array, drop_flag: jax.Array) -> jax.Array:
     """[27] observation in the documented order."""
     q = data.qpos[self._qadr]
     qd = data.qvel[self._dadr]
     tau = data.qfrc_actuator[self._dadr]
-    quat = data.qpos[self._cube_qadr + 3:self._cube_qadr + 7]
     return jnp.concatenate([align[None], drop_flag[None], q, qd, tau,
-                            self._cube_pos_palm(data), quat])
+                            self._cube_pos_palm(data), self._cube_quat(data)])
 

@@ -1,0 +1,111 @@
+"""Batched rollouts on the device: lax.scan over T steps of the vmapped, episode-wrapped env.
+
+The env is wrapped as Brax does it (VmapWrapper inside EpisodeWrapper), and auto-reset happens
+here rather than in Brax's AutoResetWrapper: a fresh, re-randomised batch of reset states is
+drawn once per rollout (1/T of the cost of resetting every step) and swapped in where an episode
+ended, info included (Brax's wrapper keeps the old info). The curriculum target is written into
+every env's `info["align_target"]` before each step, so it can change mid-rollout without a
+recompile, and the curriculum sees every episode that finishes, in parallel ones included.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+from flax import struct
+
+from mhsa_clppo.training import curriculum as cl
+
+FINAL_TARGET = 0.9  # evaluation and the "final" success statistic always use the paper's 0.9
+
+
+def wrap_env(env: Env, episode_length: int) -> Env:
+  """Batched env with a time limit: reset(keys [B, 2]) and step(state, actions [B, A])."""
+  return EpisodeWrapper(VmapWrapper(env), episode_length, action_repeat=1)
+
+
+@struct.dataclass
+class Transition:
+  """One rollout, time-major: obs [T, B, 27], action [T, B, 12], the rest [T, B]."""
+  obs: jax.Array
+  action: jax.Array
+  logp: jax.Array
+  reward: jax.Array
+  done: jax.Array         # termination or time limit: ends the GAE recursion
+  termination: jax.Array  # success, drop or blow-up: no bootstrap
+  next_obs: jax.Array     # the obs step t really reached (pre-reset), for bootstrapping
+
+
+@struct.dataclass
+class EpisodeAcc:
+  """Per-env running return and length of the current episode, [B] each."""
+  ret: jax.Array
+  length: jax.Array
+
+
+def episode_acc_init(batch: int) -> EpisodeAcc:
+  return EpisodeAcc(jnp.zeros(batch), jnp.zeros(batch))
+
+
+def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
+  """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics."""
+  def pick(f, s):
+    return jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), f, s)
+  return stepped.replace(pipeline_state=jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state),
+                         obs=pick(fresh.obs, stepped.obs),
+                         info=jax.tree.map(pick, fresh.info, stepped.info))
+
+
+def episode_end_stats(nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, jax.Array]:
+  """Sums over the episodes that ended at this step, for logging."""
+  m = nxt.metrics
+  trunc = nxt.info["truncation"]
+  final_ok = (m["delta_align"] > FINAL_TARGET) & (m["dropped"] == 0) & (m["unstable"] == 0)
+  succ = nxt.info["success"] * done
+  return {
+      "episodes": done.sum(),
+      "return_sum": (ep.ret * done).sum(),
+      "length_sum": (ep.length * done).sum(),
+      "success": succ.sum(),
+      "success_length_sum": (ep.length * succ).sum(),
+      "final_success": (final_ok * done).sum(),
+      "dropped": (m["dropped"] * done).sum(),
+      "unstable": (m["unstable"] * done).sum(),
+      "timeout": (trunc * done).sum(),
+  }
+
+
+def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], Tuple[jax.Array, jax.Array]],
+            env_state: State, reset_state: State, curric: cl.CurriculumState, ep: EpisodeAcc,
+            key: jax.Array, unroll_length: int, curriculum_kwargs: Dict,
+            ) -> Tuple[State, cl.CurriculumState, EpisodeAcc, Transition, Dict[str, jax.Array]]:
+  """Runs `unroll_length` steps of `policy(obs [B, 27], key) -> (action [B, 12], logp [B])`.
+
+  Returns the env state to continue from, the curriculum and episode accumulators after the
+  rollout, the Transition batch [T, B, ...] and metric sums over the rollout.
+  """
+  def step(carry, key_t):
+    env_state, curric, ep = carry
+    action, logp = policy(env_state.obs, key_t)
+    target = jnp.broadcast_to(curric.target, env_state.reward.shape)
+    env_state = env_state.replace(info={**env_state.info, "align_target": target})
+    nxt = env.step(env_state, action)
+    done = nxt.done
+    trunc = nxt.info["truncation"]
+    ep = EpisodeAcc(ep.ret + nxt.reward, ep.length + 1.0)
+    stats = episode_end_stats(nxt, done, ep)
+    stats.update({k: v.sum() for k, v in nxt.metrics.items() if k.startswith("reward/")})
+    stats["reward_sum"] = nxt.reward.sum()
+    curric = cl.update(curric, stats["episodes"], stats["success"], **curriculum_kwargs)
+    tr = Transition(obs=env_state.obs, action=action, logp=logp, reward=nxt.reward, done=done,
+                    termination=done * (1.0 - trunc), next_obs=nxt.obs)
+    ep = EpisodeAcc(ep.ret * (1.0 - done), ep.length * (1.0 - done))
+    return (swap_in_resets(nxt, reset_state, done), curric, ep), (tr, stats)
+
+  keys = jax.random.split(key, unroll_length)
+  (env_state, curric, ep), (traj, stats) = jax.lax.scan(step, (env_state, curric, ep), keys)
+  return env_state, curric, ep, traj, jax.tree.map(jnp.sum, stats)

@@ -1,0 +1,64 @@
+"""The paper's curriculum (section 1.3) as on-device state.
+
+Phases Initial (0), Intermediate (1), Final (2). Targets, with n_epi the episodes completed in
+the current phase and R = ramp_episodes (the paper's 200):
+  Initial 0.7;  Intermediate min(0.8, 0.7 + 0.1 n_epi / R);  Final min(0.9, 0.8 + 0.1 n_epi / R).
+The phase advances when the moving-average success rate (an exponentially weighted mean over
+recent finished episodes, window ~`window` episodes) reaches `advance_threshold` and at least
+`min_phase_episodes` episodes finished in the phase. The paper gives no threshold; ours is in
+the trainer config (default 0.8). The moving average restarts at each phase change so that it
+measures success against the new target. Episodes finishing in the same step all count.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+PHASE_NAMES = ("Initial", "Intermediate", "Final")
+
+
+@struct.dataclass
+class CurriculumState:
+  phase: jax.Array       # [] int32
+  n_epi: jax.Array       # [] float32, episodes finished in this phase
+  succ_num: jax.Array    # [] float32, decayed sum of successes
+  succ_den: jax.Array    # [] float32, decayed count of episodes
+  target: jax.Array      # [] float32, current success threshold on delta_align
+
+
+def target_for(phase: jax.Array, n_epi: jax.Array, ramp_episodes: float) -> jax.Array:
+  ramp = 0.1 * n_epi / ramp_episodes
+  return jnp.select([phase == 0, phase == 1],
+                    [jnp.asarray(0.7), jnp.minimum(0.8, 0.7 + ramp)],
+                    jnp.minimum(0.9, 0.8 + ramp)).astype(jnp.float32)
+
+
+def init(enabled: bool) -> CurriculumState:
+  """Curriculum on: start in Initial (0.7). Off: Final phase, fixed 0.9 (the final criterion)."""
+  phase = jnp.asarray(0 if enabled else 2, jnp.int32)
+  z = jnp.zeros((), jnp.float32)
+  return CurriculumState(phase, z, z, z, jnp.asarray(0.7 if enabled else 0.9, jnp.float32))
+
+
+def success_rate(cs: CurriculumState) -> jax.Array:
+  return jnp.where(cs.succ_den > 0, cs.succ_num / jnp.maximum(cs.succ_den, 1e-9), 0.0)
+
+
+def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enabled: bool,
+           window: float, advance_threshold: float, min_phase_episodes: float,
+           ramp_episodes: float) -> CurriculumState:
+  """Fold in one env step's finished episodes (n_done of them, n_success successes)."""
+  if not enabled:
+    return cs
+  decay = (1.0 - 1.0 / window) ** n_done
+  num = cs.succ_num * decay + n_success
+  den = cs.succ_den * decay + n_done
+  n_epi = cs.n_epi + n_done
+  rate = jnp.where(den > 0, num / jnp.maximum(den, 1e-9), 0.0)
+  advance = (cs.phase < 2) & (rate >= advance_threshold) & (n_epi >= min_phase_episodes)
+  phase = jnp.where(advance, cs.phase + 1, cs.phase)
+  zero = jnp.zeros_like(num)
+  n_epi, num, den = (jnp.where(advance, zero, x) for x in (n_epi, num, den))
+  return CurriculumState(phase, n_epi, num, den, target_for(phase, n_epi, ramp_episodes))

@@ -1,0 +1,273 @@
+"""On-device PPO-Clip with optional MHSA actor and curriculum: PPO, MHSA-PPO, CL-PPO, MHSA-CL-PPO.
+
+One update = rollout (lax.scan over T env steps of B envs) -> observation-normaliser update ->
+GAE -> K epochs x M minibatches of PPO-Clip (actor) and Smooth-L1 (critic) with separate Adam
+optimisers -> curriculum already advanced step by step inside the rollout. `train_chunk` scans
+several updates inside one jit, so the host only sees the device between log intervals.
+
+Mapping of the paper's Table 3 onto thousands of envs: the paper's minibatch size B = 32 is a
+choice for a single-env PyTorch loop; here a batch has num_envs x unroll_length samples and it is
+split into `num_minibatches` minibatches (minibatch size = num_envs * unroll_length /
+num_minibatches). The CPU default (64 envs x 32 steps / 64 minibatches) is exactly minibatch 32;
+on the GPU larger minibatches keep the number of sequential gradient steps per update bounded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Dict, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from brax.envs.base import Env, State
+from flax import struct
+
+from mhsa_clppo import envs
+from mhsa_clppo.training import acting, curriculum as cl, losses, networks
+
+ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo")
+
+
+def default_config(algo: str = "mhsa-cl-ppo") -> ml_collections.ConfigDict:
+  """Trainer settings; Table 3 of the paper where it gives them."""
+  if algo not in ALGOS:
+    raise ValueError(f"unknown algo {algo!r}; choose from {', '.join(ALGOS)}")
+  c = ml_collections.ConfigDict()
+  c.algo = algo
+  c.use_mhsa = algo.startswith("mhsa")
+  c.use_cl = "cl" in algo
+  c.env_name = "UnderactuatedHandCubeFlip"
+  c.env_overrides = ml_collections.ConfigDict()   # dotted env-config overrides
+  c.seed = 0
+  c.num_envs = 64
+  c.unroll_length = 32
+  c.num_minibatches = 64          # 64 * 32 / 64 = minibatch 32, the paper's B
+  c.num_epochs = 8                # K
+  c.lr_actor = 5e-5               # alpha_pi
+  c.lr_critic = 1e-4              # alpha_V
+  c.gamma = 0.99
+  c.gae_lambda = 0.95
+  c.clip_eps = 0.15
+  c.entropy_coef = 0.0            # the paper names no entropy bonus
+  c.max_grad_norm = 0.5           # global-norm clipping (standard PPO practice; not in the paper)
+  c.normalize_advantages = True
+  c.hidden = 256
+  c.num_heads = 3                 # h
+  c.head_dim = 16
+  c.init_std = 0.6
+  c.curriculum = ml_collections.ConfigDict()
+  c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
+  c.curriculum.window = 200.0           # episodes in the moving-average success rate
+  c.curriculum.min_phase_episodes = 200.0
+  c.curriculum.ramp_episodes = 200.0    # the paper's n_epi / 200
+  c.total_steps = 1_000_000
+  c.updates_per_call = 5          # updates scanned on-device between host logs
+  c.checkpoint_every = 50         # updates
+  return c
+
+
+def validate(c: ml_collections.ConfigDict) -> None:
+  """Raises ValueError with a one-line reason for settings the trainer can't run."""
+  for k in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "total_steps",
+            "updates_per_call"):
+    if int(c[k]) <= 0:
+      raise ValueError(f"{k} must be positive, got {c[k]}")
+  n = c.num_envs * c.unroll_length
+  if n % c.num_minibatches:
+    raise ValueError(f"num_envs*unroll_length ({n}) must be divisible by num_minibatches "
+                     f"({c.num_minibatches})")
+  if c.algo not in ALGOS:
+    raise ValueError(f"unknown algo {c.algo!r}; choose from {', '.join(ALGOS)}")
+
+
+@struct.dataclass
+class LearnerState:
+  """Everything training needs to continue, saved by orbax in one call."""
+  actor_params: Any
+  critic_params: Any
+  actor_opt: Any
+  critic_opt: Any
+  normalizer: networks.NormalizerState
+  curriculum: cl.CurriculumState
+  env_state: State             # the batch of envs mid-episode, [B, ...]
+  episode: acting.EpisodeAcc   # running return/length per env, [B]
+  rng: jax.Array               # [2] uint32
+  update: jax.Array            # [] int32, updates done
+
+
+@dataclasses.dataclass(frozen=True)
+class Agent:
+  """The static (non-array) parts: env, modules, optimisers, config. Hashable for jit."""
+  cfg: ml_collections.FrozenConfigDict
+  env: Env                      # batched, episode-wrapped
+  actor: nn.Module
+  critic: nn.Module
+  actor_tx: optax.GradientTransformation
+  critic_tx: optax.GradientTransformation
+
+  def __hash__(self):
+    return id(self)
+
+  @property
+  def steps_per_update(self) -> int:
+    return self.cfg.num_envs * self.cfg.unroll_length
+
+  @property
+  def curriculum_kwargs(self) -> Dict[str, Any]:
+    c = self.cfg.curriculum
+    return dict(enabled=bool(self.cfg.use_cl), window=c.window,
+                advance_threshold=c.advance_threshold,
+                min_phase_episodes=c.min_phase_episodes, ramp_episodes=c.ramp_episodes)
+
+
+def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None) -> Agent:
+  """Builds the env (from the registry unless given), networks and optimisers."""
+  validate(cfg)
+  base = env if env is not None else envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
+  episode_length = base.config.episode_length if hasattr(base, "config") else 100
+  actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
+                         num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std)
+  tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+  return Agent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, episode_length),
+               actor, networks.Critic(), tx(cfg.lr_actor), tx(cfg.lr_critic))
+
+
+def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
+  """Fresh learner state: initial params, optimisers, normaliser, curriculum, env batch."""
+  cfg = agent.cfg
+  k_a, k_c, k_env, key = jax.random.split(key, 4)
+  obs_size = agent.env.observation_size
+  dummy = jnp.zeros((1, obs_size))
+  actor_params = agent.actor.init(k_a, dummy)
+  critic_params = agent.critic.init(k_c, dummy)
+  # Only the shapes of the env batch here: the first update swaps a real reset in for every env
+  # (see `update`), which saves compiling the MJX reset a second time (a minute on a laptop CPU).
+  env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
+      agent.env.reset, jax.random.split(k_env, cfg.num_envs)))
+  return LearnerState(
+      actor_params=actor_params, critic_params=critic_params,
+      actor_opt=agent.actor_tx.init(actor_params), critic_opt=agent.critic_tx.init(critic_params),
+      normalizer=networks.normalizer_init(obs_size), curriculum=cl.init(bool(cfg.use_cl)),
+      env_state=env_state, episode=acting.episode_acc_init(cfg.num_envs), rng=key,
+      update=jnp.zeros((), jnp.int32))
+
+
+def policy_sample(agent: Agent, actor_params, normalizer, obs, key):
+  """Stochastic action a = mu + sigma * xi and its log-probability. obs [B, 27]."""
+  mean, std = agent.actor.apply(actor_params, networks.normalize(normalizer, obs))
+  action = mean + std * jax.random.normal(key, mean.shape)
+  return action, networks.gaussian_log_prob(action, mean, std)
+
+
+def _minibatch_step(agent: Agent, carry, mb):
+  actor_params, critic_params, actor_opt, critic_opt, normalizer = carry
+  cfg = agent.cfg
+  obs = networks.normalize(normalizer, mb["obs"])
+  adv = mb["adv"]
+  if cfg.normalize_advantages:
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+  def actor_loss(p):
+    mean, std = agent.actor.apply(p, obs)
+    logp = networks.gaussian_log_prob(mb["action"], mean, std)
+    pg, clip_frac = losses.ppo_policy_loss(logp, mb["logp"], adv, cfg.clip_eps)
+    ent = networks.gaussian_entropy(std).mean()
+    kl = jnp.mean(mb["logp"] - logp)
+    return pg - cfg.entropy_coef * ent, dict(policy_loss=pg, entropy=ent, clip_frac=clip_frac,
+                                            approx_kl=kl, std=std.mean())
+
+  def critic_loss(p):
+    return losses.smooth_l1(agent.critic.apply(p, obs), mb["ret"])
+
+  (_, a_m), a_g = jax.value_and_grad(actor_loss, has_aux=True)(actor_params)
+  v_loss, c_g = jax.value_and_grad(critic_loss)(critic_params)
+  a_up, actor_opt = agent.actor_tx.update(a_g, actor_opt, actor_params)
+  c_up, critic_opt = agent.critic_tx.update(c_g, critic_opt, critic_params)
+  carry = (optax.apply_updates(actor_params, a_up), optax.apply_updates(critic_params, c_up),
+           actor_opt, critic_opt, normalizer)
+  return carry, dict(a_m, value_loss=v_loss)
+
+
+def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, jax.Array]]:
+  """One whole PPO update on the device. Returns the new state and scalar metrics."""
+  cfg = agent.cfg
+  key, k_roll, k_reset, k_sgd = jax.random.split(state.rng, 4)
+  reset_state = agent.env.reset(jax.random.split(k_reset, cfg.num_envs))
+  policy = functools.partial(policy_sample, agent, state.actor_params, state.normalizer)
+  first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
+  env_state = acting.swap_in_resets(state.env_state, reset_state, first)
+  env_state, curric, ep, traj, stats = acting.rollout(
+      agent.env, policy, env_state, reset_state, state.curriculum, state.episode, k_roll,
+      cfg.unroll_length, agent.curriculum_kwargs)
+
+  normalizer = networks.normalizer_update(state.normalizer, traj.obs)
+  value = lambda o: agent.critic.apply(state.critic_params, networks.normalize(normalizer, o))
+  adv, ret = losses.compute_gae(traj.reward, value(traj.obs), value(traj.next_obs),
+                                traj.termination, traj.done, cfg.gamma, cfg.gae_lambda)
+
+  n = agent.steps_per_update
+  data = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "adv": adv, "ret": ret}
+  data = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), data)
+
+  def epoch(carry, k):
+    perm = jax.random.permutation(k, n)
+    mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), data)
+    return jax.lax.scan(functools.partial(_minibatch_step, agent), carry, mbs)
+
+  carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt, normalizer)
+  carry, sgd_metrics = jax.lax.scan(epoch, carry, jax.random.split(k_sgd, cfg.num_epochs))
+  actor_params, critic_params, actor_opt, critic_opt, _ = carry
+
+  new_state = LearnerState(actor_params, critic_params, actor_opt, critic_opt, normalizer, curric,
+                           env_state, ep, key, state.update + 1)
+  stats["steps"] = jnp.asarray(n, jnp.float32)
+  metrics = {**{f"sum/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.mean, sgd_metrics),
+             "phase": curric.phase, "align_target": curric.target,
+             "cl_success_rate": cl.success_rate(curric), "value_mean": ret.mean()}
+  return new_state, metrics
+
+
+def _train_chunk(agent: Agent, state: LearnerState, num_updates: int):
+  return jax.lax.scan(lambda s, _: update(agent, s), state, None, length=num_updates)
+
+
+init_state = jax.jit(_init_state, static_argnums=(0,))
+init_state.__doc__ = "Fresh learner state (jit): params, optimisers, normaliser, curriculum, envs."
+# `num_updates` whole updates in one lax.scan; metrics come back stacked [num_updates].
+train_chunk = jax.jit(_train_chunk, static_argnums=(0, 2), donate_argnums=(1,))
+# The same for S seeds at once: keys [S, 2] -> state with a leading [S] axis.
+init_state_seeds = jax.jit(lambda agent, keys: jax.vmap(functools.partial(_init_state, agent))(keys),
+                           static_argnums=(0,))
+train_chunk_seeds = jax.jit(
+    lambda agent, state, n: jax.vmap(lambda s: _train_chunk(agent, s, n))(state),
+    static_argnums=(0, 2), donate_argnums=(1,))
+
+
+def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
+  """Host-side rates from one update's metrics, or a chunk's stacked [U] metrics.
+
+  "sum/..." entries are summed over the chunk and turned into per-episode or per-step means;
+  the others (losses, curriculum) are the last update's values.
+  """
+  sums = {k[4:]: float(jnp.sum(v)) for k, v in metrics.items() if k.startswith("sum/")}
+  eps = max(sums["episodes"], 1.0)
+  out = {
+      "episodes": sums["episodes"],
+      "episode_reward": sums["return_sum"] / eps,
+      "episode_length": sums["length_sum"] / eps,
+      "success_rate": sums["success"] / eps,
+      "final_success_rate": sums["final_success"] / eps,
+      "drop_rate": sums["dropped"] / eps,
+      "timeout_rate": sums["timeout"] / eps,
+      "unstable_episodes": sums["unstable"],
+      "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
+      "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
+  }
+  out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items() if k.startswith("reward/")})
+  out.update({k: float(jnp.asarray(v).reshape(-1)[-1]) for k, v in metrics.items()
+              if not k.startswith("sum/")})
+  return out

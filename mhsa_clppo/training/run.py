@@ -1,0 +1,174 @@
+"""The host loop around the on-device trainer: chunks of updates, logs, checkpoints, plots.
+
+Several seeds can train at once, vmapped in one process (`num_seeds`): the learner state then
+has a leading [S] axis on the device, and each seed is logged and checkpointed as a normal run
+folder (<out>/seed<k>) that evaluate.py reads like any other.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import time
+from typing import Any, Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from mhsa_clppo import plotting
+from mhsa_clppo.training import checkpoint, curriculum as cl
+
+# Config keys that may differ between a run and its resumption; all others must match.
+RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call")
+
+
+class ConfigMismatch(Exception):
+  pass
+
+
+def trainer_module(algo: str):
+  """The trainer module for an algo name (ppo.py for the PPO family, ddpg.py for DDPG)."""
+  if algo == "ddpg":
+    from mhsa_clppo.training import ddpg
+    return ddpg
+  from mhsa_clppo.training import ppo
+  return ppo
+
+
+def default_config(algo: str) -> ml_collections.ConfigDict:
+  return trainer_module(algo).default_config(algo)
+
+
+def seed_dirs(out: pathlib.Path, num_seeds: int) -> List[pathlib.Path]:
+  return [out] if num_seeds == 1 else [out / f"seed{k}" for k in range(num_seeds)]
+
+
+def check_resumable(saved: Dict[str, Any], cfg: Dict[str, Any]) -> None:
+  """Raises ConfigMismatch naming the first setting in which a resumed run differs."""
+  cfg = json.loads(json.dumps(cfg))  # tuples -> lists, as they were saved
+  diff = [k for k in sorted(set(saved) | set(cfg)) if k not in RESUMABLE_KEYS
+          and saved.get(k) != cfg.get(k)]
+  if diff:
+    k = diff[0]
+    raise ConfigMismatch(f"--resume: the checkpoint was trained with {k}={saved.get(k)!r}, "
+                         f"this run asks for {k}={cfg.get(k)!r}" +
+                         (f" (and {len(diff) - 1} more differences)" if len(diff) > 1 else ""))
+
+
+class _Logger:
+  """metrics.jsonl + TensorBoard for one seed's folder."""
+
+  def __init__(self, folder: pathlib.Path, resume: bool):
+    folder.mkdir(parents=True, exist_ok=True)
+    self.jsonl = folder / "metrics.jsonl"
+    if not resume and self.jsonl.exists():
+      self.jsonl.unlink()
+    try:
+      from tensorboardX import SummaryWriter
+      self.tb = SummaryWriter(str(folder / "tb"))
+    except ImportError:  # TensorBoard logging is optional
+      self.tb = None
+
+  def write(self, row: Dict[str, Any]) -> None:
+    with self.jsonl.open("a") as f:
+      f.write(json.dumps(row) + "\n")
+    if self.tb is not None:
+      for k, v in row.items():
+        if isinstance(v, (int, float)) and k != "env_steps":
+          self.tb.add_scalar(k, v, row["env_steps"])
+      self.tb.flush()
+
+
+def format_line(row: Dict[str, Any], total_updates: int) -> str:
+  phase = cl.PHASE_NAMES[int(row["phase"])]
+  return (f"update {row['update']:>5}/{total_updates} | steps {row['env_steps']:>11,} | "
+          f"{row['steps_per_second']:>9,.0f} sps | ep_reward {row['episode_reward']:7.2f} | "
+          f"success {row['success_rate']:.3f} (final {row['final_success_rate']:.3f}) | "
+          f"drop {row['drop_rate']:.3f} | {phase} target {row['align_target']:.3f}")
+
+
+def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
+          num_seeds: int = 1, log: Callable[[str], None] = print,
+          plot: bool = True) -> Dict[str, Any]:
+  """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings)."""
+  mod = trainer_module(cfg.algo)
+  out = pathlib.Path(out)
+  dirs = seed_dirs(out, num_seeds)
+  t_start = time.time()
+  agent = mod.make_agent(cfg)
+  cfg_dict = cfg.to_dict()
+  mgrs = [checkpoint.manager(d) for d in dirs]
+
+  # Seed k of a vmapped group is exactly the run `--seed cfg.seed + k`.
+  seeds = [cfg.seed + k for k in range(num_seeds)]
+  seed_cfgs = [dict(cfg_dict, seed=s) for s in seeds]
+  if resume and checkpoint.latest(dirs[0]) is not None:
+    states = []
+    template = mod.init_state(agent, jax.random.PRNGKey(0))
+    for d in dirs:
+      found = checkpoint.latest(d)
+      if found is None:
+        raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
+      check_resumable(checkpoint.read_config(found[1]), seed_cfgs[len(states)])
+      states.append(checkpoint.restore(found[1], template))
+    state = states[0] if num_seeds == 1 else jax.tree.map(lambda *x: jnp.stack(x), *states)
+    log(f"resumed from {dirs[0]} at update {int(states[0].update)}")
+  else:
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    state = mod.init_state(agent, keys[0]) if num_seeds == 1 else mod.init_state_seeds(agent, keys)
+  for d, c in zip(dirs, seed_cfgs):
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "config.json").write_text(json.dumps(c, indent=2))
+  loggers = [_Logger(d, resume) for d in dirs]
+
+  chunk = mod.train_chunk if num_seeds == 1 else mod.train_chunk_seeds
+  per_call = int(cfg.updates_per_call)
+  total_updates = per_call * math.ceil(cfg.total_steps / agent.steps_per_update / per_call)
+  update0 = int(jnp.ravel(state.update)[0])
+  log(f"{cfg.algo}: {cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
+      f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
+      f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
+      f"{jax.devices()[0].device_kind}")
+  rows: List[List[Dict[str, Any]]] = [[] for _ in dirs]
+  if resume:
+    for k, d in enumerate(dirs):
+      if (d / "metrics.jsonl").exists():
+        rows[k] = [r for r in plotting.read_jsonl(d / "metrics.jsonl") if r["update"] <= update0]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[k]))
+  first_update_s = None
+  last_ckpt = update0
+  u = update0
+  while u < total_updates:
+    t0 = time.time()
+    state, metrics = chunk(agent, state, per_call)
+    metrics = jax.device_get(metrics)
+    dt = time.time() - t0
+    if first_update_s is None:
+      first_update_s = time.time() - t_start
+    u += per_call
+    for k in range(num_seeds):
+      m = metrics if num_seeds == 1 else jax.tree.map(lambda x: x[k], metrics)
+      row = {"update": u, "env_steps": u * agent.steps_per_update,
+             "steps_per_second": num_seeds * per_call * agent.steps_per_update / dt,
+             "wall_s": time.time() - t_start, **mod.summarize(m)}
+      rows[k].append(row)
+      loggers[k].write(row)
+    log(format_line(rows[0][-1], total_updates))
+    if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
+      for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
+        s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
+        checkpoint.save(mgr, u, s_k, seed_cfgs[k])
+      last_ckpt = u
+  if plot:
+    for k, d in enumerate(dirs):
+      if rows[k]:
+        plotting.learning_curve(rows[k], d / "learning_curve.png",
+                                title=f"{cfg.algo} seed {seeds[k]}")
+  for mgr in mgrs:
+    mgr.close()
+  result = dict(rows[0][-1]) if rows[0] else {}
+  result.update(first_update_s=first_update_s, total_wall_s=time.time() - t_start,
+                final_state=state)
+  return result

@@ -1,0 +1,143 @@
+#!/usr/bin/env python
+"""Train PPO / MHSA-PPO / CL-PPO / MHSA-CL-PPO (or the DDPG baseline) on the hand-cube flip.
+
+Examples:
+  python train.py                                   # small CPU default, a few minutes
+  python train.py --algo ppo --num-envs 4096 --total-steps 50_000_000 --out runs/ppo
+  python train.py --out runs/x --resume             # continue the latest checkpoint in runs/x
+  python train.py --set lr_actor=1e-4 --env-set init.cube_yaw_noise=0.1
+
+Writes to --out: config.json, metrics.jsonl, TensorBoard events (tb/), learning_curve.png and
+orbax checkpoints (checkpoints/<update>/) of the whole learner state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import sys
+
+ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
+
+# Defaults by device: a CPU laptop run that learns visibly in minutes, or thousands of envs.
+CPU_DEFAULTS = dict(num_envs=64, total_steps=600_000, unroll_length=32, num_minibatches=64,
+                    updates_per_call=5, checkpoint_every=50)
+GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
+                    updates_per_call=20, checkpoint_every=100)
+
+
+def parse_value(text: str):
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def parse_sets(items, what):
+  out = {}
+  for item in items or []:
+    if "=" not in item:
+      raise ValueError(f"{what} expects key=value, got {item!r}")
+    k, v = item.split("=", 1)
+    out[k.strip()] = parse_value(v.strip())
+  return out
+
+
+def default_out(algo: str, seed: int, resume: bool) -> str:
+  """runs/<algo>-s<seed>, or the next free runs/<algo>-s<seed>-<n> for a fresh run."""
+  base = os.path.join("runs", f"{algo}-s{seed}")
+  if resume or not os.path.exists(base):
+    return base
+  n = 1
+  while os.path.exists(f"{base}-{n}"):
+    n += 1
+  return f"{base}-{n}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--algo", default="mhsa-cl-ppo", help=f"one of {', '.join(ALGOS)} (default mhsa-cl-ppo)")
+  p.add_argument("--num-envs", type=int, help="parallel envs (default: 64 on CPU, 4096 on GPU)")
+  p.add_argument("--total-steps", type=int, help="env steps to train (default: 600k CPU, 50M GPU)")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--num-seeds", type=int, default=1,
+                 help="train seeds seed..seed+N-1 vmapped in one process (out/seed<k>/ each)")
+  p.add_argument("--out", default=None, help="run folder (default runs/<algo>-s<seed>)")
+  p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+  p.add_argument("--unroll-length", type=int, help="rollout length T per update (default 32)")
+  p.add_argument("--num-minibatches", type=int, help="minibatches per epoch (default 64 CPU, 16 GPU)")
+  p.add_argument("--epochs", type=int, help="PPO epochs K per update (default 8)")
+  p.add_argument("--updates-per-call", type=int, help="updates scanned on-device per log line")
+  p.add_argument("--checkpoint-every", type=int, help="updates between checkpoints")
+  p.add_argument("--devices", type=int, default=None,
+                 help="shard the env batch over this many local devices (default: all)")
+  p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                 help="override any trainer config key, e.g. --set lr_actor=1e-4 (repeatable)")
+  p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="override an env config key by dotted name, e.g. --env-set episode_length=150")
+  p.add_argument("--no-plot", action="store_true", help="skip the learning-curve PNG")
+  return p
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(argv)
+  if args.algo not in ALGOS:
+    print(f"error: unknown --algo {args.algo!r}; choose from {', '.join(ALGOS)}", file=sys.stderr)
+    return 2
+  for name in ("num_envs", "total_steps", "unroll_length", "num_minibatches", "epochs",
+               "updates_per_call", "checkpoint_every", "num_seeds", "devices"):
+    v = getattr(args, name)
+    if v is not None and v <= 0:
+      print(f"error: --{name.replace('_', '-')} must be positive, got {v}", file=sys.stderr)
+      return 2
+  if os.environ.get("JAX_PLATFORMS", "") != "cpu":
+    os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
+
+  import jax  # after XLA_FLAGS
+  from mhsa_clppo import envs, utils
+  from mhsa_clppo.training import checkpoint, run
+
+  utils.enable_compile_cache()
+  defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
+  try:
+    cfg = run.default_config(args.algo)
+    for k, v in defaults.items():
+      if k in cfg:
+        cfg[k] = v
+    cli = dict(num_envs=args.num_envs, total_steps=args.total_steps, seed=args.seed,
+               unroll_length=args.unroll_length, num_minibatches=args.num_minibatches,
+               num_epochs=args.epochs, updates_per_call=args.updates_per_call,
+               checkpoint_every=args.checkpoint_every)
+    for k, v in cli.items():
+      if v is not None and k in cfg:
+        cfg[k] = v
+    for k, v in parse_sets(args.set, "--set").items():
+      node = cfg
+      *path, last = k.split(".")
+      for part in path:
+        node = node[part]
+      if last not in node:
+        raise KeyError(f"unknown trainer config key {k!r}")
+      node[last] = v
+    env_over = parse_sets(args.env_set, "--env-set")
+    envs.apply_overrides(envs.get_default_config(cfg.env_name), env_over)  # validates keys
+    cfg.env_overrides.update(env_over)
+    if args.devices is not None:
+      cfg.num_devices = args.devices
+    out = args.out or default_out(args.algo, args.seed, args.resume)
+    if not args.resume and checkpoint.latest(out) is not None:
+      raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
+                       f"or choose another --out")
+    result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
+  except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError) as e:
+    msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+  print(f"done: {result.get('env_steps', 0):,} env steps in {result['total_wall_s']:.0f} s "
+        f"(first update finished {result['first_update_s']:.0f} s after start); outputs in {out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
