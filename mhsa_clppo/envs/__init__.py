@@ -16,6 +16,16 @@ _REGISTRY: Dict[str, Tuple[Callable[..., Any], Callable[[], ml_collections.Confi
 ALL_ENVS = tuple(_REGISTRY)
 
 
+def register(name: str, env_cls: Callable[..., Any],
+             default_config_fn: Callable[[], ml_collections.ConfigDict]) -> None:
+  """Adds an env class (taking a ConfigDict) under `name`, e.g. a test problem."""
+  _REGISTRY[name] = (env_cls, default_config_fn)
+
+
+def registered() -> Tuple[str, ...]:
+  return tuple(_REGISTRY)
+
+
 def get_default_config(name: str) -> ml_collections.ConfigDict:
   """The default ConfigDict of a registered env."""
   _check(name)

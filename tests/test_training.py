@@ -1,0 +1,246 @@
+"""Trainer tests: GAE vs a Python loop, the PPO loss by hand, the curriculum, a known-answer
+problem, checkpoint round trips, resume == uninterrupted, and no recompiles across updates."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mhsa_clppo import envs
+from mhsa_clppo.training import checkpoint, curriculum as cl, losses, networks, ppo, run
+from tests.toy_env import ToyReach, default_config as toy_config
+
+envs.register("ToyReach", ToyReach, toy_config)
+
+
+def toy_cfg(**kw):
+  c = ppo.default_config("mhsa-cl-ppo")
+  c.env_name = "ToyReach"
+  c.num_envs = 32
+  c.unroll_length = 8
+  c.num_minibatches = 4
+  c.num_epochs = 4
+  c.lr_actor = 3e-3
+  c.lr_critic = 3e-3
+  c.head_dim = 4
+  c.hidden = 32
+  c.updates_per_call = 10
+  c.total_steps = 32 * 8 * 10
+  c.checkpoint_every = 10
+  for k, v in kw.items():
+    c[k] = v
+  return c
+
+
+# --- GAE ---------------------------------------------------------------------------------------
+def gae_loop(r, v, nv, term, done, gamma, lam):
+  T, B = r.shape
+  adv = np.zeros((T, B))
+  for b in range(B):
+    acc = 0.0
+    for t in reversed(range(T)):
+      delta = r[t, b] + gamma * (1 - term[t, b]) * nv[t, b] - v[t, b]
+      acc = delta + gamma * lam * (1 - done[t, b]) * acc
+      adv[t, b] = acc
+  return adv, adv + v
+
+
+def test_gae_scan_matches_python_loop():
+  rng = np.random.default_rng(0)
+  T, B = 17, 5
+  r, v, nv = (rng.normal(size=(T, B)) for _ in range(3))
+  done = (rng.random((T, B)) < 0.2).astype(np.float64)
+  trunc = done * (rng.random((T, B)) < 0.5)
+  term = done - trunc
+  adv, ret = losses.compute_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(nv),
+                                jnp.asarray(term), jnp.asarray(done), 0.99, 0.95)
+  adv_ref, ret_ref = gae_loop(r, v, nv, term, done, 0.99, 0.95)
+  np.testing.assert_allclose(adv, adv_ref, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(ret, ret_ref, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_truncation_bootstraps_but_termination_does_not():
+  r = jnp.array([[1.0], [1.0]])
+  v = jnp.zeros((2, 1))
+  nv = jnp.full((2, 1), 10.0)
+  done = jnp.array([[0.0], [1.0]])
+  adv_trunc, _ = losses.compute_gae(r, v, nv, jnp.zeros((2, 1)), done, 0.5, 1.0)
+  adv_term, _ = losses.compute_gae(r, v, nv, done, done, 0.5, 1.0)
+  assert float(adv_trunc[1, 0]) == pytest.approx(1.0 + 0.5 * 10.0)
+  assert float(adv_term[1, 0]) == pytest.approx(1.0)
+
+
+# --- losses ------------------------------------------------------------------------------------
+def test_ppo_clip_loss_by_hand():
+  logp_old = jnp.log(jnp.array([0.5, 0.5, 0.5]))
+  logp = jnp.log(jnp.array([0.75, 0.25, 0.55]))  # ratios 1.5, 0.5, 1.1
+  adv = jnp.array([2.0, -1.0, 1.0])
+  loss, frac = losses.ppo_policy_loss(logp, logp_old, adv, 0.15)
+  # min(1.5*2, 1.15*2)=2.3; min(0.5*-1, 0.85*-1)=-0.85; min(1.1, 1.1)=1.1
+  assert float(loss) == pytest.approx(-(2.3 - 0.85 + 1.1) / 3, rel=1e-5)
+  assert float(frac) == pytest.approx(2 / 3)
+
+
+def test_smooth_l1_by_hand():
+  pred = jnp.array([0.0, 0.0, 3.0])
+  tgt = jnp.array([0.5, -2.0, 3.0])
+  assert float(losses.smooth_l1(pred, tgt)) == pytest.approx((0.125 + 1.5 + 0.0) / 3)
+
+
+def test_gaussian_log_prob_matches_formula():
+  a, m, s = jnp.array([0.3, -1.0]), jnp.array([0.0, 0.5]), jnp.array([0.5, 2.0])
+  ref = sum(-0.5 * ((ai - mi) / si) ** 2 - math.log(si) - 0.5 * math.log(2 * math.pi)
+            for ai, mi, si in zip([0.3, -1.0], [0.0, 0.5], [0.5, 2.0]))
+  assert float(networks.gaussian_log_prob(a, m, s)) == pytest.approx(ref, rel=1e-5)
+
+
+# --- networks ----------------------------------------------------------------------------------
+def test_mhsa_attends_over_27_tokens_with_3_heads():
+  actor = networks.Actor(action_size=12, use_mhsa=True, num_heads=3)
+  s = jax.random.normal(jax.random.PRNGKey(0), (5, 27))
+  params = actor.init(jax.random.PRNGKey(1), s)
+  mean, std = actor.apply(params, s)
+  assert mean.shape == (5, 12) and std.shape == (5, 12)
+  assert bool(jnp.all(jnp.abs(mean) <= 1)) and bool(jnp.all(std > 0))
+  att = networks.actor_attention(actor, params, s)
+  assert att.shape == (5, 3, 27, 27)
+  np.testing.assert_allclose(att.sum(-1), 1.0, rtol=1e-5)
+  # Real attention: weights differ across keys (not a single-key softmax that is always 1).
+  assert float(att.std()) > 1e-3
+
+
+def test_normalizer_matches_numpy():
+  x = np.random.default_rng(0).normal(3.0, 2.0, size=(3, 100, 4))
+  st = networks.normalizer_init(4)
+  for chunk in x:
+    st = networks.normalizer_update(st, jnp.asarray(chunk))
+  flat = x.reshape(-1, 4)
+  np.testing.assert_allclose(st.mean, flat.mean(0), rtol=1e-4)
+  np.testing.assert_allclose(st.m2 / (st.count - 1), flat.var(0, ddof=1), rtol=1e-3)
+
+
+# --- curriculum --------------------------------------------------------------------------------
+def test_curriculum_targets_and_transitions():
+  kw = dict(enabled=True, window=50.0, advance_threshold=0.8, min_phase_episodes=200.0,
+            ramp_episodes=200.0)
+  cs = cl.init(True)
+  assert int(cs.phase) == 0 and float(cs.target) == pytest.approx(0.7)
+  # 100 episodes at 50% success: no advance.
+  for _ in range(10):
+    cs = cl.update(cs, jnp.float32(10), jnp.float32(5), **kw)
+  assert int(cs.phase) == 0
+  # All succeed: advances once the rate passes 0.8 and >= 200 episodes were seen in the phase.
+  for _ in range(30):
+    cs = cl.update(cs, jnp.float32(10), jnp.float32(10), **kw)
+    if int(cs.phase) == 1:
+      break
+  assert int(cs.phase) == 1 and float(cs.n_epi) == 0.0
+  assert float(cs.target) == pytest.approx(0.7)
+  # Intermediate ramps 0.7 -> 0.8 over 200 episodes, then caps. Failures keep the phase.
+  cs = cl.update(cs, jnp.float32(100), jnp.float32(0), **kw)
+  assert float(cs.target) == pytest.approx(0.75, abs=1e-6)
+  cs = cl.update(cs, jnp.float32(300), jnp.float32(0), **kw)
+  assert float(cs.target) == pytest.approx(0.8) and int(cs.phase) == 1
+  for _ in range(40):
+    cs = cl.update(cs, jnp.float32(10), jnp.float32(10), **kw)
+  assert int(cs.phase) == 2 and float(cs.target) <= 0.9
+  cs = cl.update(cs, jnp.float32(1000), jnp.float32(1000), **kw)
+  assert int(cs.phase) == 2 and float(cs.target) == pytest.approx(0.9)
+
+
+def test_curriculum_off_is_final_criterion():
+  cs = cl.init(False)
+  cs2 = cl.update(cs, jnp.float32(10), jnp.float32(10), enabled=False, window=10.0,
+                  advance_threshold=0.8, min_phase_episodes=1.0, ramp_episodes=200.0)
+  assert float(cs2.target) == pytest.approx(0.9) and int(cs2.phase) == 2
+
+
+def test_parallel_episodes_all_count():
+  kw = dict(enabled=True, window=100.0, advance_threshold=0.99, min_phase_episodes=1e9,
+            ramp_episodes=200.0)
+  a = cl.update(cl.init(True), jnp.float32(64), jnp.float32(16), **kw)
+  assert float(a.n_epi) == 64 and float(cl.success_rate(a)) == pytest.approx(0.25)
+
+
+# --- the trainer on the known-answer problem ----------------------------------------------------
+@pytest.fixture(scope="module")
+def toy_agent():
+  return ppo.make_agent(toy_cfg())
+
+
+def test_trainer_solves_toy_reach(toy_agent):
+  state = ppo.init_state(toy_agent, jax.random.PRNGKey(0))
+  for _ in range(6):
+    state, m = ppo.train_chunk(toy_agent, state, 10)
+  s = ppo.summarize(jax.device_get(m))
+  # The optimal mean action is the target itself.
+  obs = jnp.array([[0.3, -0.2, 0, 0], [-0.4, 0.1, 0, 0]])
+  mean, _ = toy_agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))
+  assert s["success_rate"] > 0.8, s
+  np.testing.assert_allclose(mean, obs[:, :2], atol=0.12)
+  # No recompile across updates: one compiled train_chunk for this agent/size.
+  assert ppo.train_chunk._cache_size() == 1
+
+
+def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
+  state = ppo.init_state(toy_agent, jax.random.PRNGKey(3))
+  state, _ = ppo.train_chunk(toy_agent, state, 10)
+  mgr = checkpoint.manager(tmp_path)
+  checkpoint.save(mgr, 10, state, toy_agent.cfg.to_dict())
+  mgr.close()
+  step_dir = checkpoint.find_step_dir(tmp_path)
+  assert step_dir.name == "10" and checkpoint.read_config(step_dir)["env_name"] == "ToyReach"
+  restored = checkpoint.restore(step_dir, ppo.init_state(toy_agent, jax.random.PRNGKey(0)))
+  obs = jax.random.normal(jax.random.PRNGKey(5), (16, 4))
+  a1 = ppo.policy_sample(toy_agent, state.actor_params, state.normalizer, obs, jax.random.PRNGKey(7))
+  a2 = ppo.policy_sample(toy_agent, restored.actor_params, restored.normalizer, obs,
+                         jax.random.PRNGKey(7))
+  np.testing.assert_array_equal(a1[0], a2[0])
+  for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+    np.testing.assert_array_equal(x, y)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+  cfg = toy_cfg(total_steps=32 * 8 * 20)
+  full = run.train(cfg, tmp_path / "full", log=lambda _: None, plot=False)
+  half = run.train(toy_cfg(total_steps=32 * 8 * 10), tmp_path / "part", log=lambda _: None,
+                   plot=False)
+  assert half["update"] == 10
+  resumed = run.train(cfg, tmp_path / "part", resume=True, log=lambda _: None, plot=False)
+  assert resumed["update"] == full["update"] == 20
+  for x, y in zip(jax.tree.leaves(full["final_state"]), jax.tree.leaves(resumed["final_state"])):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+  rows = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+  assert [r["update"] for r in rows] == [10, 20]
+
+
+def test_resume_refuses_other_config(tmp_path):
+  run.train(toy_cfg(), tmp_path, log=lambda _: None, plot=False)
+  with pytest.raises(run.ConfigMismatch, match="num_envs"):
+    run.train(toy_cfg(num_envs=16, num_minibatches=4), tmp_path, resume=True, log=lambda _: None)
+
+
+def test_vmapped_seeds_equal_single_runs(tmp_path):
+  # One update: vmapped and single runs agree up to float reassociation (they drift apart
+  # chaotically over many updates, as any two float orderings do).
+  kw = dict(total_steps=32 * 8, updates_per_call=1)
+  multi = run.train(toy_cfg(seed=4, **kw), tmp_path / "multi", num_seeds=2, log=lambda _: None,
+                    plot=False)
+  single = run.train(toy_cfg(seed=5, **kw), tmp_path / "single", log=lambda _: None, plot=False)
+  s1 = jax.tree.map(lambda x: x[1], multi["final_state"])
+  for x, y in zip(jax.tree.leaves(s1.actor_params), jax.tree.leaves(single["final_state"].actor_params)):
+    np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
+  assert json.loads((tmp_path / "multi" / "seed1" / "config.json").read_text())["seed"] == 5
+  assert (tmp_path / "multi" / "seed1" / "checkpoints").is_dir()
+
+
+def test_bad_config_is_rejected():
+  with pytest.raises(ValueError, match="divisible"):
+    ppo.make_agent(toy_cfg(num_minibatches=7))
+  with pytest.raises(ValueError, match="positive"):
+    ppo.validate(toy_cfg(num_envs=0))
+  with pytest.raises(ValueError, match="unknown algo"):
+    ppo.default_config("a2c")

@@ -1,0 +1,46 @@
+"""A tiny problem with a known answer for the trainer tests: move the action onto a target.
+
+obs = [target (2), zeros (2)], action (2). Reward = -|a - target|^2 + 1 on success; the episode
+terminates with success once |a - target| < 0.15 (and after `episode_length` steps otherwise).
+The optimal policy's mean is the target itself, so a trainer that works must learn mean ~ target.
+It provides the same info/metrics keys as the hand env, so the whole trainer runs on it.
+"""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+from brax.envs.base import Env, State
+
+
+def default_config():
+  c = ml_collections.ConfigDict()
+  c.episode_length = 8
+  c.tolerance = 0.15
+  return c
+
+
+class ToyReach(Env):
+  def __init__(self, config=None):
+    self.config = config or default_config()
+
+  observation_size = 4
+  action_size = 2
+  backend = "toy"
+
+  def reset(self, rng):
+    rng, k = jax.random.split(rng)
+    target = jax.random.uniform(k, (2,), minval=-0.5, maxval=0.5)
+    obs = jnp.concatenate([target, jnp.zeros(2)])
+    z = jnp.zeros(())
+    info = {"rng": rng, "align_target": jnp.asarray(0.9), "success": z}
+    metrics = {"delta_align": z, "dropped": z, "unstable": z, "reward/dist": z, "reward/success": z}
+    return State(target, obs, z, z, metrics, info)
+
+  def step(self, state, action):
+    target = state.pipeline_state
+    err = jnp.sum((jnp.clip(action, -1, 1) - target) ** 2)
+    success = (jnp.sqrt(err) < self.config.tolerance).astype(jnp.float32)
+    reward = -err + success
+    metrics = dict(state.metrics, delta_align=success, **{"reward/dist": -err, "reward/success": success})
+    info = dict(state.info, success=success)
+    return state.replace(reward=reward, done=success, metrics=metrics, info=info)
