@@ -10,10 +10,11 @@ recompile, and the curriculum sees every episode that finishes, in parallel ones
 
 from __future__ import annotations
 
-from typing import Callable, Dict, Tuple
+from typing import Any, Callable, Dict, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from flax import struct
@@ -109,3 +110,29 @@ def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], Tuple[jax.Array, 
   keys = jax.random.split(key, unroll_length)
   (env_state, curric, ep), (traj, stats) = jax.lax.scan(step, (env_state, curric, ep), keys)
   return env_state, curric, ep, traj, jax.tree.map(jnp.sum, stats)
+
+
+def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
+  """Host-side rates from one update's metrics, or a chunk's stacked [U] metrics.
+
+  "sum/..." entries are summed over the chunk and turned into per-episode or per-step means;
+  the others (losses, curriculum) are the last update's values.
+  """
+  sums = {k[4:]: float(np.sum(v)) for k, v in metrics.items() if k.startswith("sum/")}
+  eps = max(sums["episodes"], 1.0)
+  out = {
+      "episodes": sums["episodes"],
+      "episode_reward": sums["return_sum"] / eps,
+      "episode_length": sums["length_sum"] / eps,
+      "success_rate": sums["success"] / eps,
+      "final_success_rate": sums["final_success"] / eps,
+      "drop_rate": sums["dropped"] / eps,
+      "timeout_rate": sums["timeout"] / eps,
+      "unstable_episodes": sums["unstable"],
+      "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
+      "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
+  }
+  out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items() if k.startswith("reward/")})
+  out.update({k: float(np.asarray(v).reshape(-1)[-1]) for k, v in metrics.items()
+              if not k.startswith("sum/")})
+  return out

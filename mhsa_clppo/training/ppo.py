@@ -163,6 +163,21 @@ def policy_sample(agent: Agent, actor_params, normalizer, obs, key):
   return action, networks.gaussian_log_prob(action, mean, std)
 
 
+def make_policy(agent: Agent, state: LearnerState, deterministic: bool = True):
+  """The acting policy of a learner state, for evaluation: fn(obs [B, 27], key) -> action [B, 12].
+
+  Deterministic: the Gaussian's mean; otherwise a sample mean + std * xi (key used only then).
+  Works inside jit with a traced `state`. Every trainer module provides one of these
+  (evaluate.py calls `trainer_module(algo).make_policy`).
+  """
+  def policy(obs, key):
+    mean, std = agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))
+    if deterministic:
+      return mean
+    return mean + std * jax.random.normal(key, mean.shape)
+  return policy
+
+
 def _minibatch_step(agent: Agent, carry, mb):
   actor_params, critic_params, actor_opt, critic_opt, normalizer = carry
   cfg = agent.cfg
@@ -247,27 +262,4 @@ train_chunk_seeds = jax.jit(
     static_argnums=(0, 2), donate_argnums=(1,))
 
 
-def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
-  """Host-side rates from one update's metrics, or a chunk's stacked [U] metrics.
-
-  "sum/..." entries are summed over the chunk and turned into per-episode or per-step means;
-  the others (losses, curriculum) are the last update's values.
-  """
-  sums = {k[4:]: float(jnp.sum(v)) for k, v in metrics.items() if k.startswith("sum/")}
-  eps = max(sums["episodes"], 1.0)
-  out = {
-      "episodes": sums["episodes"],
-      "episode_reward": sums["return_sum"] / eps,
-      "episode_length": sums["length_sum"] / eps,
-      "success_rate": sums["success"] / eps,
-      "final_success_rate": sums["final_success"] / eps,
-      "drop_rate": sums["dropped"] / eps,
-      "timeout_rate": sums["timeout"] / eps,
-      "unstable_episodes": sums["unstable"],
-      "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
-      "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
-  }
-  out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items() if k.startswith("reward/")})
-  out.update({k: float(jnp.asarray(v).reshape(-1)[-1]) for k, v in metrics.items()
-              if not k.startswith("sum/")})
-  return out
+summarize = acting.summarize
