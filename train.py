@@ -98,6 +98,12 @@ def main(argv=None) -> int:
   from mhsa_clppo import envs, utils
   from mhsa_clppo.training import checkpoint, run
 
+  if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+    # Multi-host: JAX_COORDINATOR_ADDRESS plus JAX_NUM_PROCESSES / JAX_PROCESS_ID (or a cluster
+    # JAX auto-detects, e.g. SLURM). Each process then drives its local devices of one mesh.
+    jax.distributed.initialize(
+        num_processes=int(os.environ["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in os.environ else None,
+        process_id=int(os.environ["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in os.environ else None)
   utils.enable_compile_cache()
   defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
   try:
@@ -123,8 +129,9 @@ def main(argv=None) -> int:
     env_over = parse_sets(args.env_set, "--env-set")
     envs.apply_overrides(envs.get_default_config(cfg.env_name), env_over)  # validates keys
     cfg.env_overrides.update(env_over)
-    if args.devices is not None:
-      cfg.num_devices = args.devices
+    # Data parallel over all devices by default (one device: the plain single-device path).
+    cfg.num_devices = args.devices if args.devices is not None else (
+        1 if args.num_seeds > 1 else jax.device_count())
     out = args.out or default_out(args.algo, args.seed, args.resume)
     if not args.resume and checkpoint.latest(out) is not None:
       raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "

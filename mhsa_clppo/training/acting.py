@@ -52,6 +52,42 @@ def episode_acc_init(batch: int) -> EpisodeAcc:
   return EpisodeAcc(jnp.zeros(batch), jnp.zeros(batch))
 
 
+def constrain_batch(tree: Any, mesh: Any, batch: int) -> Any:
+  """Shards leaves whose leading axis is the env batch over mesh axis "batch"; others replicate.
+
+  A no-op without a mesh (one device), so the single-device path stays exactly as it was.
+  """
+  if mesh is None:
+    return tree
+  from jax.sharding import NamedSharding, PartitionSpec as P
+  def one(x):
+    spec = P("batch") if (getattr(x, "ndim", 0) >= 1 and x.shape[0] == batch) else P()
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+  return jax.tree.map(one, tree)
+
+
+def place(state: Any, mesh: Any, batch: int) -> Any:
+  """Learner-state placement: env batch and per-env accumulators sharded, the rest replicated."""
+  if mesh is None:
+    return state
+  from jax.sharding import NamedSharding, PartitionSpec as P
+  rep = lambda tree: jax.tree.map(
+      lambda x: jax.lax.with_sharding_constraint(x, NamedSharding(mesh, P())), tree)
+  batched = {"env_state", "episode"}
+  return state.replace(**{f: constrain_batch(getattr(state, f), mesh, batch) if f in batched
+                          else rep(getattr(state, f)) for f in state.__dataclass_fields__})
+
+
+def make_mesh(num_devices: int):
+  """A 1-D mesh ("batch") over the first num_devices devices, or None for one device."""
+  if num_devices <= 1:
+    return None
+  devices = jax.devices()
+  if num_devices > len(devices):
+    raise ValueError(f"--devices {num_devices}: only {len(devices)} devices are visible")
+  return jax.sharding.Mesh(np.array(devices[:num_devices]), ("batch",))
+
+
 def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
   """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics."""
   def pick(f, s):

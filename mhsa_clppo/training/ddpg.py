@@ -59,6 +59,7 @@ def default_config(algo: str = "ddpg") -> ml_collections.ConfigDict:
   c.total_steps = 1_000_000
   c.updates_per_call = 5
   c.checkpoint_every = 50
+  c.num_devices = 1               # >1: shard the env batch over that many local devices
   # Unused by DDPG but accepted so train.py's device defaults apply uniformly.
   c.num_minibatches = 1
   c.num_epochs = 1
@@ -132,6 +133,7 @@ class DDPGAgent:
   critic: nn.Module
   actor_tx: optax.GradientTransformation
   critic_tx: optax.GradientTransformation
+  mesh: Any = None              # jax.sharding.Mesh over "batch" for data parallel, else None
 
   def __hash__(self):
     return id(self)
@@ -141,12 +143,15 @@ class DDPGAgent:
     return self.cfg.num_envs * self.cfg.unroll_length
 
 
-def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None) -> DDPGAgent:
+def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> DDPGAgent:
   validate(cfg)
   base = env if env is not None else envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+  if mesh is not None and cfg.num_envs % mesh.size:
+    raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
   return DDPGAgent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, base.config.episode_length),
-                   DetActor(base.action_size, cfg.hidden), QCritic(), tx(cfg.lr_actor), tx(cfg.lr_critic))
+                   DetActor(base.action_size, cfg.hidden), QCritic(), tx(cfg.lr_actor),
+                   tx(cfg.lr_critic), mesh)
 
 
 def _init_state(agent: DDPGAgent, key: jax.Array) -> DDPGState:
@@ -157,13 +162,16 @@ def _init_state(agent: DDPGAgent, key: jax.Array) -> DDPGState:
   critic_params = agent.critic.init(k_c, jnp.zeros((1, obs_n)), jnp.zeros((1, act_n)))
   env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
       agent.env.reset, jax.random.split(k_env, cfg.num_envs)))
+  env_state = acting.constrain_batch(env_state, agent.mesh, cfg.num_envs)
   n = cfg.buffer_size
   replay = Replay(jnp.zeros((n, obs_n)), jnp.zeros((n, act_n)), jnp.zeros(n), jnp.zeros((n, obs_n)),
                   jnp.zeros(n), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-  return DDPGState(actor_params, critic_params, actor_params, critic_params,
-                   agent.actor_tx.init(actor_params), agent.critic_tx.init(critic_params),
-                   networks.normalizer_init(obs_n), cl.init(False), env_state,
-                   acting.episode_acc_init(cfg.num_envs), replay, key, jnp.zeros((), jnp.int32))
+  return acting.place(DDPGState(
+      actor_params, critic_params, actor_params, critic_params,
+      agent.actor_tx.init(actor_params), agent.critic_tx.init(critic_params),
+      networks.normalizer_init(obs_n), cl.init(False), env_state,
+      acting.episode_acc_init(cfg.num_envs), replay, key, jnp.zeros((), jnp.int32)),
+      agent.mesh, cfg.num_envs)
 
 
 def replay_insert(rb: Replay, batch: Dict[str, jax.Array]) -> Replay:
@@ -215,7 +223,8 @@ def _grad_step(agent: DDPGAgent, carry, key):
 def update(agent: DDPGAgent, state: DDPGState) -> Tuple[DDPGState, Dict[str, jax.Array]]:
   cfg = agent.cfg
   key, k_roll, k_reset, k_sgd = jax.random.split(state.rng, 4)
-  reset_state = agent.env.reset(jax.random.split(k_reset, cfg.num_envs))
+  reset_state = acting.constrain_batch(agent.env.reset(jax.random.split(k_reset, cfg.num_envs)),
+                                       agent.mesh, cfg.num_envs)
   first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
   env_state = acting.swap_in_resets(state.env_state, reset_state, first)
   explore = make_policy(agent, state, deterministic=False)

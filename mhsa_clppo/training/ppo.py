@@ -67,6 +67,7 @@ def default_config(algo: str = "mhsa-cl-ppo") -> ml_collections.ConfigDict:
   c.total_steps = 1_000_000
   c.updates_per_call = 5          # updates scanned on-device between host logs
   c.checkpoint_every = 50         # updates
+  c.num_devices = 1               # >1: shard the env batch over that many local devices
   return c
 
 
@@ -108,6 +109,7 @@ class Agent:
   critic: nn.Module
   actor_tx: optax.GradientTransformation
   critic_tx: optax.GradientTransformation
+  mesh: Any = None              # jax.sharding.Mesh over "batch" for data parallel, else None
 
   def __hash__(self):
     return id(self)
@@ -124,7 +126,7 @@ class Agent:
                 min_phase_episodes=c.min_phase_episodes, ramp_episodes=c.ramp_episodes)
 
 
-def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None) -> Agent:
+def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> Agent:
   """Builds the env (from the registry unless given), networks and optimisers."""
   validate(cfg)
   base = env if env is not None else envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
@@ -132,8 +134,10 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None) -> Agent:
   actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std)
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+  if mesh is not None and cfg.num_envs % mesh.size:
+    raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
   return Agent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, episode_length),
-               actor, networks.Critic(), tx(cfg.lr_actor), tx(cfg.lr_critic))
+               actor, networks.Critic(), tx(cfg.lr_actor), tx(cfg.lr_critic), mesh)
 
 
 def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
@@ -148,12 +152,13 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
   # (see `update`), which saves compiling the MJX reset a second time (a minute on a laptop CPU).
   env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
       agent.env.reset, jax.random.split(k_env, cfg.num_envs)))
-  return LearnerState(
+  env_state = acting.constrain_batch(env_state, agent.mesh, cfg.num_envs)
+  return acting.place(LearnerState(
       actor_params=actor_params, critic_params=critic_params,
       actor_opt=agent.actor_tx.init(actor_params), critic_opt=agent.critic_tx.init(critic_params),
       normalizer=networks.normalizer_init(obs_size), curriculum=cl.init(bool(cfg.use_cl)),
       env_state=env_state, episode=acting.episode_acc_init(cfg.num_envs), rng=key,
-      update=jnp.zeros((), jnp.int32))
+      update=jnp.zeros((), jnp.int32)), agent.mesh, cfg.num_envs)
 
 
 def policy_sample(agent: Agent, actor_params, normalizer, obs, key):
@@ -211,7 +216,8 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   """One whole PPO update on the device. Returns the new state and scalar metrics."""
   cfg = agent.cfg
   key, k_roll, k_reset, k_sgd = jax.random.split(state.rng, 4)
-  reset_state = agent.env.reset(jax.random.split(k_reset, cfg.num_envs))
+  reset_state = acting.constrain_batch(agent.env.reset(jax.random.split(k_reset, cfg.num_envs)),
+                                       agent.mesh, cfg.num_envs)
   policy = functools.partial(policy_sample, agent, state.actor_params, state.normalizer)
   first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
   env_state = acting.swap_in_resets(state.env_state, reset_state, first)

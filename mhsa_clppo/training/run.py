@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import ml_collections
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import checkpoint, curriculum as cl
+from mhsa_clppo.training import acting, checkpoint, curriculum as cl
 
 # Config keys that may differ between a run and its resumption; all others must match.
-RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call")
+RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices")
 
 
 class ConfigMismatch(Exception):
@@ -97,7 +97,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   out = pathlib.Path(out)
   dirs = seed_dirs(out, num_seeds)
   t_start = time.time()
-  agent = mod.make_agent(cfg)
+  mesh = acting.make_mesh(int(cfg.get("num_devices", 1)))
+  if mesh is not None and num_seeds > 1:
+    raise ValueError("--num-seeds > 1 runs on one device; drop --devices or train seeds apart")
+  agent = mod.make_agent(cfg, mesh=mesh)
   cfg_dict = cfg.to_dict()
   mgrs = [checkpoint.manager(d) for d in dirs]
 
