@@ -32,13 +32,21 @@
     <numeric name="max_geom_pairs" data="12"/>
   </custom>
 
+  <visual>
+    <!-- Softer headlight than the default so that top-down views do not wash out. -->
+    <headlight ambient="0.2 0.2 0.2" diffuse="0.3 0.3 0.3" specular="0.05 0.05 0.05"/>
+    <quality shadowsize="4096"/>
+  </visual>
+
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1="0.92 0.92 0.92" rgb2="0.80 0.80 0.82"
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.78 0.84 0.92" rgb2="0.35 0.40 0.48"
              width="256" height="256"/>
-    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.80 0.80 0.80" rgb2="0.66 0.66 0.70"
+             width="256" height="256"/>
+    <material name="floor" texture="grid" texrepeat="8 8" reflectance="0"/>
     <material name="skin" rgba="0.20 0.22 0.26 1"/>
     <material name="pad" rgba="0.35 0.37 0.42 1"/>
-    <material name="palm" rgba="0.55 0.58 0.63 1"/>
+    <material name="palm" rgba="0.50 0.53 0.58 1" specular="0.2"/>
     <!-- Face labels: one texture per face (A..F). A is +z (up at start), E is +x (faces the
          fingers at start; up after the 90 degree flip), C -x, B +y, D -y, F -z. -->
     <texture name="face_A" type="2d" file="assets/face_A.png"/>
@@ -83,12 +91,21 @@
   </default>
 
   <worldbody>
-    <light pos="0.05 -0.15 0.35" dir="-0.2 0.4 -1" diffuse="0.8 0.8 0.8" castshadow="true"/>
+    <light pos="0.05 -0.15 0.35" dir="-0.2 0.4 -1" diffuse="0.6 0.6 0.6" specular="0.2 0.2 0.2"
+           castshadow="true"/>
     <light pos="-0.2 0.1 0.3" dir="0.5 -0.2 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <!-- Visual-only table far below the palm: a dropped cube falls past it, it has no contacts. -->
     <geom name="table" type="plane" size="0.3 0.3 0.01" pos="0 0 -0.12" material="floor"
           contype="0" conaffinity="0"/>
-    <camera name="overview" pos="0.19 -0.17 0.17" xyaxes="0.67 0.74 0 -0.38 0.35 0.86" fovy="40"/>
+    <!-- Cameras (scripts/render.py): overview = the hand from the fingertips' side and above
+         (faces A, D, E visible); closeup = the cube large (A on top, D towards the camera, E
+         towards the fingers; E on top after the flip); side = along +y, in the flip's plane;
+         top = plan view. -->
+    <camera name="overview" pos="0.139 -0.109 0.149" xyaxes="0.737 0.676 0 -0.458 0.500 0.735"
+            fovy="40"/>
+    <camera name="closeup" pos="0.078 -0.054 0.061" xyaxes="0.872 0.490 0 -0.252 0.448 0.858"
+            fovy="35"/>
+    <camera name="side" pos="0.045 -0.101 0.033" xyaxes="1 0 0 0 0.148 0.989" fovy="35"/>
     <camera name="top" pos="0.02 0 0.28" xyaxes="1 0 0 0 1 0" fovy="35"/>
 
     <!-- Fixed base: forearm stub under the palm (visual). -->
@@ -100,9 +117,11 @@
       <site name="palm_center" pos="0 0 0" size="0.002" rgba="1 0 0 0"/>
 
       <!-- Thumb: mounted on the +y side of the palm near the wrist. thumb_rot turns the
-           flexion plane from the palm plane towards vertical (opposition). -->
+           flexion plane from the palm plane towards vertical (opposition): positive thumb_rot
+           makes thumb_flex curl the thumb up, above the palm (axis -x; with +x it curled down
+           through the palm, 4.7 cm below its top surface at full rotation and flexion). -->
       <body name="thumb_base" pos="-0.02 0.046 -0.006" euler="0 0 0.6">
-        <joint name="thumb_rot" axis="1 0 0" range="0 1.30" actuatorfrcrange="-0.8 0.8"/>
+        <joint name="thumb_rot" axis="-1 0 0" range="0 1.30" actuatorfrcrange="-0.8 0.8"/>
         <geom name="thumb_base_v" class="visual" type="capsule" fromto="0 0 0 0.012 0 0"
               size="0.009"/>
         <body name="thumb_prox" pos="0.012 0 0">

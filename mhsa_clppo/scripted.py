@@ -1,0 +1,81 @@
+"""Open-loop scripted actions for the hand-cube flip: a baseline and a sanity check of the task.
+
+`flip_action(t)` curls the index and middle fingers, which lie under the cube's +x half, so that
+they lift the cube's +x edge and tip it 90 degrees about its -x bottom edge (face E up). The
+position target ramps up at `rate` rad/s (1.62 rad, the full curl, after 0.8 s at 2 rad/s) with
+the velocity target equal to the ramp's slope; the other joints are held open.
+
+How well it does: the cube flips whenever its centre starts at x >= ~0.0445 m (the palm edge is
+at 0.045 m). From further back the fingers, hinged at the palm edge, push the cube back over the
+palm instead of tipping it, and no open-loop motion of this hand that we tried gets it over: the
+thumb is mounted near the wrist and its sweep only ever pushes the cube towards -x / -y, and a
+random search over ~800 two-phase finger + thumb scripts did no better than this one. Over the
+env's reset distribution (cube x uniform in 0.047 +- 0.005) that is 54/64 = 84% of starts through
+the MJX env (tests/test_env.py) and 248/300 = 83% in plain MuJoCo; closing at full speed
+(`rate=None`) flips in ~14 steps instead of ~32 but from fewer starts (236/300 = 79%).
+
+The functions take a Python int or a traced integer and return a [12] jnp array, so they can run
+eagerly or inside `jax.lax.scan`; broadcast the result for a batch.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+from mhsa_clppo.envs import hand_cube
+
+# Indices into the 12-dim action: [0:6] position targets, [6:12] velocity targets, in the order
+# of hand_cube.ACTUATED_JOINTS (thumb_rot, thumb_flex, index, middle, ring, little).
+INDEX, MIDDLE = 2, 3
+FLIP_FINGERS = (INDEX, MIDDLE)
+FINGER_CURL = 1.62        # rad, the proximal joints' upper limit (xml/hand_cube.xml)
+DEFAULT_RATE = 2.0        # rad/s; slightly more reliable than closing at full speed
+
+
+def flip_action(t, rate: Optional[float] = DEFAULT_RATE, ctrl_dt: float = 0.02,
+                vel_limit: float = 2.0, release_at=None) -> jax.Array:
+  """The scripted flip's action at control step t (0-based): curl index + middle, rest open.
+
+  rate: finger closing speed in rad/s (the position target ramps by rate * ctrl_dt a step and the
+    velocity target is rate); None closes at full speed (target 1.62 rad, velocity +vel_limit).
+  ctrl_dt, vel_limit: the env's (config.ctrl_dt, config.vel_limit), to map rad and rad/s to [-1, 1].
+  release_at: from this step on, open the fingers again at full speed (the flipped cube then lies
+    on the palm, clear of the fingers, face E up); None never releases.
+  """
+  t = jnp.asarray(t, jnp.float32)
+  if rate is None:
+    q_tgt, v_tgt = jnp.asarray(FINGER_CURL), jnp.asarray(vel_limit)
+  else:
+    q_tgt = jnp.minimum(FINGER_CURL, rate * ctrl_dt * (t + 1.0))
+    v_tgt = jnp.where(q_tgt < FINGER_CURL, rate, 0.0)
+  if release_at is not None:
+    released = t >= release_at
+    q_tgt = jnp.where(released, 0.0, q_tgt)
+    v_tgt = jnp.where(released, -vel_limit, v_tgt)
+  a_pos = 2.0 * q_tgt / FINGER_CURL - 1.0   # finger ranges are [0, 1.62]
+  a_vel = jnp.clip(v_tgt / vel_limit, -1.0, 1.0)
+  action = jnp.concatenate([-jnp.ones(6), jnp.zeros(6)])  # all joints at 0 (open), velocity 0
+  idx = jnp.array(FLIP_FINGERS)
+  return action.at[idx].set(a_pos).at[idx + 6].set(a_vel)
+
+
+def hold_action(q: jax.Array, jnt_lo=None, jnt_hi=None) -> jax.Array:
+  """Action [..., 12] that holds the 6 actuated joints at positions q [..., 6] (velocity 0).
+
+  jnt_lo, jnt_hi: the actuated joints' ranges (default: the XML's, as used by the env).
+  """
+  if jnt_lo is None or jnt_hi is None:
+    jnt_lo, jnt_hi = joint_ranges()
+  a_pos = 2.0 * (q - jnt_lo) / (jnt_hi - jnt_lo) - 1.0
+  return jnp.concatenate([jnp.clip(a_pos, -1.0, 1.0), jnp.zeros_like(a_pos)], axis=-1)
+
+
+def joint_ranges():
+  """(lo, hi) [6] of the actuated joints, read from the XML the env uses."""
+  import mujoco  # pylint: disable=import-outside-toplevel
+  m = mujoco.MjModel.from_xml_path(str(hand_cube.XML_PATH))
+  rng = jnp.array([m.jnt_range[m.joint(j).id] for j in hand_cube.ACTUATED_JOINTS])
+  return rng[:, 0], rng[:, 1]
