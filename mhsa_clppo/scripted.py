@@ -9,10 +9,12 @@ How well it does: the cube flips whenever its centre starts at x >= ~0.0445 m (t
 at 0.045 m). From further back the fingers, hinged at the palm edge, push the cube back over the
 palm instead of tipping it, and no open-loop motion of this hand that we tried gets it over: the
 thumb is mounted near the wrist and its sweep only ever pushes the cube towards -x / -y, and a
-random search over ~800 two-phase finger + thumb scripts did no better than this one. Over the
-env's reset distribution (cube x uniform in 0.047 +- 0.005) that is 54/64 = 84% of starts through
-the MJX env (tests/test_env.py) and 248/300 = 83% in plain MuJoCo; closing at full speed
-(`rate=None`) flips in ~14 steps instead of ~32 but from fewer starts (236/300 = 79%).
+random search over ~800 two-phase finger + thumb scripts did no better than this one. The env's
+reset distribution therefore keeps the cube centre at x in 0.049 +- 0.004 (in front of the
+knuckle line), where this script flips 64/64 starts through the MJX env (tests/test_env.py,
+median 30 steps); over the earlier 0.047 +- 0.005 it flipped 54/64 = 84% (MJX) and 248/300 = 83%
+(plain MuJoCo). Closing at full speed (`rate=None`) flips in ~14 steps instead of ~32 but from
+fewer starts (236/300 = 79% on the earlier distribution).
 
 The functions take a Python int or a traced integer and return a [12] jnp array, so they can run
 eagerly or inside `jax.lax.scan`; broadcast the result for a batch.

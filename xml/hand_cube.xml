@@ -181,7 +181,7 @@
 
     <!-- Cube: 2 cm ABS cube, 10 g (1.25 g/cm^3 solid ABS would be 10 g for 8 cm^3). Starts
          face A up, straddling the palm's front edge and the index/middle proximal links. -->
-    <body name="cube" pos="0.047 0.018 0.01">
+    <body name="cube" pos="0.049 0.018 0.01">
       <freejoint name="cube"/>
       <geom name="cube" type="box" size="0.01 0.01 0.01" mass="0.01" rgba="0.95 0.95 0.95 1"
             contype="1" conaffinity="2" condim="3" friction="0.5 0.005 0.0001"

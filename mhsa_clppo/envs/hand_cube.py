@@ -61,8 +61,10 @@ def default_config() -> ml_collections.ConfigDict:
   c.align_target = 0.9      # success threshold when the trainer sets none (final criterion)
   c.align_min = 0.5         # r_align is paid only above this alignment
   c.init = ml_collections.ConfigDict()
-  c.init.cube_pos = (0.047, 0.018, 0.01)  # nominal cube centre: across palm edge and 2 fingers
-  c.init.cube_xy_noise = (0.005, 0.003)   # uniform +- m
+  c.init.cube_pos = (0.049, 0.018, 0.01)  # nominal cube centre: across palm edge and 2 fingers
+  # uniform +- m; x stays >= 0.045 (the knuckle line): starts behind it cannot be tipped by
+  # the fingers (they slide the cube back instead), so they would make the task unfair.
+  c.init.cube_xy_noise = (0.004, 0.003)
   c.init.cube_yaw_noise = 0.25            # uniform +- rad about z (face A stays up)
   c.init.finger_noise = 0.05              # uniform [0, x] rad on each actuated joint
   c.drop = ml_collections.ConfigDict()
