@@ -21,7 +21,7 @@ import sys
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
 
 # Defaults by device: a CPU laptop run that learns visibly in minutes, or thousands of envs.
-CPU_DEFAULTS = dict(num_envs=64, total_steps=600_000, unroll_length=32, num_minibatches=64,
+CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_minibatches=64,
                     updates_per_call=5, checkpoint_every=50)
 GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
                     updates_per_call=20, checkpoint_every=100)
@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--algo", default="mhsa-cl-ppo", help=f"one of {', '.join(ALGOS)} (default mhsa-cl-ppo)")
   p.add_argument("--num-envs", type=int, help="parallel envs (default: 64 on CPU, 4096 on GPU)")
-  p.add_argument("--total-steps", type=int, help="env steps to train (default: 600k CPU, 50M GPU)")
+  p.add_argument("--total-steps", type=int, help="env steps to train (default: 200k CPU, 50M GPU)")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--num-seeds", type=int, default=1,
                  help="train seeds seed..seed+N-1 vmapped in one process (out/seed<k>/ each)")

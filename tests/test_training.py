@@ -191,6 +191,10 @@ def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
   mgr = checkpoint.manager(tmp_path)
   checkpoint.save(mgr, 10, state, toy_agent.cfg.to_dict())
   mgr.close()
+  # A save killed midway leaves only orbax's temporary folder: never picked as the latest.
+  partial = tmp_path / "checkpoints" / "20.orbax-checkpoint-tmp-1234" / "state"
+  partial.mkdir(parents=True)
+  (partial / "manifest.ocdbt").write_bytes(b"\x00garbage")
   step_dir = checkpoint.find_step_dir(tmp_path)
   assert step_dir.name == "10" and checkpoint.read_config(step_dir)["env_name"] == "ToyReach"
   restored = checkpoint.restore(step_dir, ppo.init_state(toy_agent, jax.random.PRNGKey(0)))
