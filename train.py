@@ -22,7 +22,7 @@ ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
 
 # Defaults by device: a CPU laptop run that learns visibly in minutes, or thousands of envs.
 CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_minibatches=64,
-                    updates_per_call=5, checkpoint_every=50)
+                    updates_per_call=1, checkpoint_every=50)
 GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
                     updates_per_call=20, checkpoint_every=100)
 
