@@ -1,0 +1,365 @@
+"""mhsa_clppo/evaluate.py: evaluation from orbax checkpoints, its errors, and the MuJoCo backend.
+
+Compiles are the cost on a 2-core CPU (about a minute each), so the module builds one tiny
+checkpoint (one PPO update through run.train), restores it once (`loaded`) and compiles one MJX
+evaluation program: every MJX evaluation below goes through `_eval` (NUM_ENVS envs,
+deterministic, with the attention map), the CLI subprocess too, which finds that program in the
+persistent compile cache. The stochastic policy is exercised on the MuJoCo backend, which
+compiles only the policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mhsa_clppo import envs, evaluate as ev, mujoco_backend, utils
+from mhsa_clppo.envs import hand_cube
+from mhsa_clppo.training import checkpoint, ppo, run
+from tests.toy_env import ToyReach, default_config as toy_config
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NUM_ENVS = 8
+EPISODES = 13           # not a multiple of NUM_ENVS: the last round is partly padding
+SEED = 3
+
+envs.register("ToyReach", ToyReach, toy_config)
+
+
+def _enable_cache():
+  utils.enable_compile_cache()
+  try:  # a test module before this one may have compiled before the cache was configured
+    from jax._src import compilation_cache  # pylint: disable=import-outside-toplevel
+    compilation_cache.reset_cache()
+  except Exception:  # pylint: disable=broad-except
+    pass
+
+
+_enable_cache()
+
+
+def tiny_cfg(algo="mhsa-cl-ppo"):
+  c = ppo.default_config(algo)
+  c.num_envs, c.unroll_length, c.num_minibatches, c.num_epochs = 8, 8, 2, 1
+  c.updates_per_call, c.total_steps, c.checkpoint_every = 1, 64, 1
+  c.hidden, c.head_dim = 32, 4
+  return c
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+  out = tmp_path_factory.mktemp("evalrun")
+  run.train(tiny_cfg(), out, log=lambda _: None, plot=False)
+  return out
+
+
+@pytest.fixture(scope="module")
+def loaded(run_dir):
+  return ev.load(run_dir)
+
+
+def _eval(loaded, out_dir, **kw):
+  """The one compiled MJX program: NUM_ENVS envs, deterministic, attention on."""
+  kw = dict(dict(episodes=EPISODES, seed=SEED), **kw)
+  return ev.evaluate(loaded, num_envs=NUM_ENVS, attention=out_dir / "attention.png",
+                     return_episodes=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def result(loaded, tmp_path_factory):
+  return _eval(loaded, tmp_path_factory.mktemp("eval"))
+
+
+@pytest.fixture(scope="module")
+def ppo_dir(tmp_path_factory):
+  """A checkpoint of a policy without MHSA: a fresh learner state saved as step 0."""
+  out = tmp_path_factory.mktemp("pporun")
+  cfg = tiny_cfg("ppo")
+  state = ppo.init_state(ppo.make_agent(cfg), jax.random.PRNGKey(0))
+  mgr = checkpoint.manager(out)
+  checkpoint.save(mgr, 0, state, cfg.to_dict())
+  mgr.close()
+  return out
+
+
+def _numbers(res):
+  """The result without timings and output paths."""
+  out = {k: v for k, v in res.items() if k not in ("wall_s", "compile_s", "rollout_s")}
+  if "attention" in out:
+    out["attention"] = {k: v for k, v in out["attention"].items() if k != "png"}
+  return out
+
+
+def _copy_step(run_dir, dst) -> pathlib.Path:
+  src = checkpoint.find_step_dir(run_dir)
+  shutil.copytree(src, dst / src.name)
+  return dst / src.name
+
+
+def _cli(argv, capsys):
+  rc = ev.main([str(a) for a in argv])
+  out, err = capsys.readouterr()
+  return rc, out, err
+
+
+# --- the evaluation --------------------------------------------------------------------------
+def test_restores_agent_from_saved_config(loaded, run_dir):
+  assert loaded.algo == "mhsa-cl-ppo" and loaded.config.hidden == 32
+  assert loaded.step == 1 and loaded.env_steps == 64
+  assert loaded.step_dir == checkpoint.find_step_dir(run_dir)
+  restored = loaded.state.actor_params["params"]["fc"]["kernel"]
+  assert restored.shape == (27, 32) and np.all(np.isfinite(restored))
+  # The same policy as the trainer's own state at the end of training.
+  saved = checkpoint.restore(loaded.step_dir, ppo.init_state(loaded.agent, jax.random.PRNGKey(0)))
+  np.testing.assert_array_equal(restored, saved.actor_params["params"]["fc"]["kernel"])
+
+
+def test_counts_exactly_n_episodes(result):
+  assert result["episodes"] == EPISODES
+  pe = result["per_episode"]
+  assert pe["index"] == list(range(EPISODES))
+  assert len(pe["outcome"]) == EPISODES and min(pe["outcome"]) >= 0
+  rates = result["success_rate"] + result["drop_rate"] + result["timeout_rate"] + result["unstable_rate"]
+  assert rates == pytest.approx(1.0)
+  assert result["successes"] == sum(o == ev.SUCCESS for o in pe["outcome"])
+  assert result["rounds"] == 1 and result["num_envs"] == NUM_ENVS
+  assert 1 <= min(pe["length"]) and max(pe["length"]) <= result["episode_length"]
+  lo, hi = result["success_ci95"]
+  assert lo <= result["success_rate"] <= hi
+  if result["successes"]:
+    succ_len = [n for n, o in zip(pe["length"], pe["outcome"]) if o == ev.SUCCESS]
+    assert result["min_steps"] == min(succ_len)
+    assert result["avg_steps"] == pytest.approx(np.mean(succ_len))
+  assert result["mean_return"] == pytest.approx(np.mean(pe["ret"]), rel=1e-5)
+  for key in ("success_rate", "success_ci95", "drop_rate", "timeout_rate", "unstable_rate",
+              "avg_steps", "min_steps", "mean_return", "episodes", "algo", "checkpoint_step",
+              "env_steps_trained", "backend", "device", "wall_s"):
+    assert key in result
+
+
+def test_same_seed_same_numbers_and_episodes_independent_of_n(loaded, result, tmp_path):
+  again = _eval(loaded, tmp_path)
+  assert _numbers(again) == _numbers(result)
+  # Episode i depends on (seed, i) only: the first 5 of 13 are the 5 of a 5-episode run.
+  five = _eval(loaded, tmp_path, episodes=5)
+  assert five["episodes"] == 5
+  for k in ("outcome", "length", "ret"):
+    assert five["per_episode"][k] == result["per_episode"][k][:5]
+  other = _eval(loaded, tmp_path, seed=SEED + 1)
+  assert other["per_episode"]["ret"] != result["per_episode"]["ret"]
+
+
+def test_wilson_interval():
+  lo, hi = ev.wilson_interval(8231, 10_000)
+  assert lo == pytest.approx(0.8155, abs=5e-4) and hi == pytest.approx(0.8305, abs=5e-4)
+  assert ev.wilson_interval(0, 10)[0] == 0.0 and ev.wilson_interval(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_attention_map(result):
+  att = result["attention"]
+  assert pathlib.Path(att["png"]).stat().st_size > 10_000
+  assert att["heads"] == 3 and att["states"] == sum(result["per_episode"]["length"])
+  assert list(att["received"]) == list(hand_cube.OBS_NAMES)
+  # Each query's weights sum to 1, so the mean over queries of what each key receives does too.
+  assert sum(att["received"].values()) == pytest.approx(1.0, abs=1e-4)
+  assert [k for k, _ in att["top_keys"]] == sorted(att["received"], key=att["received"].get,
+                                                   reverse=True)[:5]
+
+
+def test_cli_json_agrees_with_function_and_renders_video(run_dir, result, tmp_path):
+  gif, thumb = tmp_path / "eval.gif", tmp_path / "thumb.png"
+  env = dict(os.environ, PYTHONPATH=str(ROOT))
+  proc = subprocess.run(
+      [sys.executable, "-m", "mhsa_clppo.evaluate", "--checkpoint", str(run_dir), "--episodes",
+       str(EPISODES), "--num-envs", str(NUM_ENVS), "--seed", str(SEED), "--json", "--video",
+       str(gif), "--video-size", "160", "120", "--thumbnail", str(thumb), "--attention",
+       str(tmp_path / "attention.png")],
+      capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+  if proc.returncode != 0 and "rendering failed" in proc.stderr:
+    pytest.skip(f"no offscreen OpenGL here: {proc.stderr.strip().splitlines()[-1]}")
+  assert proc.returncode == 0, proc.stderr
+  assert "success rate" in proc.stdout
+  cli = json.loads(proc.stdout.strip().splitlines()[-1])
+  want = {k: v for k, v in _numbers(result).items() if k not in ("per_episode", "attention")}
+  got = {k: v for k, v in _numbers(cli).items()
+         if k not in ("video", "video_episodes", "thumbnail", "attention")}
+  assert cli["attention"]["received"] == pytest.approx(result["attention"]["received"])
+  assert got.keys() == want.keys()
+  for k, v in want.items():
+    assert got[k] == (pytest.approx(v) if isinstance(v, float) else v), k
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+  with Image.open(gif) as img:
+    assert img.size == (160, 120) and img.n_frames > 5
+  with Image.open(thumb) as img:
+    assert img.size == (3 * 160, 120)
+  assert [e["index"] for e in cli["video_episodes"]]
+
+
+# --- the MuJoCo backend ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def mjx_env():
+  env = envs.load("UnderactuatedHandCubeFlip")
+  return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+def test_mujoco_backend_obs_match_mjx(mjx_env):
+  """Reset and 5 steps of a fixed action: the MuJoCo backend's obs track the MJX env's.
+
+  At reset they are equal; then the simulators drift apart a little (measured: hand joints
+  1e-4 rad, cube 0.4 mm and 0.003 in its quaternion after 5 steps), so the tolerances are a few
+  times that, far below what a wrong obs construction or action mapping gives."""
+  env, reset, step = mjx_env
+  sim = mujoco_backend.HandCubeMujoco(env.config)
+  state = reset(jax.random.split(jax.random.PRNGKey(1), 2))
+  d, obs = sim.start(np.asarray(state.pipeline_state.qpos[0]), np.asarray(state.pipeline_state.ctrl[0]))
+  np.testing.assert_allclose(obs, np.asarray(state.obs[0]), atol=1e-6)
+  action = np.array([0.2, 0.4, -0.2, -0.2, -0.3, -0.3, 0.5, 0.5, 0.5, 0.5, 0.0, 0.0])
+  tol = [(slice(0, 2), 1e-2), (slice(2, 8), 1e-3), (slice(8, 14), 0.05), (slice(14, 20), 5e-3),
+         (slice(20, 23), 1e-3), (slice(23, 27), 1e-2)]   # align+drop, q, qd, tau, cube pos, quat
+  for t in range(5):
+    state = step(state, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (2, 12)))
+    obs, flags = sim.step(d, action, float(state.info["align_target"][0]))
+    mjx_obs = np.asarray(state.obs[0])
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.ctrl[0]), d.ctrl, atol=1e-6)
+    for sl, atol in tol:
+      np.testing.assert_allclose(obs[sl], mjx_obs[sl], atol=atol, err_msg=f"step {t}, obs[{sl}]")
+    assert obs[0] == pytest.approx(float(mujoco_backend.delta_align_quat(obs[23:27])), abs=1e-9)
+    assert obs[0] == pytest.approx(float(mjx_obs[0]), abs=1e-2) and flags["align"] == obs[0]
+    assert flags["dropped"] == float(state.info["dropped"][0])
+    assert flags["success"] == float(state.info["success"][0])
+    assert flags["unstable"] == float(state.info["unstable"][0]) == 0.0
+
+
+def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
+  run = lambda **kw: ev.evaluate(loaded, episodes=3, seed=SEED, num_envs=2, backend="mujoco",
+                                 return_episodes=True, **kw)
+  res = run()
+  assert res["backend"] == "mujoco" and res["episodes"] == 3 and res["rounds"] == 2
+  assert res["per_episode"]["index"] == [0, 1, 2]
+  assert 0.0 <= res["success_rate"] <= 1.0 and "MuJoCo" in res["device"]
+  stoch = run(deterministic=False)
+  assert stoch["policy"] == "stochastic" and stoch["episodes"] == 3
+  assert _numbers(run(deterministic=False)) == _numbers(stoch)   # same seed, same noise
+  assert stoch["per_episode"]["ret"] != res["per_episode"]["ret"]
+
+
+# --- errors: one line on stderr, exit code 2, nothing written --------------------------------
+@pytest.fixture
+def sentinels(tmp_path):
+  """Existing output files that a failing run must leave alone."""
+  paths = {"video": tmp_path / "old.gif", "attention": tmp_path / "old.png"}
+  for p in paths.values():
+    p.write_bytes(b"keep me")
+  yield ["--video", paths["video"], "--attention", paths["attention"]]
+  for p in paths.values():
+    assert p.read_bytes() == b"keep me"
+
+
+def _assert_error(rc, out, err, *needles):
+  assert rc == 2, (out, err)
+  lines = [l for l in err.splitlines() if l.strip()]
+  assert len(lines) == 1 and lines[0].startswith("error: "), err
+  for n in needles:
+    assert n in lines[0], lines[0]
+
+
+def test_error_missing_path(tmp_path, capsys, sentinels):
+  _assert_error(*_cli(["--checkpoint", tmp_path / "nope", *sentinels], capsys), "no such path")
+
+
+def test_error_not_a_checkpoint(tmp_path, capsys, sentinels):
+  (tmp_path / "empty").mkdir()
+  (tmp_path / "empty" / "notes.txt").write_text("hi")
+  _assert_error(*_cli(["--checkpoint", tmp_path / "empty", *sentinels], capsys), "no checkpoint")
+  _assert_error(*_cli(["--checkpoint", tmp_path / "empty" / "notes.txt"], capsys), "not a checkpoint")
+
+
+@pytest.mark.parametrize("key,value", [("hidden", 64), ("head_dim", 8), ("env_name", "ToyReach")])
+def test_error_network_or_obs_size_mismatch(run_dir, tmp_path, capsys, sentinels, key, value):
+  step = _copy_step(run_dir, tmp_path)
+  meta = step / "config" / "metadata"
+  cfg = json.loads(meta.read_text())
+  cfg[key] = value
+  meta.write_text(json.dumps(cfg))
+  _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), "do not match")
+
+
+# orbax leaves async tasks behind when a restore fails: harmless "Event loop is closed" noise
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.parametrize("damage", ["truncate", "garble", "metadata", "config"])
+def test_error_corrupted_files(run_dir, tmp_path, capsys, sentinels, damage):
+  step = _copy_step(run_dir, tmp_path)
+  data = sorted((p for p in (step / "state").rglob("*") if p.is_file() and "/d/" in str(p)),
+                key=lambda p: -p.stat().st_size)
+  if damage == "truncate":
+    for p in data:
+      p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+  elif damage == "garble":   # bytes that restore without a read error: NaNs in the arrays
+    for p in data:
+      b = bytearray(p.read_bytes())
+      for i in range(len(b) // 8, len(b) * 7 // 8, 16):
+        b[i:i + 4] = b"\xff\xff\xff\xff"
+      p.write_bytes(bytes(b))
+  elif damage == "metadata":
+    p = step / "state" / "_METADATA"
+    p.write_bytes(p.read_bytes()[:100])
+  else:
+    (step / "config" / "metadata").write_text("{not json")
+  _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), str(step))
+
+
+def test_error_bad_arguments(run_dir, capsys, sentinels):
+  _assert_error(*_cli(["--checkpoint", run_dir, "--backend", "brax", *sentinels], capsys),
+                "unknown --backend")
+  for bad in ("0", "-5"):
+    _assert_error(*_cli(["--checkpoint", run_dir, "--episodes", bad, *sentinels], capsys),
+                  "--episodes must be positive")
+  _assert_error(*_cli(["--checkpoint", run_dir, "--episodes", "many"], capsys), "invalid int")
+  _assert_error(*_cli(["--checkpoint", run_dir, "--video", "x.avi"], capsys), ".gif or .mp4")
+  with pytest.raises(ValueError):
+    ev.evaluate(run_dir, episodes=0)
+
+
+def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
+  png = tmp_path / "a.png"
+  _assert_error(*_cli(["--checkpoint", ppo_dir, "--episodes", "2", "--attention", png], capsys),
+                "has no attention")
+  assert not png.exists()
+  # Without --attention the same checkpoint evaluates (plain MuJoCo: no MJX compile needed).
+  rc, out, err = _cli(["--checkpoint", ppo_dir, "--episodes", "2", "--backend", "mujoco", "--json"],
+                      capsys)
+  assert rc == 0, err
+  assert json.loads(out.strip().splitlines()[-1])["algo"] == "ppo"
+
+
+def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):
+  """The real command line, on a truncated checkpoint (orbax's noisiest failure)."""
+  step = _copy_step(run_dir, tmp_path)
+  for p in (step / "state").rglob("*"):
+    if p.is_file() and "/d/" in str(p):
+      p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+  proc = subprocess.run([sys.executable, "-m", "mhsa_clppo.evaluate", "--checkpoint", str(step)],
+                        capture_output=True, text=True, timeout=300, cwd=ROOT,
+                        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+  assert proc.returncode == 2
+  lines = [l for l in proc.stderr.splitlines() if l.strip()]
+  assert len(lines) == 1 and lines[0].startswith(f"error: cannot restore {step}"), proc.stderr
+
+
+def test_nan_weights_are_reported(loaded):
+  """Damaged array bytes can restore without an orbax error; non-finite weights are caught."""
+  bad = jax.tree.map(lambda x: x, loaded.state)
+  kernel = np.array(bad.actor_params["params"]["fc"]["kernel"])
+  kernel[3, 4] = np.nan
+  bad.actor_params["params"]["fc"]["kernel"] = kernel
+  with pytest.raises(checkpoint.CheckpointError, match="actor_params/params/fc/kernel holds NaN"):
+    ev._check_finite(loaded.step_dir, bad)  # pylint: disable=protected-access
