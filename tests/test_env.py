@@ -343,8 +343,12 @@ def test_brax_training_wrappers(sim):
   first_q = np.asarray(state.info["first_pipeline_state"].qpos)
   step = jax.jit(env.step)
   rec = collections.defaultdict(list)
+  # The first half of the batch flips; the second half keeps the hand open (position targets at
+  # the lower limits), so its episodes run into the time limit.
+  open_hand = jnp.concatenate([-jnp.ones(6), jnp.zeros(6)])
+  flips = jnp.arange(B)[:, None] < B // 2
   for t in range(length + 5):
-    state = step(state, _flip(t, rate=None))
+    state = step(state, jnp.where(flips, _flip(t, rate=None), open_hand))
     for k in ("truncation", "steps"):
       rec[k].append(np.asarray(state.info[k]))
     rec["success"].append(np.asarray(state.info["success"]))
@@ -357,7 +361,7 @@ def test_brax_training_wrappers(sim):
   assert r["obs"].shape == (length + 5, B, 27) and np.isfinite(r["obs"]).all()
 
   succeeded = r["success"][:length - 1].any(axis=0)
-  assert succeeded.any() and (~succeeded).any()      # the seed gives both kinds of episode
+  assert succeeded[:B // 2].all() and not succeeded[B // 2:].any()   # both kinds of episode
   for i in range(B):
     if succeeded[i]:             # ended by success: done, not truncation; reset; no reward jump
       t = int(r["success"][:, i].argmax())

@@ -172,6 +172,7 @@ def toy_agent():
 
 
 def test_trainer_solves_toy_reach(toy_agent):
+  compiled_before = ppo.train_chunk._cache_size()   # other tests' agents share the jit cache
   state = ppo.init_state(toy_agent, jax.random.PRNGKey(0))
   for _ in range(6):
     state, m = ppo.train_chunk(toy_agent, state, 10)
@@ -182,7 +183,7 @@ def test_trainer_solves_toy_reach(toy_agent):
   assert s["success_rate"] > 0.8, s
   np.testing.assert_allclose(mean, obs[:, :2], atol=0.12)
   # No recompile across updates: one compiled train_chunk for this agent/size.
-  assert ppo.train_chunk._cache_size() == 1
+  assert ppo.train_chunk._cache_size() - compiled_before == 1
 
 
 def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
