@@ -246,6 +246,8 @@ def load(path) -> Loaded:
   per_update = getattr(agent, "steps_per_update", None)
   updates = getattr(state, "update", None)
   env_steps = int(updates) * int(per_update) if per_update is not None and updates is not None else None
+  # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
+  env_steps = saved.get("env_steps_trained", env_steps) if isinstance(saved, dict) else env_steps
   return Loaded(step_dir, cfg, module, agent, env, state, step, env_steps)
 
 

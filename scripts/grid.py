@@ -182,7 +182,9 @@ def cmd_export(args) -> int:
   state = checkpoint.restore(step_dir, mod.init_state(agent, jax.random.PRNGKey(0)))
   cut = lambda t: jax.tree.map(lambda x: x[:1], t)
   slim = state.replace(env_state=cut(state.env_state), episode=cut(state.episode))
-  slim_cfg = dict(cfg.to_dict(), num_envs=1, num_minibatches=1, exported_from=str(step_dir))
+  slim_cfg = dict(cfg.to_dict(), num_envs=1, num_minibatches=1,
+                  env_steps_trained=int(state.update) * agent.steps_per_update,
+                  trained_num_envs=cfg.num_envs)
   out = pathlib.Path(args.out)
   mgr = checkpoint.manager(out, max_to_keep=1)
   checkpoint.save(mgr, int(step_dir.name), slim, slim_cfg)
