@@ -363,3 +363,15 @@ def test_nan_weights_are_reported(loaded):
   bad.actor_params["params"]["fc"]["kernel"] = kernel
   with pytest.raises(checkpoint.CheckpointError, match="actor_params/params/fc/kernel holds NaN"):
     ev._check_finite(loaded.step_dir, bad)  # pylint: disable=protected-access
+
+
+@pytest.mark.slow
+def test_committed_pretrained_policy_evaluates():
+  """The checkpoint the README points users to loads from its saved config alone and flips."""
+  import pathlib
+  from mhsa_clppo import evaluate as ev
+  ckpt = pathlib.Path(__file__).resolve().parents[1] / "checkpoints" / "mhsa-cl-ppo"
+  res = ev.evaluate(str(ckpt), episodes=32, num_envs=32, seed=0)
+  assert res["algo"] == "mhsa-cl-ppo" and res["episodes"] == 32
+  assert res["env_steps_trained"] == 51200
+  assert res["success_rate"] >= 0.8, res
