@@ -249,3 +249,17 @@ def test_bad_config_is_rejected():
     ppo.validate(toy_cfg(num_envs=0))
   with pytest.raises(ValueError, match="unknown algo"):
     ppo.default_config("a2c")
+
+
+def test_ddpg_runs_on_device_and_fills_its_replay_buffer(tmp_path):
+  from mhsa_clppo.training import ddpg
+  c = ddpg.default_config()
+  c.update(env_name="ToyReach", num_envs=16, unroll_length=8, learning_starts=64, buffer_size=256,
+           grad_steps=4, batch_size=32, hidden=32, updates_per_call=3, total_steps=16 * 8 * 3,
+           checkpoint_every=3)
+  res = run.train(c, tmp_path, log=lambda _: None, plot=False)
+  st = res["final_state"]
+  # 384 transitions into 256 slots: full, and the write position has wrapped around.
+  assert int(st.replay.size) == 256 and int(st.replay.pos) == (16 * 8 * 3) % 256
+  assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(st.actor_params))
+  assert res["critic_loss"] > 0 and checkpoint.latest(tmp_path)[0] == 3

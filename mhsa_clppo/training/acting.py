@@ -78,6 +78,24 @@ def place(state: Any, mesh: Any, batch: int) -> Any:
                           else rep(getattr(state, f)) for f in state.__dataclass_fields__})
 
 
+def jit_entry_points(init_fn: Callable, update_fn: Callable) -> Tuple[Callable, ...]:
+  """The jitted functions every trainer module exposes, from its init and update functions.
+
+  init_state(agent, key) and train_chunk(agent, state, n): n whole updates in one lax.scan
+  (metrics stacked [n]); init_state_seeds(agent, keys [S, 2]) and train_chunk_seeds(agent,
+  state [S, ...], n): the same for S seeds vmapped. The agent and n are static; the state is
+  donated.
+  """
+  def chunk(agent, state, n):
+    return jax.lax.scan(lambda s, _: update_fn(agent, s), state, None, length=n)
+  return (jax.jit(init_fn, static_argnums=(0,)),
+          jax.jit(chunk, static_argnums=(0, 2), donate_argnums=(1,)),
+          jax.jit(lambda agent, keys: jax.vmap(lambda k: init_fn(agent, k))(keys),
+                  static_argnums=(0,)),
+          jax.jit(lambda agent, state, n: jax.vmap(lambda s: chunk(agent, s, n))(state),
+                  static_argnums=(0, 2), donate_argnums=(1,)))
+
+
 def make_mesh(num_devices: int):
   """A 1-D mesh ("batch") over the first num_devices devices, or None for one device."""
   if num_devices <= 1:

@@ -256,14 +256,5 @@ def update(agent: DDPGAgent, state: DDPGState) -> Tuple[DDPGState, Dict[str, jax
   return new_state, metrics
 
 
-def _train_chunk(agent, state, num_updates: int):
-  return jax.lax.scan(lambda s, _: update(agent, s), state, None, length=num_updates)
-
-
-init_state = jax.jit(_init_state, static_argnums=(0,))
-train_chunk = jax.jit(_train_chunk, static_argnums=(0, 2), donate_argnums=(1,))
-init_state_seeds = jax.jit(lambda agent, keys: jax.vmap(functools.partial(_init_state, agent))(keys),
-                           static_argnums=(0,))
-train_chunk_seeds = jax.jit(
-    lambda agent, state, n: jax.vmap(lambda s: _train_chunk(agent, s, n))(state),
-    static_argnums=(0, 2), donate_argnums=(1,))
+init_state, train_chunk, init_state_seeds, train_chunk_seeds = acting.jit_entry_points(
+    _init_state, update)

@@ -252,20 +252,9 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   return new_state, metrics
 
 
-def _train_chunk(agent: Agent, state: LearnerState, num_updates: int):
-  return jax.lax.scan(lambda s, _: update(agent, s), state, None, length=num_updates)
-
-
-init_state = jax.jit(_init_state, static_argnums=(0,))
-init_state.__doc__ = "Fresh learner state (jit): params, optimisers, normaliser, curriculum, envs."
-# `num_updates` whole updates in one lax.scan; metrics come back stacked [num_updates].
-train_chunk = jax.jit(_train_chunk, static_argnums=(0, 2), donate_argnums=(1,))
-# The same for S seeds at once: keys [S, 2] -> state with a leading [S] axis.
-init_state_seeds = jax.jit(lambda agent, keys: jax.vmap(functools.partial(_init_state, agent))(keys),
-                           static_argnums=(0,))
-train_chunk_seeds = jax.jit(
-    lambda agent, state, n: jax.vmap(lambda s: _train_chunk(agent, s, n))(state),
-    static_argnums=(0, 2), donate_argnums=(1,))
+# init_state(agent, key), train_chunk(agent, state, n) and their vmapped-seeds versions.
+init_state, train_chunk, init_state_seeds, train_chunk_seeds = acting.jit_entry_points(
+    _init_state, update)
 
 
 summarize = acting.summarize
