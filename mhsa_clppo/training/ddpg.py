@@ -16,7 +16,6 @@ each transition on average); documented in `default_config`.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, Dict, Tuple
 
@@ -29,7 +28,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from mhsa_clppo import envs
-from mhsa_clppo.training import acting, curriculum as cl, networks
+from mhsa_clppo.training import acting, curriculum as cl, networks, ppo
 
 summarize = acting.summarize
 
@@ -125,22 +124,9 @@ class DDPGState:
   update: jax.Array
 
 
-@dataclasses.dataclass(frozen=True)
-class DDPGAgent:
-  cfg: ml_collections.FrozenConfigDict
-  env: Env
-  actor: nn.Module
-  critic: nn.Module
-  actor_tx: optax.GradientTransformation
-  critic_tx: optax.GradientTransformation
-  mesh: Any = None              # jax.sharding.Mesh over "batch" for data parallel, else None
-
-  def __hash__(self):
-    return id(self)
-
-  @property
-  def steps_per_update(self) -> int:
-    return self.cfg.num_envs * self.cfg.unroll_length
+# The static parts (cfg, env, actor, critic, two optimisers, mesh) are the PPO agent's fields;
+# ppo.Agent's curriculum_kwargs is simply never used here.
+DDPGAgent = ppo.Agent
 
 
 def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> DDPGAgent:
