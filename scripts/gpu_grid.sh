@@ -2,6 +2,8 @@
 # The whole Table 4/5 grid on one GPU in one go: the five algorithms train at once as five
 # processes (their XLA compiles overlap on the host CPUs; the GPU is shared), 3 seeds each
 # vmapped, the same env-step budget, then each final checkpoint is evaluated on 10,000 episodes.
+# Then docs/results.md + docs/results_curves.png are regenerated from results/grid/*.json and the
+# best MHSA-CL-PPO seed is exported (slim) to runs/grid/best-mhsa-cl-ppo (copy it to checkpoints/).
 # Usage: bash scripts/gpu_grid.sh [TOTAL_STEPS_PER_SEED] [NUM_ENVS]; results in results/grid/.
 set -u
 steps=${1:-3000000}
@@ -21,4 +23,6 @@ done
 rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=1; done
 grep -h -v warp runs/grid/*.log | grep -E "===|seed|wrote|error|Error" || true
-exit $rc
+[ $rc = 0 ] || exit $rc
+python3 scripts/grid.py report || exit
+python3 scripts/grid.py export --best mhsa-cl-ppo --out runs/grid/best-mhsa-cl-ppo

@@ -7,7 +7,7 @@ final checkpoint on 10,000 episodes, and regenerate docs/results.md and the lear
       --total-steps 30000000 --num-envs 4096 --out runs/grid
   # the grid may run in parts (one algo per call); each part writes results/grid/<algo>.json
   python scripts/grid.py report                    # docs/results.md + docs/results_curves.png
-  python scripts/grid.py export --run runs/grid/mhsa-cl-ppo --out checkpoints/mhsa-cl-ppo
+  python scripts/grid.py export --best mhsa-cl-ppo --out checkpoints/mhsa-cl-ppo  # best seed
 
 Everything in the report comes from the JSON files under results/grid/: no number is typed in.
 """
@@ -174,6 +174,16 @@ def cmd_export(args) -> int:
   import jax
   from mhsa_clppo.training import checkpoint, run
 
+  if args.best:
+    rec = _load(pathlib.Path(args.results)).get(args.best)
+    if rec is None:
+      print(f"error: no {args.best}.json in {args.results}; run `scripts/grid.py run` first",
+            file=sys.stderr)
+      return 2
+    k = max(range(len(rec["seeds"])), key=lambda i: rec["seeds"][i]["eval"]["success_rate"])
+    args.run = str(run.seed_dirs(pathlib.Path(args.runs) / args.best, rec["num_seeds"])[k])
+    print(f"best {args.best} seed: {rec['seeds'][k]['seed']} "
+          f"({rec['seeds'][k]['eval']['success_rate']:.4f} success) in {args.run}")
   step_dir = checkpoint.find_step_dir(args.run)
   saved = checkpoint.read_config(step_dir)
   mod = run.trainer_module(saved["algo"])
@@ -218,7 +228,12 @@ def main(argv=None) -> int:
   g.add_argument("--notes", default=None,
                  help="markdown appended to the report (the analysis)")
   e = sub.add_parser("export", help="slim, committable copy of a run's latest checkpoint")
-  e.add_argument("--run", required=True)
+  w = e.add_mutually_exclusive_group(required=True)
+  w.add_argument("--run", help="a run directory (one seed's) to export")
+  w.add_argument("--best", choices=ORDER, metavar="ALGO",
+                 help="export the seed of ALGO with the best evaluation in --results")
+  e.add_argument("--runs", default="runs/grid", help="where `run --out` put the runs (--best)")
+  e.add_argument("--results", default=str(ROOT / "results" / "grid"))
   e.add_argument("--out", required=True)
   args = p.parse_args(argv)
   return {"run": cmd_run, "report": cmd_report, "export": cmd_export}[args.cmd](args)
