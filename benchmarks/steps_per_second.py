@@ -428,6 +428,12 @@ def worker_main(spec_json: str) -> int:
 # ---------------------------------------------------------------------------------------------
 # (3) python train.py: launch -> first finished update
 # ---------------------------------------------------------------------------------------------
+def portable(text: str) -> str:
+  """A recorded command or path without this machine's folders (results files are committed)."""
+  text = text.replace(str(REPO) + os.sep, "").replace(tempfile.gettempdir() + os.sep, "$TMPDIR/")
+  return re.sub(r"(^|\s)/\S*/([^/\s]+\.json)", r"\1\2", text)
+
+
 FIRST_LOG = re.compile(r"^\s*update\s+\d+/\d+\s*\|")
 FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after start")
 
@@ -439,8 +445,8 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
   cmd = [sys.executable, str(REPO / "train.py"), "--out", str(out)] + list(extra_args or [])
   env = dict(os.environ, PYTHONUNBUFFERED="1", **extra_env)
   env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-  row = {"kind": "startup", "label": label, "cmd": " ".join(cmd[1:]),
-         "env": {k: v for k, v in extra_env.items()}, "status": "error"}
+  row = {"kind": "startup", "label": label, "cmd": portable(" ".join(cmd[1:])),
+         "env": {k: portable(v) for k, v in extra_env.items()}, "status": "error"}
   t0 = time.perf_counter()
   proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True, bufsize=1)
@@ -903,7 +909,7 @@ def main(argv=None) -> int:
   if args.out:
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**info, "argv": sys.argv[1:], "isolate": args.isolate, "compile_cache": args.compile_cache,
+    meta = {**info, "argv": [portable(a) for a in sys.argv[1:]], "isolate": args.isolate, "compile_cache": args.compile_cache,
             "unroll_length": UNROLL, "num_minibatches": MINIBATCHES, "num_epochs": EPOCHS,
             "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     out.write_text(json.dumps({"meta": meta, "results": results, "startup": startup,

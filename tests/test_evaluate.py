@@ -373,5 +373,5 @@ def test_committed_pretrained_policy_evaluates():
   ckpt = pathlib.Path(__file__).resolve().parents[1] / "checkpoints" / "mhsa-cl-ppo"
   res = ev.evaluate(str(ckpt), episodes=32, num_envs=32, seed=0)
   assert res["algo"] == "mhsa-cl-ppo" and res["episodes"] == 32
-  assert res["env_steps_trained"] == 51200
+  assert res["env_steps_trained"] == 3145728
   assert res["success_rate"] >= 0.8, res

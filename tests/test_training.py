@@ -112,6 +112,40 @@ def test_mhsa_attends_over_27_tokens_with_3_heads():
   assert float(att.std()) > 1e-3
 
 
+def _textbook_mhsa(p, s, h=3, d=16):
+  """The plain layer (tokens -> Q, K, V -> softmax -> W^O -> to_state), in numpy float64."""
+  p = jax.tree.map(lambda x: np.asarray(x, np.float64), p)
+  s = np.asarray(s, np.float64)
+  tokens = s[..., None] * p["embed_w"] + p["embed_b"]                        # [B, n, h*d]
+  proj = lambda name: np.einsum("bnm,mhd->bnhd", tokens, p[name]["kernel"]) + p[name]["bias"]
+  q, k, v = proj("query"), proj("key"), proj("value")
+  logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(d)
+  alpha = np.exp(logits - logits.max(-1, keepdims=True))
+  alpha /= alpha.sum(-1, keepdims=True)
+  z = np.einsum("bhqk,bkhd->bqhd", alpha, v)
+  out = np.einsum("bqhd,hdm->bqm", z, p["out"]["kernel"]) + p["out"]["bias"]
+  y = (out @ p["to_state"]["kernel"] + p["to_state"]["bias"])[..., 0]
+  return s + y, alpha
+
+
+def test_factored_mhsa_equals_the_textbook_layer():
+  layer = networks.MHSA(num_heads=3, head_dim=16)
+  s = jax.random.normal(jax.random.PRNGKey(0), (6, 27)) * 2.0
+  params = layer.init(jax.random.PRNGKey(1), s)
+  # Every parameter random (the zero-initialised to_state would hide the whole value path).
+  leaves, tree = jax.tree.flatten(params)
+  keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
+  params = jax.tree.unflatten(tree, [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+  got, inter = layer.apply(params, s, mutable=["intermediates"])
+  want, alpha = _textbook_mhsa(params["params"], s)
+  assert float(np.abs(want - np.asarray(s)).max()) > 0.1     # the layer is not the identity
+  np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
+  np.testing.assert_allclose(inter["intermediates"]["attention"][0], alpha, rtol=1e-4, atol=1e-5)
+  # Gradients flow to every parameter (none is cut off by the factoring).
+  g = jax.grad(lambda pr: layer.apply(pr, s).sum())(params)
+  assert all(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g))
+
+
 def test_normalizer_matches_numpy():
   x = np.random.default_rng(0).normal(3.0, 2.0, size=(3, 100, 4))
   st = networks.normalizer_init(4)

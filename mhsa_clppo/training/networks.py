@@ -24,7 +24,20 @@ from flax import struct
 
 
 class MHSA(nn.Module):
-  """Multi-head self-attention over the feature dimensions of a state vector."""
+  """Multi-head self-attention over the feature dimensions of a state vector.
+
+  Computed in a factored form that is exactly the textbook layer of the module docstring
+  (tokens -> Q, K, V -> softmax -> W^O -> one value per token), reassociated. Every
+  token is affine in its one scalar (e_i = s_i w_i + b_i), so its query, key and value are too:
+  q_i = s_i Aq_i + Bq_i with Aq = w Wq, Bq = b Wq + bq ([n, h, d], parameters only). Hence
+    logits[h, i, j] = (s_i s_j P1 + s_i P2 + s_j P3 + P4)[h, i, j] / sqrt(d),  P* = [h, n, n]
+  and since W^O and the to-state projection are one affine map (per head: u_h [d], c []),
+    y_i = c + sum_h sum_j alpha[h, i, j] (s_j a[h, j] + b[h, j]),  a, b = [h, n].
+  Per sample this touches [h, n, n] numbers and no [n, h*d] tensor or tiny batched matmul; on
+  an H100 it made the SGD phase of an MHSA-CL-PPO update 2.9x faster (benchmarks/, issue 6). The
+  parameters (names, shapes, initialisers) are those of the plain layer, which
+  `tests/test_training.py` keeps as the reference it must match.
+  """
   num_heads: int = 3
   head_dim: int = 16
 
@@ -33,19 +46,32 @@ class MHSA(nn.Module):
     """s: [..., n] -> [..., n]; sows attention weights [..., heads, n(query), n(key)]."""
     n, h, d = s.shape[-1], self.num_heads, self.head_dim
     model_dim = h * d
+    hi = jax.lax.Precision.HIGHEST   # parameter-only products: tiny, so keep them exact
     w = self.param("embed_w", nn.initializers.normal(1.0), (n, model_dim))
     b = self.param("embed_b", nn.initializers.normal(0.1), (n, model_dim))
-    tokens = s[..., None] * w + b                                   # [..., n, h*d]
-    q = nn.DenseGeneral((h, d), name="query")(tokens)               # [..., n, h, d]
-    k = nn.DenseGeneral((h, d), name="key")(tokens)
-    v = nn.DenseGeneral((h, d), name="value")(tokens)
-    logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / jnp.sqrt(d)
-    alpha = jax.nn.softmax(logits, axis=-1)                         # [..., h, n, n]
+    dense = lambda name: nn.DenseGeneral((h, d), name=name, precision=hi)
+    out = nn.DenseGeneral(model_dim, axis=(-2, -1), name="out", precision=hi)
+    # Zero init so the layer starts as the identity.
+    to_state = nn.Dense(1, kernel_init=nn.initializers.zeros, name="to_state", precision=hi)
+    affine = lambda f, x: (f(x) - f(jnp.zeros_like(x)))                # the linear part of f
+    aq, bq = (lambda f: (affine(f, w), f(b)))(dense("query"))         # [n, h, d] each
+    ak, bk = (lambda f: (affine(f, w), f(b)))(dense("key"))
+    av, bv = (lambda f: (affine(f, w), f(b)))(dense("value"))
+    g = lambda z: to_state(out(z))[..., 0]                             # [..., h, d] -> [...]
+    c = g(jnp.zeros((h, d)))
+    eye = jnp.eye(h)[:, None, :, None]                                 # head mask [h, 1, h, 1]
+    a_v = (g(eye * av[None]) - c)                                      # [h, n]
+    b_v = (g(eye * bv[None]) - c)
+    pair = lambda x, y: jnp.einsum("ihd,jhd->hij", x, y, precision=hi) / jnp.sqrt(d)
+    p1, p2, p3, p4 = pair(aq, ak), pair(aq, bk), pair(bq, ak), pair(bq, bk)
+    si = s[..., None, :, None]                                          # [..., 1, n, 1]
+    sj = s[..., None, None, :]                                          # [..., 1, 1, n]
+    logits = si * (sj * p1 + p2) + (sj * p3 + p4)                      # [..., h, n, n]
+    alpha = jax.nn.softmax(logits, axis=-1)
     self.sow("intermediates", "attention", alpha)
-    z = jnp.einsum("...hqk,...khd->...qhd", alpha, v)               # [..., n, h, d]
-    out = nn.DenseGeneral(model_dim, axis=(-2, -1), name="out")(z)  # W^O: [..., n, h*d]
-    # Back to one value per state dimension; zero init so the layer starts as identity.
-    y = nn.Dense(1, kernel_init=nn.initializers.zeros, name="to_state")(out)[..., 0]
+    vals = s[..., None, :] * a_v + b_v                                 # [..., h, n]
+    # A multiply-and-sum rather than an einsum: XLA fuses it with the softmax (no batched GEMV).
+    y = jnp.sum(alpha * vals[..., :, None, :], axis=(-3, -1)) + c
     return s + y
 
 

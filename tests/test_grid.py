@@ -1,0 +1,48 @@
+"""scripts/grid.py: the report is regenerated from the results JSON alone (no typed numbers)."""
+
+import importlib.util
+import json
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("grid", ROOT / "scripts" / "grid.py")
+grid = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(grid)
+
+
+def _record(algo, successes, avg_steps):
+  seeds = []
+  for k, (s, a) in enumerate(zip(successes, avg_steps)):
+    curve = [{"env_steps": 1000 * (i + 1), "episode_reward": 10.0 * i + k,
+              "success_rate": 0.1 * i, "final_success_rate": 0.1 * i} for i in range(4)]
+    seeds.append({"seed": k, "curve": curve, "final_train": {},
+                  "eval": {"success_rate": s, "avg_steps": a, "min_steps": int(a) - 3,
+                           "drop_rate": 0.0, "timeout_rate": 1.0 - s}})
+  return {"algo": algo, "seeds": seeds, "env_steps": 4000, "num_envs": 8,
+          "num_seeds": len(seeds), "train_wall_s": 12.0, "train_steps_per_second": 1000.0,
+          "device": "cpu", "episodes": 100}
+
+
+def test_report_tables_come_from_the_json(tmp_path):
+  res = tmp_path / "results"
+  res.mkdir()
+  (res / "ppo.json").write_text(json.dumps(_record("ppo", [0.99, 0.98], [14.0, 16.0])))
+  (res / "mhsa-cl-ppo.json").write_text(json.dumps(_record("mhsa-cl-ppo", [0.5, 0.7], [30.0, 20.0])))
+  (res / "NOTES.md").write_text("## analysis here\n")
+  doc = tmp_path / "r.md"
+  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  md = doc.read_text()
+  assert "| PPO (Baseline) | 98.50 ± 0.50 | 99.00, 98.00 | 40.57 |" in md
+  assert "| MHSA-CL-PPO (Proposed) | 60.00 ± 10.00 | 50.00, 70.00 | 82.31 |" in md
+  assert "| MHSA-CL-PPO (Proposed) | 25.0 ± 5.0 | 17 | 40.8 | 20 |" in md
+  assert "DDPG" not in md.split("## Training budget")[0]       # rows only for algos that ran
+  assert f"--doc {doc}" in md and "## analysis here" in md
+  assert (tmp_path / "r_curves.png").stat().st_size > 1000
+
+
+def test_report_and_export_fail_clearly_without_results(tmp_path, capsys):
+  assert grid.main(["report", "--results", str(tmp_path), "--doc", str(tmp_path / "r.md")]) == 2
+  assert "no results" in capsys.readouterr().err
+  assert grid.main(["export", "--best", "mhsa-cl-ppo", "--results", str(tmp_path),
+                    "--out", str(tmp_path / "x")]) == 2
+  assert "no mhsa-cl-ppo.json" in capsys.readouterr().err
