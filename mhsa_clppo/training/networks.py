@@ -53,10 +53,15 @@ class MHSA(nn.Module):
     out = nn.DenseGeneral(model_dim, axis=(-2, -1), name="out", precision=hi)
     # Zero init so the layer starts as the identity.
     to_state = nn.Dense(1, kernel_init=nn.initializers.zeros, name="to_state", precision=hi)
-    affine = lambda f, x: (f(x) - f(jnp.zeros_like(x)))                # the linear part of f
-    aq, bq = (lambda f: (affine(f, w), f(b)))(dense("query"))         # [n, h, d] each
-    ak, bk = (lambda f: (affine(f, w), f(b)))(dense("key"))
-    av, bv = (lambda f: (affine(f, w), f(b)))(dense("value"))
+
+    def token_affine(name):
+      """(A, B) [n, h, d] of projection `name`: proj(e_i) = s_i A_i + B_i."""
+      f = dense(name)
+      return f(w) - f(jnp.zeros_like(w)), f(b)
+
+    aq, bq = token_affine("query")
+    ak, bk = token_affine("key")
+    av, bv = token_affine("value")
     g = lambda z: to_state(out(z))[..., 0]                             # [..., h, d] -> [...]
     c = g(jnp.zeros((h, d)))
     eye = jnp.eye(h)[:, None, :, None]                                 # head mask [h, 1, h, 1]
@@ -70,7 +75,7 @@ class MHSA(nn.Module):
     alpha = jax.nn.softmax(logits, axis=-1)
     self.sow("intermediates", "attention", alpha)
     vals = s[..., None, :] * a_v + b_v                                 # [..., h, n]
-    # A multiply-and-sum rather than an einsum: XLA fuses it with the softmax (no batched GEMV).
+    # A multiply-and-sum that XLA can fuse with the softmax, not a batched [n, n] x [n] matvec.
     y = jnp.sum(alpha * vals[..., :, None, :], axis=(-3, -1)) + c
     return s + y
 
