@@ -251,7 +251,6 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME) -> Dict[str, Any]:
   """The SGD phase of one update (as in ppo.update) on a random batch of the same size."""
   jax = _jax()
-  import functools
   import jax.numpy as jnp
   from mhsa_clppo.training import ppo
   cfg = _ours_cfg(algo, num_envs, env_name)
@@ -265,14 +264,10 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
           "action": jax.random.uniform(ks[1], (n, act_size), minval=-1.0, maxval=1.0),
           "logp": -jax.random.uniform(ks[2], (n,)) * 10.0,
           "adv": jax.random.normal(ks[3], (n,)), "ret": jax.random.normal(ks[4], (n,))}
-  carry = (st.actor_params, st.critic_params, st.actor_opt, st.critic_opt, st.normalizer)
+  carry = (st.actor_params, st.critic_params, st.actor_opt, st.critic_opt)
 
-  def sgd(carry, data, key):
-    def epoch(c, k):  # the same shuffling and minibatch scan as ppo.update
-      perm = jax.random.permutation(k, n)
-      mbs = jax.tree.map(lambda x: x[perm].reshape((m, -1) + x.shape[1:]), data)
-      return jax.lax.scan(functools.partial(ppo._minibatch_step, agent), c, mbs)
-    c, metrics = jax.lax.scan(epoch, carry, jax.random.split(key, cfg.num_epochs))
+  def sgd(carry, data, key):  # ppo.update's SGD phase itself
+    c, metrics = ppo.sgd(agent, carry, data, key)
     return c, jax.tree.map(jnp.mean, metrics)
 
   t0 = time.perf_counter()

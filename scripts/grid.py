@@ -173,6 +173,7 @@ def cmd_report(args) -> int:
 def cmd_export(args) -> int:
   """Slim copy of a run's latest checkpoint for evaluation: the env batch cut to one env."""
   import jax
+  from mhsa_clppo import evaluate as ev
   from mhsa_clppo.training import checkpoint, run
 
   if args.best:
@@ -185,31 +186,21 @@ def cmd_export(args) -> int:
     args.run = str(run.seed_dirs(pathlib.Path(args.runs) / args.best, rec["num_seeds"])[k])
     print(f"best {args.best} seed: {rec['seeds'][k]['seed']} "
           f"({rec['seeds'][k]['eval']['success_rate']:.4f} success) in {args.run}")
-  step_dir = checkpoint.find_step_dir(args.run)
-  saved = checkpoint.read_config(step_dir)
-  mod = run.trainer_module(saved["algo"])
-  cfg = mod.default_config(saved["algo"])
-  for k, v in saved.items():
-    if k in cfg and k != "env_overrides":
-      cfg[k] = v
-  cfg.env_overrides.update(saved.get("env_overrides", {}))
-  cfg.num_devices = 1
-  agent = mod.make_agent(cfg)
-  state = checkpoint.restore(step_dir, mod.init_state(agent, jax.random.PRNGKey(0)))
+  loaded = ev.load(args.run)    # agent rebuilt from the saved config, state restored
   cut = lambda t: jax.tree.map(lambda x: x[:1], t)
-  slim = state.replace(env_state=cut(state.env_state), episode=cut(state.episode))
-  slim_cfg = dict(cfg.to_dict(), num_envs=1, num_minibatches=1,
-                  env_steps_trained=int(state.update) * agent.steps_per_update,
-                  trained_num_envs=cfg.num_envs)
+  slim = loaded.state.replace(env_state=cut(loaded.state.env_state), episode=cut(loaded.state.episode))
+  cfg = loaded.config
+  slim_cfg = dict(cfg.to_dict(), num_envs=1, num_minibatches=1, env_steps_trained=loaded.env_steps,
+                  trained_num_envs=cfg.get("trained_num_envs", cfg.num_envs))
   out = pathlib.Path(args.out)
   mgr = checkpoint.manager(out, max_to_keep=1)
-  checkpoint.save(mgr, int(step_dir.name), slim, slim_cfg)
+  checkpoint.save(mgr, loaded.step, slim, slim_cfg)
   mgr.close()
   (out / "config.json").write_text(json.dumps(slim_cfg, indent=2))
   # Orbax writes the absolute save path into its commit markers; keep the committed copy portable.
   for marker in out.rglob("commit_success.txt"):
     marker.write_text(marker.read_text().replace(str(out.resolve()), _rel(out)))
-  print(f"exported {step_dir} -> {out}")
+  print(f"exported {loaded.step_dir} -> {out}")
   return 0
 
 

@@ -106,6 +106,14 @@ def make_mesh(num_devices: int):
   return jax.sharding.Mesh(np.array(devices[:num_devices]), ("batch",))
 
 
+def placeholder_env_batch(env: Env, key: jax.Array, num_envs: int, mesh: Any) -> State:
+  """Zeros in the shape of env.reset's batch [B, ...]: the first update swaps real resets in for
+  every env (`first` in the trainers' update), which saves compiling the MJX reset a second time
+  (a minute on a laptop CPU)."""
+  shapes = jax.eval_shape(env.reset, jax.random.split(key, num_envs))
+  return constrain_batch(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), mesh, num_envs)
+
+
 def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
   """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics."""
   def pick(f, s):

@@ -42,8 +42,12 @@ def init(enabled: bool) -> CurriculumState:
   return CurriculumState(phase, z, z, z, jnp.asarray(0.7 if enabled else 0.9, jnp.float32))
 
 
+def _rate(num: jax.Array, den: jax.Array) -> jax.Array:
+  return jnp.where(den > 0, num / jnp.maximum(den, 1e-9), 0.0)
+
+
 def success_rate(cs: CurriculumState) -> jax.Array:
-  return jnp.where(cs.succ_den > 0, cs.succ_num / jnp.maximum(cs.succ_den, 1e-9), 0.0)
+  return _rate(cs.succ_num, cs.succ_den)
 
 
 def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enabled: bool,
@@ -56,7 +60,7 @@ def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enab
   num = cs.succ_num * decay + n_success
   den = cs.succ_den * decay + n_done
   n_epi = cs.n_epi + n_done
-  rate = jnp.where(den > 0, num / jnp.maximum(den, 1e-9), 0.0)
+  rate = _rate(num, den)
   advance = (cs.phase < 2) & (rate >= advance_threshold) & (n_epi >= min_phase_episodes)
   phase = jnp.where(advance, cs.phase + 1, cs.phase)
   zero = jnp.zeros_like(num)

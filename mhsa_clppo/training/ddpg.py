@@ -146,9 +146,7 @@ def _init_state(agent: DDPGAgent, key: jax.Array) -> DDPGState:
   obs_n, act_n = agent.env.observation_size, agent.env.action_size
   actor_params = agent.actor.init(k_a, jnp.zeros((1, obs_n)))
   critic_params = agent.critic.init(k_c, jnp.zeros((1, obs_n)), jnp.zeros((1, act_n)))
-  env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
-      agent.env.reset, jax.random.split(k_env, cfg.num_envs)))
-  env_state = acting.constrain_batch(env_state, agent.mesh, cfg.num_envs)
+  env_state = acting.placeholder_env_batch(agent.env, k_env, cfg.num_envs, agent.mesh)
   n = cfg.buffer_size
   replay = Replay(jnp.zeros((n, obs_n)), jnp.zeros((n, act_n)), jnp.zeros(n), jnp.zeros((n, obs_n)),
                   jnp.zeros(n), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
@@ -179,8 +177,9 @@ def make_policy(agent: DDPGAgent, state: DDPGState, deterministic: bool = True):
   return policy
 
 
-def _grad_step(agent: DDPGAgent, carry, key):
-  actor_p, critic_p, t_actor, t_critic, a_opt, c_opt, rb, norm = carry
+def _grad_step(agent: DDPGAgent, rb: Replay, norm: networks.NormalizerState, carry, key):
+  """One critic + actor step on a minibatch sampled from rb; carry = networks and optimisers."""
+  actor_p, critic_p, t_actor, t_critic, a_opt, c_opt = carry
   cfg = agent.cfg
   idx = jax.random.randint(key, (cfg.batch_size,), 0, jnp.maximum(rb.size, 1))
   s, a = networks.normalize(norm, rb.obs[idx]), rb.action[idx]
@@ -202,7 +201,7 @@ def _grad_step(agent: DDPGAgent, carry, key):
   actor_p = optax.apply_updates(actor_p, a_up)
   t_actor = optax.incremental_update(actor_p, t_actor, cfg.tau)
   t_critic = optax.incremental_update(critic_p, t_critic, cfg.tau)
-  return (actor_p, critic_p, t_actor, t_critic, a_opt, c_opt, rb, norm), dict(
+  return (actor_p, critic_p, t_actor, t_critic, a_opt, c_opt), dict(
       critic_loss=c_loss, actor_loss=a_loss, q_mean=jnp.mean(y))
 
 
@@ -225,14 +224,15 @@ def update(agent: DDPGAgent, state: DDPGState) -> Tuple[DDPGState, Dict[str, jax
   rb = replay_insert(state.replay, dict(obs=flat(traj.obs), action=flat(traj.action),
                                         reward=flat(traj.reward), next_obs=flat(traj.next_obs),
                                         termination=flat(traj.termination)))
+  # The buffer and normaliser are read-only here: closed over, not carried (nor selected below).
   carry = (state.actor_params, state.critic_params, state.target_actor, state.target_critic,
-           state.actor_opt, state.critic_opt, rb, normalizer)
-  new_carry, sgd = jax.lax.scan(functools.partial(_grad_step, agent), carry,
+           state.actor_opt, state.critic_opt)
+  new_carry, sgd = jax.lax.scan(functools.partial(_grad_step, agent, rb, normalizer), carry,
                                 jax.random.split(k_sgd, cfg.grad_steps))
   # Before learning_starts transitions, keep collecting without learning (random-ish policy).
   learn = rb.size >= cfg.learning_starts
   carry = jax.tree.map(lambda new, old: jnp.where(learn, new, old), new_carry, carry)
-  actor_p, critic_p, t_actor, t_critic, a_opt, c_opt, rb, _ = carry
+  actor_p, critic_p, t_actor, t_critic, a_opt, c_opt = carry
   new_state = DDPGState(actor_p, critic_p, t_actor, t_critic, a_opt, c_opt, normalizer, curric,
                         env_state, ep, rb, key, state.update + 1)
   stats["steps"] = jnp.asarray(n, jnp.float32)

@@ -148,11 +148,7 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
   dummy = jnp.zeros((1, obs_size))
   actor_params = agent.actor.init(k_a, dummy)
   critic_params = agent.critic.init(k_c, dummy)
-  # Only the shapes of the env batch here: the first update swaps a real reset in for every env
-  # (see `update`), which saves compiling the MJX reset a second time (a minute on a laptop CPU).
-  env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(
-      agent.env.reset, jax.random.split(k_env, cfg.num_envs)))
-  env_state = acting.constrain_batch(env_state, agent.mesh, cfg.num_envs)
+  env_state = acting.placeholder_env_batch(agent.env, k_env, cfg.num_envs, agent.mesh)
   return acting.place(LearnerState(
       actor_params=actor_params, critic_params=critic_params,
       actor_opt=agent.actor_tx.init(actor_params), critic_opt=agent.critic_tx.init(critic_params),
@@ -176,17 +172,17 @@ def make_policy(agent: Agent, state: LearnerState, deterministic: bool = True):
   (evaluate.py calls `trainer_module(algo).make_policy`).
   """
   def policy(obs, key):
-    mean, std = agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))
-    if deterministic:
-      return mean
-    return mean + std * jax.random.normal(key, mean.shape)
+    if not deterministic:
+      return policy_sample(agent, state.actor_params, state.normalizer, obs, key)[0]
+    return agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))[0]
   return policy
 
 
 def _minibatch_step(agent: Agent, carry, mb):
-  actor_params, critic_params, actor_opt, critic_opt, normalizer = carry
+  """One Adam step of actor and critic on a minibatch (obs already normalised) [M, ...]."""
+  actor_params, critic_params, actor_opt, critic_opt = carry
   cfg = agent.cfg
-  obs = networks.normalize(normalizer, mb["obs"])
+  obs = mb["obs"]
   adv = mb["adv"]
   if cfg.normalize_advantages:
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -208,8 +204,24 @@ def _minibatch_step(agent: Agent, carry, mb):
   a_up, actor_opt = agent.actor_tx.update(a_g, actor_opt, actor_params)
   c_up, critic_opt = agent.critic_tx.update(c_g, critic_opt, critic_params)
   carry = (optax.apply_updates(actor_params, a_up), optax.apply_updates(critic_params, c_up),
-           actor_opt, critic_opt, normalizer)
+           actor_opt, critic_opt)
   return carry, dict(a_m, value_loss=v_loss)
+
+
+def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
+  """K epochs x M shuffled minibatches over data [N, ...] (obs normalised).
+
+  carry = (actor_params, critic_params, actor_opt, critic_opt); returns (carry, metrics [K, M]).
+  """
+  n = data["obs"].shape[0]
+
+  def epoch(c, k):
+    perm = jax.random.permutation(k, n)
+    mbs = jax.tree.map(lambda x: x[perm].reshape((agent.cfg.num_minibatches, -1) + x.shape[1:]),
+                       data)
+    return jax.lax.scan(functools.partial(_minibatch_step, agent), c, mbs)
+
+  return jax.lax.scan(epoch, carry, jax.random.split(key, agent.cfg.num_epochs))
 
 
 def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, jax.Array]]:
@@ -226,22 +238,19 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
       cfg.unroll_length, agent.curriculum_kwargs)
 
   normalizer = networks.normalizer_update(state.normalizer, traj.obs)
-  value = lambda o: agent.critic.apply(state.critic_params, networks.normalize(normalizer, o))
-  adv, ret = losses.compute_gae(traj.reward, value(traj.obs), value(traj.next_obs),
+  obs = networks.normalize(normalizer, traj.obs)         # once for all K epochs
+  value = lambda o: agent.critic.apply(state.critic_params, o)
+  adv, ret = losses.compute_gae(traj.reward, value(obs),
+                                value(networks.normalize(normalizer, traj.next_obs)),
                                 traj.termination, traj.done, cfg.gamma, cfg.gae_lambda)
 
   n = agent.steps_per_update
-  data = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "adv": adv, "ret": ret}
+  data = {"obs": obs, "action": traj.action, "logp": traj.logp, "adv": adv, "ret": ret}
   data = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), data)
 
-  def epoch(carry, k):
-    perm = jax.random.permutation(k, n)
-    mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), data)
-    return jax.lax.scan(functools.partial(_minibatch_step, agent), carry, mbs)
-
-  carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt, normalizer)
-  carry, sgd_metrics = jax.lax.scan(epoch, carry, jax.random.split(k_sgd, cfg.num_epochs))
-  actor_params, critic_params, actor_opt, critic_opt, _ = carry
+  carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)
+  carry, sgd_metrics = sgd(agent, carry, data, k_sgd)
+  actor_params, critic_params, actor_opt, critic_opt = carry
 
   new_state = LearnerState(actor_params, critic_params, actor_opt, critic_opt, normalizer, curric,
                            env_state, ep, key, state.update + 1)
