@@ -14,7 +14,6 @@ orbax checkpoints (checkpoints/<update>/) of the whole learner state.
 from __future__ import annotations
 
 import argparse
-import ast
 import os
 import sys
 
@@ -25,23 +24,11 @@ CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_mini
                     updates_per_call=1, checkpoint_every=50)
 GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
                     updates_per_call=20, checkpoint_every=100)
-
-
-def parse_value(text: str):
-  try:
-    return ast.literal_eval(text)
-  except (ValueError, SyntaxError):
-    return text
-
-
-def parse_sets(items, what):
-  out = {}
-  for item in items or []:
-    if "=" not in item:
-      raise ValueError(f"{what} expects key=value, got {item!r}")
-    k, v = item.split("=", 1)
-    out[k.strip()] = parse_value(v.strip())
-  return out
+# Flags that set a trainer config key of the same meaning.
+FLAG_KEYS = dict(num_envs="num_envs", total_steps="total_steps", seed="seed",
+                 unroll_length="unroll_length", num_minibatches="num_minibatches",
+                 epochs="num_epochs", updates_per_call="updates_per_call",
+                 checkpoint_every="checkpoint_every")
 
 
 def default_out(algo: str, seed: int, resume: bool) -> str:
@@ -57,14 +44,19 @@ def default_out(algo: str, seed: int, resume: bool) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--algo", default="mhsa-cl-ppo", help=f"one of {', '.join(ALGOS)} (default mhsa-cl-ppo)")
+  p.add_argument("--algo", default=None,
+                 help=f"one of {', '.join(ALGOS)} (default mhsa-cl-ppo; with --resume the run's)")
+  p.add_argument("--env", default=None,
+                 help="registered env name (default UnderactuatedHandCubeFlip; with --resume the run's)")
   p.add_argument("--num-envs", type=int, help="parallel envs (default: 64 on CPU, 4096 on GPU)")
   p.add_argument("--total-steps", type=int, help="env steps to train (default: 200k CPU, 50M GPU)")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int, default=None, help="seed (default 0; with --resume the run's)")
   p.add_argument("--num-seeds", type=int, default=1,
                  help="train seeds seed..seed+N-1 vmapped in one process (out/seed<k>/ each)")
   p.add_argument("--out", default=None, help="run folder (default runs/<algo>-s<seed>)")
-  p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --out")
+  p.add_argument("--resume", action="store_true",
+                 help="continue from the latest checkpoint in --out, with the settings it was "
+                      "started with unless flags here override them (error if there is none)")
   p.add_argument("--unroll-length", type=int, help="rollout length T per update (default 32)")
   p.add_argument("--num-minibatches", type=int, help="minibatches per epoch (default 64 CPU, 16 GPU)")
   p.add_argument("--epochs", type=int, help="PPO epochs K per update (default 8)")
@@ -75,14 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--set", action="append", metavar="KEY=VALUE",
                  help="override any trainer config key, e.g. --set lr_actor=1e-4 (repeatable)")
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
-                 help="override an env config key by dotted name, e.g. --env-set episode_length=150")
+                 help="override an env config key by dotted name, e.g. --env-set "
+                      "init.cube_yaw_noise=0.1 (= --set env.init.cube_yaw_noise=0.1)")
   p.add_argument("--no-plot", action="store_true", help="skip the learning-curve PNG")
   return p
 
 
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
-  if args.algo not in ALGOS:
+  if args.algo is not None and args.algo not in ALGOS:
     print(f"error: unknown --algo {args.algo!r}; choose from {', '.join(ALGOS)}", file=sys.stderr)
     return 2
   for name in ("num_envs", "total_steps", "unroll_length", "num_minibatches", "epochs",
@@ -95,8 +88,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
 
   import jax  # after XLA_FLAGS
-  from mhsa_clppo import envs, utils
-  from mhsa_clppo.training import checkpoint, run
+  from mhsa_clppo import config as config_lib, training, utils
+  from mhsa_clppo.training import checkpoint, loading, run
 
   if os.environ.get("JAX_COORDINATOR_ADDRESS"):
     # Multi-host: JAX_COORDINATOR_ADDRESS plus JAX_NUM_PROCESSES / JAX_PROCESS_ID (or a cluster
@@ -105,39 +98,40 @@ def main(argv=None) -> int:
         num_processes=int(os.environ["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in os.environ else None,
         process_id=int(os.environ["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in os.environ else None)
   utils.enable_compile_cache()
-  defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
   try:
-    cfg = run.default_config(args.algo)
-    for k, v in defaults.items():
-      if k in cfg:
-        cfg[k] = v
-    cli = dict(num_envs=args.num_envs, total_steps=args.total_steps, seed=args.seed,
-               unroll_length=args.unroll_length, num_minibatches=args.num_minibatches,
-               num_epochs=args.epochs, updates_per_call=args.updates_per_call,
-               checkpoint_every=args.checkpoint_every)
-    for k, v in cli.items():
-      if v is not None and k in cfg:
-        cfg[k] = v
-    for k, v in parse_sets(args.set, "--set").items():
-      node = cfg
-      *path, last = k.split(".")
-      for part in path:
-        node = node[part]
-      if last not in node:
-        raise KeyError(f"unknown trainer config key {k!r}")
-      node[last] = v
-    env_over = parse_sets(args.env_set, "--env-set")
-    envs.apply_overrides(envs.get_default_config(cfg.env_name), env_over)  # validates keys
-    cfg.env_overrides.update(env_over)
+    out = args.out or default_out(args.algo or "mhsa-cl-ppo", args.seed or 0, args.resume)
+    if os.path.exists(out) and not os.path.isdir(out):
+      raise ValueError(f"--out {out} is a file, not a run folder")
+    overrides = {k: getattr(args, flag) for flag, k in FLAG_KEYS.items()
+                 if getattr(args, flag) is not None}
+    if args.resume:
+      # The run's own settings, then whatever this command line overrides.
+      first = out if args.num_seeds == 1 else os.path.join(out, "seed0")
+      found = checkpoint.latest(first)
+      if found is None:
+        raise ValueError(f"--resume: no checkpoint to resume in {first} (drop --resume to start "
+                         f"a fresh run)")
+      cfg = loading.config_from_saved(checkpoint.read_config(found[1]))
+      for name, key in (("algo", "algo"), ("env", "env_name")):
+        if getattr(args, name) is not None and getattr(args, name) != cfg[key]:
+          raise ValueError(f"--resume: the run in {out} trains {key}={cfg[key]!r}, not "
+                           f"{getattr(args, name)!r}")
+    else:
+      if checkpoint.latest(out) is not None:
+        raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
+                         f"or choose another --out")
+      cfg = training.default_config(args.algo or "mhsa-cl-ppo", args.env)
+      defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
+      cfg = config_lib.apply_overrides(cfg, {k: v for k, v in defaults.items() if k in cfg})
+    overrides.update(config_lib.parse_sets(args.set, "--set"))
+    overrides.update({f"env.{k}": v for k, v in config_lib.parse_sets(args.env_set, "--env-set").items()})
+    cfg = config_lib.apply_overrides(cfg, overrides, what="trainer config")
     # Data parallel over all devices by default (one device: the plain single-device path).
     cfg.num_devices = args.devices if args.devices is not None else (
         1 if args.num_seeds > 1 else jax.device_count())
-    out = args.out or default_out(args.algo, args.seed, args.resume)
-    if not args.resume and checkpoint.latest(out) is not None:
-      raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
-                       f"or choose another --out")
     result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
-  except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError) as e:
+  except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
+          loading.LoadError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     print(f"error: {msg}", file=sys.stderr)
     return 2

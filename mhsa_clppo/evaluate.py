@@ -8,9 +8,9 @@
 
 --checkpoint takes a train.py --out folder (its latest step), its checkpoints/ folder or one
 step folder. The agent is rebuilt from the checkpoint's saved config alone (the trainer's
-default_config(algo) updated with it), the learner state restored, and the policy (the
-trainer module's `make_policy`) run on N fresh episodes of the env named in the config, always
-with the final success criterion delta_align > 0.9 (and not dropped). An episode ends on success,
+default_config(algo) updated with it), the policy restored, and it (the trainer module's
+`make_policy`) run on N fresh episodes of the env named in the config, always
+with the env's final success criterion (delta_align > 0.9 and not dropped). An episode ends on success,
 drop, blow-up or the env's time limit (episode_length control steps). Episode i's start state and
 action noise depend only on (seed, i): the same seed gives the same numbers, --num-envs changes
 them at most through float rounding of batched maths, and the two backends start episode i from
@@ -18,44 +18,22 @@ the same state. On a GPU, evaluate turns on --xla_gpu_deterministic_ops (MJX's s
 otherwise order-dependent) and uses full float32 matrix products (--matmul-precision; JAX's
 default TF32 shifts the physics and the success rate by several points).
 
-Backends: mjx (default) runs --num-envs episodes at a time batched on the device (jit(vmap) env
-inside a lax.while_loop over the steps; a slot whose episode ends starts the next episode index,
-8 x num_envs episodes per device call); mujoco steps the same XML with plain MuJoCo (float64)
-on one CPU core, a few episodes at a time in a Python loop (mhsa_clppo/mujoco_backend.py): a
-cross-check of the MJX physics that does not scale with a device, so its default is 200 episodes.
-
-Rendering (--video, --thumbnail) is offscreen with mujoco.Renderer: MUJOCO_GL=egl on a GPU machine,
-osmesa otherwise, unless MUJOCO_GL is set. mp4 needs imageio-ffmpeg; without it a GIF is written.
+Backends (mhsa_clppo/episodes.py): mjx (default) runs --num-envs episodes at a time batched on
+the device; mujoco steps the env's plain-MuJoCo twin (float64) on one CPU core, a cross-check of
+the MJX physics that does not scale with a device, so its default is 200 episodes. Video,
+thumbnail and attention map: mhsa_clppo/media.py. Loading: mhsa_clppo/training/loading.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
 import pathlib
 import sys
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence
-
-
-def _setup_gl() -> None:
-  """MUJOCO_GL / PYOPENGL_PLATFORM for offscreen rendering; must run before `import mujoco`.
-
-  egl on a GPU machine, osmesa otherwise, unless MUJOCO_GL is set already. Only where the
-  library is installed: `import mujoco` itself fails if MUJOCO_GL names an absent one, and
-  evaluating needs no rendering (--video then says rendering failed).
-  """
-  import ctypes.util  # pylint: disable=import-outside-toplevel
-  if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules:
-    import jax  # pylint: disable=import-outside-toplevel
-    gl = "egl" if jax.default_backend() == "gpu" else "osmesa"
-    if ctypes.util.find_library({"egl": "EGL", "osmesa": "OSMesa"}[gl]) is not None:
-      os.environ["MUJOCO_GL"] = gl
-  if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+from typing import Any, Callable, Dict, List, Optional
 
 
 def _setup_xla() -> None:
@@ -68,26 +46,25 @@ def _setup_xla() -> None:
 
 
 _setup_xla()
-_setup_gl()
+from mhsa_clppo import media  # noqa: E402  (before mujoco: it picks the GL backend)
+
+media.setup_gl()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import envs  # noqa: E402
-from mhsa_clppo.envs import hand_cube  # noqa: E402
-from mhsa_clppo.training import acting, checkpoint, networks, run  # noqa: E402
+from mhsa_clppo import episodes  # noqa: E402
+from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
+from mhsa_clppo.training import checkpoint, loading  # noqa: E402
+from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)
 
 BACKENDS = ("mjx", "mujoco")
-FINAL_TARGET = acting.FINAL_TARGET            # 0.9, the paper's final criterion
 DEFAULT_EPISODES = {"mjx": 10_000, "mujoco": 200}
 VIDEO_EXTS = (".gif", ".mp4")
 MATMUL_PRECISIONS = ("highest", "default")
-# Episode outcomes, per episode.
-TIMEOUT, SUCCESS, DROPPED, UNSTABLE = 0, 1, 2, 3
-OUTCOME_NAMES = {TIMEOUT: "timeout", SUCCESS: "success", DROPPED: "dropped", UNSTABLE: "unstable"}
-RECORD_EPISODES = 4  # MJX: the first episodes of every chunk keep their qpos trajectory (--video)
-CHUNK_ROUNDS = 8     # MJX: one device call runs 8 x num_envs episodes (slots refill)
+# What stops an evaluation with a one-line message (the CLI prints it and exits 2).
+ERRORS = (checkpoint.CheckpointError, loading.LoadError, episodes.RunnerError, media.RenderError,
+          ValueError)
 
 
 class EvaluationError(Exception):
@@ -110,379 +87,6 @@ def wilson_interval(k: int, n: int, z: float = 1.959964) -> List[float]:
   centre = (p + z * z / (2 * n)) / denom
   half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
   return [max(0.0, centre - half), min(1.0, centre + half)]
-
-
-# --- loading -----------------------------------------------------------------------------------
-@dataclasses.dataclass
-class Loaded:
-  """A restored checkpoint: what evaluation needs, rebuilt from the saved config alone."""
-  step_dir: pathlib.Path
-  config: Any                  # the trainer ConfigDict
-  module: Any                  # the trainer module (ppo.py, ddpg.py)
-  agent: Any
-  env: Any                     # the env, unwrapped (Brax Env)
-  state: Any                   # the restored learner state
-  step: int                    # the checkpoint's step (updates done)
-  env_steps: Optional[int]     # env steps trained
-  _runners: Dict = dataclasses.field(default_factory=dict)
-
-  @property
-  def algo(self) -> str:
-    return str(self.config.algo)
-
-  @property
-  def episode_length(self) -> int:
-    return int(self.env.config.episode_length) if hasattr(self.env, "config") else 100
-
-  def attention_fn(self, state=None) -> Optional[Callable]:
-    """fn(obs [B, n]) -> attention [B, heads, n, n] of the policy, or None if it has none.
-
-    A trainer module may define `make_attention(agent, state)`; otherwise a PPO-family actor
-    (networks.Actor with use_mhsa) is read with networks.actor_attention.
-    """
-    state = self.state if state is None else state
-    make = getattr(self.module, "make_attention", None)
-    if make is not None:
-      return make(self.agent, state)
-    actor = getattr(self.agent, "actor", None)
-    if (isinstance(actor, networks.Actor) and actor.use_mhsa and hasattr(state, "actor_params")
-        and hasattr(state, "normalizer")):
-      return lambda obs: networks.actor_attention(actor, state.actor_params,
-                                                  networks.normalize(state.normalizer, obs))
-    return None
-
-  @property
-  def has_attention(self) -> bool:
-    return self.attention_fn() is not None
-
-
-def _find_step_dir(path) -> pathlib.Path:
-  p = pathlib.Path(path)
-  try:
-    return checkpoint.find_step_dir(p)
-  except checkpoint.CheckpointError:
-    seeds = sorted(d.name for d in p.glob("seed*") if d.is_dir()) if p.is_dir() else []
-    if seeds:
-      raise checkpoint.CheckpointError(
-          f"{p} holds a multi-seed run ({', '.join(seeds[:4])}{', ...' if len(seeds) > 4 else ''}): "
-          f"pass one seed's folder, e.g. {p / seeds[0]}") from None
-    raise
-
-
-def _check_shapes(step_dir: pathlib.Path, template) -> None:
-  """One-line error naming the first array whose saved shape differs from what the config builds."""
-  import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
-  want = {k: tuple(v.shape) for k, v in checkpoint._flat(template).items()}  # pylint: disable=protected-access
-  try:
-    with ocp.StandardCheckpointer() as ckptr:
-      meta = ckptr.metadata(step_dir.resolve() / "state")
-    meta = getattr(meta, "item_metadata", meta)
-    have = {k: tuple(v.shape) for k, v in meta.items()}
-  except Exception as e:  # unreadable metadata: restore() reports it
-    del e
-    return
-  order = lambda k: ("_opt" in k or "target" in k, k)   # name a network's own array first
-  missing = sorted(set(want) - set(have), key=order)
-  extra = sorted(set(have) - set(want), key=order)
-  differ = sorted((k for k in set(want) & set(have) if want[k] != have[k]), key=order)
-  if not (missing or extra or differ):
-    return
-  if differ:
-    k = differ[0]
-    detail = f"{k} is {have[k]} in the files but {want[k]} in the network the config builds"
-  elif missing:
-    detail = f"{missing[0]} is missing from the files"
-  else:
-    detail = f"the files hold {extra[0]}, which the network the config builds has not"
-  n = len(missing) + len(extra) + len(differ)
-  raise checkpoint.CheckpointError(
-      f"{step_dir}: the saved arrays do not match the network/observation size of its config: "
-      f"{detail}" + (f" ({n - 1} more arrays differ)" if n > 1 else ""))
-
-
-def _check_finite(step_dir: pathlib.Path, state) -> None:
-  """Damaged array files can restore without an error; non-finite or absurd weights catch that."""
-  for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
-    a = np.asarray(leaf)
-    if a.size == 0 or not np.issubdtype(a.dtype, np.floating):
-      continue
-    name = jax.tree_util.keystr(path, simple=True, separator="/")
-    if not np.all(np.isfinite(a)):
-      raise checkpoint.CheckpointError(f"{step_dir}: corrupted checkpoint, {name} holds NaN/Inf")
-    if "params" in name and np.max(np.abs(a)) > 1e6:
-      raise checkpoint.CheckpointError(
-          f"{step_dir}: corrupted checkpoint, {name} holds |x| = {np.max(np.abs(a)):.3g}")
-
-
-def load(path) -> Loaded:
-  """Finds the step folder, rebuilds the agent from its saved config and restores the state."""
-  step_dir = _find_step_dir(path)
-  saved = checkpoint.read_config(step_dir)
-  if not isinstance(saved, dict) or "algo" not in saved:
-    raise checkpoint.CheckpointError(f"{step_dir}: the saved config names no algo")
-  algo = saved["algo"]
-  try:
-    module = run.trainer_module(algo)
-  except ImportError as e:
-    raise EvaluationError(f"{step_dir}: no trainer module for algo {algo!r} ({e})") from None
-  try:
-    cfg = module.default_config(algo)
-    cfg.update(saved)
-    agent = module.make_agent(cfg)
-    env = envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
-  except (ValueError, KeyError, TypeError) as e:
-    msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-    raise EvaluationError(f"{step_dir}: cannot rebuild the agent from its config: {msg}") from None
-  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  template = jax.eval_shape(lambda k: module.init_state(agent, k), jax.random.PRNGKey(0))
-  template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), template)
-  _check_shapes(step_dir, template)
-  state = checkpoint.restore(step_dir, template)
-  # Zero-size leaves are not saved; restore leaves the template's abstract ones there.
-  state = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct)
-                       else x, state)
-  _check_finite(step_dir, state)
-  step = int(step_dir.name) if step_dir.name.isdigit() else int(getattr(state, "update", 0))
-  per_update = getattr(agent, "steps_per_update", None)
-  updates = getattr(state, "update", None)
-  env_steps = int(updates) * int(per_update) if per_update is not None and updates is not None else None
-  # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
-  env_steps = saved.get("env_steps_trained", env_steps) if isinstance(saved, dict) else env_steps
-  return Loaded(step_dir, cfg, module, agent, env, state, step, env_steps)
-
-
-# --- acting ------------------------------------------------------------------------------------
-def _episode_keys(root: jax.Array, idx: jax.Array):
-  """Per-episode reset and action keys, from (seed key, episode index) only."""
-  k_reset, k_act = jax.random.split(root)
-  fold = jax.vmap(jax.random.fold_in, (None, 0))
-  return fold(k_reset, idx), fold(k_act, idx)
-
-
-def _actions(loaded: Loaded, deterministic: bool, state, obs, act_keys, t):
-  """The policy per episode, with a key from (episode key, step t of that episode [B] or [])
-  each, so that actions don't depend on the batch."""
-  policy = loaded.module.make_policy(loaded.agent, state, deterministic)
-  t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), act_keys.shape[:1])
-  keys = jax.vmap(jax.random.fold_in)(act_keys, t)
-  return jax.vmap(lambda o, k: policy(o[None], k)[0])(obs, keys)
-
-
-def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_attention: bool):
-  """jit(fn(state, root_key, e0, n_total)): runs episodes e0 .. min(e0 + C, n_total) - 1 to the end.
-
-  C = CHUNK_ROUNDS * num_envs episodes per call (static, so n_total does not recompile). The
-  num_envs slots start with the first episodes; a slot whose episode ends takes the next index
-  (reset with that episode's own key) until the chunk's episodes are all started, so slots idle
-  only in the chunk's last episode length. Per-episode results come back in episode order [C].
-  """
-  env = acting.wrap_env(loaded.env, loaded.episode_length)
-  B, C = num_envs, CHUNK_ROUNDS * num_envs
-  R = min(RECORD_EPISODES, C)
-  L = loaded.episode_length
-  n_obs = loaded.env.observation_size
-
-  def chunk_fn(state, root, e0, n_total):
-    end = jnp.minimum(e0 + C, n_total)
-    attn = loaded.attention_fn(state) if with_attention else None
-
-    def fresh(idx):
-      s = env.reset(_episode_keys(root, idx)[0])
-      return s.replace(info={**s.info, "align_target": jnp.full((B,), FINAL_TARGET, jnp.float32)})
-
-    idx = e0 + jnp.arange(B, dtype=jnp.int32)
-    s = fresh(idx)
-    heads = jax.eval_shape(attn, s.obs).shape[1] if attn is not None else 1
-    nq = s.pipeline_state.qpos.shape[-1]
-    local = idx - e0
-    rec_q = jnp.zeros((L + 1, R, nq)).at[0, local].set(s.pipeline_state.qpos, mode="drop")
-    rec_a = jnp.zeros((L + 1, R)).at[0, local].set(s.metrics["delta_align"], mode="drop")
-    zeros = jnp.zeros((B,))
-    slot = dict(idx=idx, active=idx < end, len=jnp.zeros((B,), jnp.int32), ret=zeros,
-                max_align=s.metrics["delta_align"])
-    out = dict(outcome=jnp.full((C,), -1, jnp.int32), length=jnp.zeros((C,), jnp.int32),
-               ret=jnp.zeros((C,)), final_align=jnp.zeros((C,)), max_align=jnp.zeros((C,)),
-               rec_qpos=rec_q, rec_align=rec_a, attn_sum=jnp.zeros((heads, n_obs, n_obs)),
-               attn_n=jnp.zeros(()))
-
-    def body(carry):
-      t, s, slot, nxt_idx, out = carry
-      slot, out = dict(slot), dict(out)
-      active = slot["active"]
-      if attn is not None:
-        w = active.astype(jnp.float32)
-        out["attn_sum"] = out["attn_sum"] + jnp.einsum("b,bhqk->hqk", w, attn(s.obs))
-        out["attn_n"] = out["attn_n"] + w.sum()
-      act_keys = _episode_keys(root, slot["idx"])[1]
-      stepped = env.step(s, _actions(loaded, deterministic, state, s.obs, act_keys, slot["len"]))
-      info, align = stepped.info, stepped.metrics["delta_align"]
-      done = active & (stepped.done > 0)
-      slot["len"] = slot["len"] + active
-      slot["ret"] = slot["ret"] + jnp.where(active, stepped.reward, 0.0)
-      slot["max_align"] = jnp.where(active, jnp.maximum(slot["max_align"], align), slot["max_align"])
-      local = slot["idx"] - e0
-      rec = jnp.where(active & (local < R), local, R)          # R: out of range, dropped
-      out["rec_qpos"] = out["rec_qpos"].at[slot["len"], rec].set(stepped.pipeline_state.qpos, mode="drop")
-      out["rec_align"] = out["rec_align"].at[slot["len"], rec].set(align, mode="drop")
-      code = jnp.where(info["success"] > 0, SUCCESS, jnp.where(
-          info["dropped"] > 0, DROPPED, jnp.where(info["unstable"] > 0, UNSTABLE, TIMEOUT)))
-      at = jnp.where(done, local, C)
-      for k, v in (("outcome", code), ("length", slot["len"]), ("ret", slot["ret"]),
-                   ("final_align", align), ("max_align", slot["max_align"])):
-        out[k] = out[k].at[at].set(v, mode="drop")
-      # Refill: the slots whose episode ended take the next episode indices, in slot order.
-      new_idx = nxt_idx + jnp.cumsum(done, dtype=jnp.int32) - 1
-      take = done & (new_idx < end)
-      new = fresh(jnp.where(take, new_idx, 0))
-      s = acting.swap_in_resets(stepped, new, take)
-      s = s.replace(info={**s.info, "align_target": jnp.full((B,), FINAL_TARGET, jnp.float32)})
-      slot["idx"] = jnp.where(take, new_idx, slot["idx"])
-      slot["active"] = (active & ~done) | take
-      slot["len"] = jnp.where(take, 0, slot["len"])
-      slot["ret"] = jnp.where(take, 0.0, slot["ret"])
-      slot["max_align"] = jnp.where(take, new.metrics["delta_align"], slot["max_align"])
-      local = jnp.where(take, new_idx - e0, R)
-      out["rec_qpos"] = out["rec_qpos"].at[0, local].set(new.pipeline_state.qpos, mode="drop")
-      out["rec_align"] = out["rec_align"].at[0, local].set(new.metrics["delta_align"], mode="drop")
-      return t + 1, s, slot, nxt_idx + jnp.sum(done, dtype=jnp.int32), out
-
-    def cond(carry):
-      t, _, slot, _, _ = carry
-      return jnp.any(slot["active"]) & (t < (CHUNK_ROUNDS + 1) * L)
-
-    t, _, _, _, out = jax.lax.while_loop(
-        cond, body, (jnp.zeros((), jnp.int32), s, slot, e0 + B, out))
-    return dict(out, steps_run=t)
-
-  return jax.jit(chunk_fn)
-
-
-def _run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
-             with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
-  key = (num_envs, deterministic, with_attention, jax.config.jax_default_matmul_precision)
-  if key not in loaded._runners:  # pylint: disable=protected-access
-    loaded._runners[key] = [_mjx_chunk_fn(loaded, *key[:3]), None]  # pylint: disable=protected-access
-  entry = loaded._runners[key]  # pylint: disable=protected-access
-  root = jax.random.PRNGKey(seed)
-  args = (loaded.state, root, jnp.int32(0), jnp.int32(n))
-  t0 = time.time()
-  if entry[1] is None:
-    entry[1] = entry[0].lower(*args).compile()
-  compiled = entry[1]
-  compile_s = time.time() - t0
-  C = CHUNK_ROUNDS * num_envs
-  chunks = math.ceil(n / C)
-  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
-  records, attn_sum, attn_n, steps = [], None, 0.0, 0
-  t0 = time.time()
-  for c in range(chunks):
-    e0 = c * C
-    o = jax.device_get(compiled(loaded.state, root, jnp.int32(e0), jnp.int32(n)))
-    m = min(C, n - e0)
-    if np.any(o["outcome"][:m] < 0):
-      raise EvaluationError("internal: an episode of the chunk did not finish")
-    per["idx"].append(e0 + np.arange(m))
-    for k in ("ret", "length", "outcome", "final_align", "max_align"):
-      per[k].append(o[k][:m])
-    for j in range(min(o["rec_qpos"].shape[1], m)):
-      length = int(o["length"][j])
-      records.append(dict(index=e0 + j, qpos=o["rec_qpos"][:length + 1, j],
-                          align=o["rec_align"][:length + 1, j], length=length,
-                          outcome=int(o["outcome"][j])))
-    if with_attention:
-      attn_sum = o["attn_sum"] if attn_sum is None else attn_sum + o["attn_sum"]
-      attn_n += float(o["attn_n"])
-    steps += int(o["steps_run"])
-    if chunks > 1:
-      log(f"  chunk {c + 1}/{chunks}: {e0 + m:,}/{n:,} episodes, {time.time() - t0:.1f} s")
-  per_ep = {k: np.concatenate(v) for k, v in per.items()}
-  return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
-              compile_s=compile_s, run_s=time.time() - t0, rounds=chunks, loop_steps=steps)
-
-
-def _run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
-                with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
-  from mhsa_clppo import mujoco_backend  # pylint: disable=import-outside-toplevel
-  if not isinstance(loaded.env, hand_cube.HandCubeFlip):
-    raise EvaluationError(f"--backend mujoco supports the hand-cube env only, not {loaded.config.env_name}")
-  sim = mujoco_backend.HandCubeMujoco(loaded.env.config)
-  length = loaded.episode_length
-  if "mujoco" not in loaded._runners:  # pylint: disable=protected-access  (jit compiles lazily)
-    loaded._runners["mujoco"] = dict(  # pylint: disable=protected-access
-        reset=jax.jit(jax.vmap(loaded.env.reset)),
-        keys=jax.jit(_episode_keys),
-        act={d: jax.jit(lambda st, o, k, t, d=d: _actions(loaded, d, st, o, k, t)) for d in (True, False)},
-        reward=jax.jit(jax.vmap(loaded.env.reward_terms)),
-        attn=jax.jit(lambda st, obs: loaded.attention_fn(st)(obs)))
-  fns = loaded._runners["mujoco"]  # pylint: disable=protected-access
-  root = jax.random.PRNGKey(seed)
-  B = num_envs
-  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
-  records, attn_sum, attn_n = [], None, 0.0
-  t0 = time.time()
-  rounds = math.ceil(n / B)
-  for r in range(rounds):
-    idx = r * B + np.arange(B, dtype=np.int32)
-    reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
-    start = fns["reset"](reset_keys)
-    qpos0, ctrl0 = np.asarray(start.pipeline_state.qpos), np.asarray(start.pipeline_state.ctrl)
-    active = idx < n
-    datas, obs = [], np.zeros((B, loaded.env.observation_size))
-    for i in range(B):
-      d, o = sim.start(qpos0[i], ctrl0[i])
-      datas.append(d)
-      obs[i] = o
-    ret, steps = np.zeros(B), np.zeros(B, np.int32)
-    outcome = np.full(B, -1, np.int32)
-    final_align = np.asarray(obs[:, 0], np.float64).copy()
-    max_align = final_align.copy()
-    traj = [[datas[i].qpos.copy()] for i in range(B)]
-    aligns = [[float(obs[i, 0])] for i in range(B)]
-    for t in range(length):
-      if not active.any():
-        break
-      obs_j = jnp.asarray(obs, jnp.float32)
-      if with_attention:
-        a_t = np.asarray(fns["attn"](loaded.state, obs_j))
-        w = active.astype(np.float64)
-        s_t = np.einsum("b,bhqk->hqk", w, a_t)
-        attn_sum = s_t if attn_sum is None else attn_sum + s_t
-        attn_n += w.sum()
-      act = np.asarray(fns["act"][deterministic](loaded.state, obs_j, act_keys, jnp.int32(t)))
-      flags = {k: np.zeros(B) for k in ("align", "align_prev", "success", "dropped", "unstable")}
-      for i in np.flatnonzero(active):
-        obs[i], f = sim.step(datas[i], act[i], FINAL_TARGET)
-        for k, v in f.items():
-          flags[k][i] = v
-        traj[i].append(datas[i].qpos.copy())
-        aligns[i].append(f["align"])
-      terms = fns["reward"](*(jnp.asarray(flags[k], jnp.float32)
-                              for k in ("align", "align_prev", "success", "dropped")))
-      reward = np.asarray(sum(terms.values()), np.float64) * (1.0 - flags["unstable"])
-      ret += np.where(active, reward, 0.0)
-      steps += active
-      terminated = (flags["success"] + flags["dropped"] + flags["unstable"]) > 0
-      done = active & (terminated | (t + 1 >= length))
-      code = np.where(flags["success"] > 0, SUCCESS, np.where(flags["dropped"] > 0, DROPPED,
-                      np.where(flags["unstable"] > 0, UNSTABLE, TIMEOUT)))
-      outcome = np.where(done, code, outcome)
-      final_align = np.where(done, flags["align"], final_align)
-      max_align = np.where(active, np.maximum(max_align, flags["align"]), max_align)
-      active = active & ~done
-    for i in np.flatnonzero(idx < n):
-      per["idx"].append(idx[i])
-      per["ret"].append(ret[i])
-      per["length"].append(steps[i])
-      per["outcome"].append(outcome[i])
-      per["final_align"].append(final_align[i])
-      per["max_align"].append(max_align[i])
-      records.append(dict(index=int(idx[i]), qpos=np.array(traj[i]), align=np.array(aligns[i]),
-                          length=int(steps[i]), outcome=int(outcome[i])))
-    if rounds > 1:
-      log(f"  batch {r + 1}/{rounds}: {min((r + 1) * B, n):,}/{n:,} episodes, {time.time() - t0:.1f} s")
-  per_ep = {k: np.asarray(v) for k, v in per.items()}
-  return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
-              compile_s=0.0, run_s=time.time() - t0, rounds=rounds)
 
 
 # --- metrics -----------------------------------------------------------------------------------
@@ -549,150 +153,6 @@ def format_table(res: Dict[str, Any]) -> str:
   return "\n".join(lines)
 
 
-# --- outputs -----------------------------------------------------------------------------------
-def obs_names(size: int) -> List[str]:
-  return list(hand_cube.OBS_NAMES) if size == len(hand_cube.OBS_NAMES) else [f"s{i}" for i in range(size)]
-
-
-def plot_attention(mean_attn: np.ndarray, names: Sequence[str], out, title: str) -> None:
-  """27x27 query->key heatmap plus a bar chart of the attention each key receives."""
-  import matplotlib  # pylint: disable=import-outside-toplevel
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-  n = len(names)
-  received = mean_attn.mean(axis=0)
-  fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(16, 7.5), gridspec_kw=dict(width_ratios=[1.15, 1]))
-  im = ax1.imshow(mean_attn, cmap="viridis", aspect="equal")
-  ax1.set_xticks(range(n), names, rotation=90, fontsize=7)
-  ax1.set_yticks(range(n), names, fontsize=7)
-  ax1.set_xlabel("key (attended state dimension)")
-  ax1.set_ylabel("query")
-  ax1.set_title("mean attention weight, query -> key")
-  fig.colorbar(im, ax=ax1, fraction=0.046, pad=0.04)
-  ax2.bar(range(n), received, color="tab:blue")
-  ax2.axhline(1.0 / n, color="k", ls="--", lw=0.8, label=f"uniform 1/{n}")
-  ax2.set_xticks(range(n), names, rotation=90, fontsize=7)
-  ax2.set_ylabel("mean attention received (mean over queries)")
-  ax2.set_title("attention received per state dimension")
-  ax2.legend(fontsize=8)
-  ax2.grid(axis="y", alpha=0.3)
-  fig.suptitle(title)
-  fig.tight_layout()
-  fig.savefig(out, dpi=110)
-  plt.close(fig)
-
-
-def _pick_episodes(records: List[Dict], k: int) -> List[Dict]:
-  """Up to k recorded episodes: the first success and the first failure, then in index order."""
-  records = sorted(records, key=lambda r: r["index"])
-  picked = []
-  for want in (lambda r: r["outcome"] == SUCCESS, lambda r: r["outcome"] != SUCCESS):
-    found = next((r for r in records if want(r)), None)
-    if found is not None and len(picked) < k:
-      picked.append(found)
-  for r in records:
-    if len(picked) >= k:
-      break
-    if r not in picked:
-      picked.append(r)
-  return sorted(picked, key=lambda r: r["index"])
-
-
-def _render_frames(episodes: List[Dict], size, stride: int, hold: int, ctrl_dt: float):
-  """RGB frames (PIL images) of each episode from the "overview" camera, labelled."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-  from PIL import Image, ImageDraw  # pylint: disable=import-outside-toplevel
-  model = mujoco.MjModel.from_xml_path(str(hand_cube.XML_PATH))
-  data = mujoco.MjData(model)
-  w, h = size
-  model.vis.global_.offwidth = max(model.vis.global_.offwidth, w)
-  model.vis.global_.offheight = max(model.vis.global_.offheight, h)
-  try:
-    renderer = mujoco.Renderer(model, height=h, width=w)
-  except Exception as e:  # no OpenGL context
-    raise EvaluationError(f"offscreen rendering failed (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): "
-                          f"{str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}") from None
-  per_episode = []
-  try:
-    for ep in episodes:
-      frames = []
-      steps = list(range(0, ep["length"] + 1, stride))
-      if steps[-1] != ep["length"]:
-        steps.append(ep["length"])
-      for t in steps:
-        data.qpos[:] = ep["qpos"][t]
-        mujoco.mj_forward(model, data)
-        renderer.update_scene(data, camera="overview")
-        img = Image.fromarray(renderer.render())
-        draw = ImageDraw.Draw(img)
-        text = f"episode {ep['index']}  step {t}  t={t * ctrl_dt:.2f}s  delta_align {ep['align'][t]:.3f}"
-        if t == ep["length"]:
-          text += f"  {OUTCOME_NAMES[ep['outcome']].upper()}"
-        draw.rectangle([0, 0, w, 16], fill=(0, 0, 0))
-        draw.text((4, 2), text, fill=(255, 255, 255))
-        frames.append(img)
-      frames.extend([frames[-1]] * hold)
-      per_episode.append(frames)
-  finally:
-    renderer.close()
-  return per_episode
-
-
-def _ffmpeg_available() -> bool:
-  try:
-    import imageio_ffmpeg  # pylint: disable=import-outside-toplevel,unused-import
-    return True
-  except ImportError:
-    return False
-
-
-def video_path(out: pathlib.Path, log: Callable[[str], None] = print) -> pathlib.Path:
-  """`out`, or its .gif twin when an mp4 is asked for and imageio-ffmpeg is missing (said in log)."""
-  if out.suffix.lower() == ".mp4" and not _ffmpeg_available():
-    gif = out.with_suffix(".gif")
-    log(f"note: mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg), not installed: writing {gif}")
-    return gif
-  return out
-
-
-def render_video(episodes: List[Dict], out: pathlib.Path, ctrl_dt: float, size=(480, 360)):
-  """Renders the episodes for `out` (GIF at 25 fps, mp4 at the control rate); returns a writer
-  fn(thumbnail path or None) -> None that saves them, so nothing is written if rendering fails."""
-  gif = out.suffix.lower() == ".gif"
-  stride = 2 if gif else 1
-  fps = 1.0 / (ctrl_dt * stride)
-  frames = _render_frames(episodes, size, stride, hold=int(0.6 * fps), ctrl_dt=ctrl_dt)
-  flat = [f for ep in frames for f in ep]
-
-  def save(thumbnail: Optional[pathlib.Path] = None) -> None:
-    if gif:
-      flat[0].save(out, save_all=True, append_images=flat[1:], duration=int(round(1000 / fps)),
-                   loop=0)
-    else:
-      import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
-      with imageio.get_writer(out, fps=fps, codec="libx264", quality=7) as wr:
-        for f in flat:
-          wr.append_data(np.asarray(f))
-    if thumbnail is not None:  # the first successful episode shown, else the first one
-      first = next((i for i, ep in enumerate(episodes) if ep["outcome"] == SUCCESS), 0)
-      _thumbnail(frames[first], thumbnail)
-  return save
-
-
-def _thumbnail(frames, path: pathlib.Path) -> None:
-  """Start, middle and end of one rendered episode side by side (PNG)."""
-  from PIL import Image  # pylint: disable=import-outside-toplevel
-  last = len(frames) - 1
-  while last > 0 and frames[last] is frames[last - 1]:  # skip the held end frames
-    last -= 1
-  picks = [frames[0], frames[last // 2], frames[last]]
-  w, h = picks[0].size
-  strip = Image.new("RGB", (3 * w, h))
-  for i, f in enumerate(picks):
-    strip.paste(f, (i * w, 0))
-  strip.save(path)
-
-
 # --- the whole evaluation ----------------------------------------------------------------------
 def _check_out_path(path, exts, what) -> Optional[pathlib.Path]:
   if path is None:
@@ -722,7 +182,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   matrix products on every device; "default" leaves JAX's default, which on a GPU is TF32 and
   changes MJX's contact solutions enough to move success rates by many points (measured here:
   61.8% vs 50.4% on an H200 for one checkpoint, whose CPU figure is 50.4%).
-  Raises EvaluationError / checkpoint.CheckpointError / ValueError with one-line messages.
+  Raises EvaluationError or one of ERRORS with a one-line message.
   """
   t_start = time.time()
   if backend not in BACKENDS:
@@ -743,11 +203,11 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   if thumbnail is not None and video is None:
     raise ValueError("a thumbnail is a frame strip of the video: pass video too")
   loaded = checkpoint_path if isinstance(checkpoint_path, Loaded) else load(checkpoint_path)
-  if attention is not None and not loaded.has_attention:
+  if attention is not None and loaded.attention_fn() is None:
     raise EvaluationError(f"the {loaded.algo} policy has no attention (no MHSA layer): --attention "
                           f"needs an MHSA checkpoint (mhsa-ppo, mhsa-cl-ppo)")
   B = int(num_envs) if num_envs is not None else min(default_num_envs(backend), n)
-  runner = _run_mjx if backend == "mjx" else _run_mujoco
+  runner = episodes.run_mjx if backend == "mjx" else episodes.run_mujoco
   precision = None if matmul_precision == "default" else matmul_precision
   with jax.default_matmul_precision(precision):   # traced (and cached) per precision
     out = runner(loaded, n, int(seed), bool(deterministic), B, attention is not None, log)
@@ -765,16 +225,18 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
         "imported?): GPU results may differ slightly between runs of the same seed")
   res.update(algo=loaded.algo, checkpoint=str(loaded.step_dir), checkpoint_step=loaded.step,
              env_steps_trained=loaded.env_steps, env=str(loaded.config.env_name),
-             episode_length=loaded.episode_length, align_target=FINAL_TARGET, seed=int(seed),
+             episode_length=loaded.episode_length, align_target=loaded.env.final_target,
+             seed=int(seed),
              policy="deterministic" if deterministic else "stochastic", backend=backend,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],
              rollout_s=out["run_s"])
   # Render first (the step that can fail), then write every output.
   save_video = None
   if video is not None:
-    picked = _pick_episodes(out["records"], int(video_episodes))
-    video = video_path(video, log)
-    save_video = render_video(picked, video, loaded.env.dt, size=tuple(video_size))
+    picked = media.pick_episodes(out["records"], int(video_episodes), SUCCESS)
+    video = media.video_path(video, log)
+    save_video = media.render_video(loaded.env.mj_model, picked, video, loaded.env.dt,
+                                    OUTCOME_NAMES, SUCCESS, size=tuple(video_size))
     res["video"] = str(video)
     res["video_episodes"] = [dict(index=r["index"], outcome=OUTCOME_NAMES[r["outcome"]],
                                   steps=r["length"]) for r in picked]
@@ -783,12 +245,12 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   if attention is not None:
     mean_heads = out["attn_sum"] / max(out["attn_n"], 1.0)         # [heads, n, n]
     mean = mean_heads.mean(axis=0)
-    names = obs_names(mean.shape[-1])
+    names = media.obs_names(mean.shape[-1])
     received = mean.mean(axis=0)
     order = np.argsort(-received)
     title = (f"{loaded.algo} (step {loaded.step}): MHSA attention over {int(out['attn_n']):,} states "
              f"x {mean_heads.shape[0]} heads, {backend}, {res['policy']} policy")
-    plot_attention(mean, names, attention, title)
+    media.plot_attention(mean, names, attention, title)
     res["attention"] = dict(png=str(attention), states=int(out["attn_n"]), heads=int(mean_heads.shape[0]),
                             top_keys=[[names[i], float(received[i])] for i in order[:5]],
                             received={names[i]: float(received[i]) for i in range(len(names))})
@@ -874,7 +336,7 @@ def main(argv=None) -> int:
                    video=args.video, video_episodes=args.video_episodes,
                    video_size=tuple(args.video_size), thumbnail=args.thumbnail,
                    attention=args.attention, matmul_precision=args.matmul_precision, log=log)
-  except (EvaluationError, checkpoint.CheckpointError, ValueError) as e:
+  except (EvaluationError,) + ERRORS as e:
     print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
           file=sys.stderr)
     return 2

@@ -16,8 +16,9 @@ median 30 steps); over the earlier 0.047 +- 0.005 it flipped 54/64 = 84% (MJX) a
 (plain MuJoCo). Closing at full speed (`rate=None`) flips in ~14 steps instead of ~32 but from
 fewer starts (236/300 = 79% on the earlier distribution).
 
-The functions take a Python int or a traced integer and return a [12] jnp array, so they can run
-eagerly or inside `jax.lax.scan`; broadcast the result for a batch.
+The functions take a Python int or a traced integer and the env (for its action mapping), and
+return a [12] jnp array, so they can run eagerly or inside `jax.lax.scan`; broadcast the result
+for a batch.
 """
 
 from __future__ import annotations
@@ -33,51 +34,43 @@ from mhsa_clppo.envs import hand_cube
 # of hand_cube.ACTUATED_JOINTS (thumb_rot, thumb_flex, index, middle, ring, little).
 INDEX, MIDDLE = 2, 3
 FLIP_FINGERS = (INDEX, MIDDLE)
-FINGER_CURL = 1.62        # rad, the proximal joints' upper limit (xml/hand_cube.xml)
 DEFAULT_RATE = 2.0        # rad/s; slightly more reliable than closing at full speed
 
 
-def flip_action(t, rate: Optional[float] = DEFAULT_RATE, ctrl_dt: float = 0.02,
-                vel_limit: float = 2.0, release_at=None) -> jax.Array:
+def flip_action(t, env: hand_cube.HandCubeFlip, rate: Optional[float] = DEFAULT_RATE,
+                release_at=None) -> jax.Array:
   """The scripted flip's action at control step t (0-based): curl index + middle, rest open.
 
+  env: the env whose action mapping the action is for (its joint ranges, vel_limit, ctrl_dt).
   rate: finger closing speed in rad/s (the position target ramps by rate * ctrl_dt a step and the
-    velocity target is rate); None closes at full speed (target 1.62 rad, velocity +vel_limit).
-  ctrl_dt, vel_limit: the env's (config.ctrl_dt, config.vel_limit), to map rad and rad/s to [-1, 1].
+    velocity target is rate); None closes at full speed (target = the joints' upper limit,
+    velocity +vel_limit).
   release_at: from this step on, open the fingers again at full speed (the flipped cube then lies
     on the palm, clear of the fingers, face E up); None never releases.
   """
+  idx = jnp.array(FLIP_FINGERS)
+  curl = jnp.asarray(env.jnt_hi[idx], jnp.float32)
+  lo = jnp.asarray(env.jnt_lo[idx], jnp.float32)
+  vmax = jnp.asarray(env.vel_limit[idx], jnp.float32)
   t = jnp.asarray(t, jnp.float32)
   if rate is None:
-    q_tgt, v_tgt = jnp.asarray(FINGER_CURL), jnp.asarray(vel_limit)
+    q_tgt, v_tgt = curl, vmax
   else:
-    q_tgt = jnp.minimum(FINGER_CURL, rate * ctrl_dt * (t + 1.0))
-    v_tgt = jnp.where(q_tgt < FINGER_CURL, rate, 0.0)
+    q_tgt = jnp.minimum(curl, lo + rate * env.dt * (t + 1.0))
+    v_tgt = jnp.where(q_tgt < curl, rate, 0.0)
   if release_at is not None:
     released = t >= release_at
-    q_tgt = jnp.where(released, 0.0, q_tgt)
-    v_tgt = jnp.where(released, -vel_limit, v_tgt)
-  a_pos = 2.0 * q_tgt / FINGER_CURL - 1.0   # finger ranges are [0, 1.62]
-  a_vel = jnp.clip(v_tgt / vel_limit, -1.0, 1.0)
-  action = jnp.concatenate([-jnp.ones(6), jnp.zeros(6)])  # all joints at 0 (open), velocity 0
-  idx = jnp.array(FLIP_FINGERS)
+    q_tgt = jnp.where(released, lo, q_tgt)
+    v_tgt = jnp.where(released, -vmax, v_tgt)
+  a_pos = 2.0 * (q_tgt - lo) / (curl - lo) - 1.0
+  a_vel = jnp.clip(v_tgt / vmax, -1.0, 1.0)
+  action = jnp.concatenate([-jnp.ones(6), jnp.zeros(6)])  # all joints at their lower limit
   return action.at[idx].set(a_pos).at[idx + 6].set(a_vel)
 
 
-def hold_action(q: jax.Array, jnt_lo=None, jnt_hi=None) -> jax.Array:
-  """Action [..., 12] that holds the 6 actuated joints at positions q [..., 6] (velocity 0).
-
-  jnt_lo, jnt_hi: the actuated joints' ranges (default: the XML's, as used by the env).
-  """
-  if jnt_lo is None or jnt_hi is None:
-    jnt_lo, jnt_hi = joint_ranges()
-  a_pos = 2.0 * (q - jnt_lo) / (jnt_hi - jnt_lo) - 1.0
+def hold_action(q: jax.Array, env: hand_cube.HandCubeFlip) -> jax.Array:
+  """Action [..., 12] that holds the 6 actuated joints at positions q [..., 6] (velocity 0):
+  the inverse of the env's position mapping."""
+  lo, hi = jnp.asarray(env.jnt_lo, jnp.float32), jnp.asarray(env.jnt_hi, jnp.float32)
+  a_pos = 2.0 * (q - lo) / (hi - lo) - 1.0
   return jnp.concatenate([jnp.clip(a_pos, -1.0, 1.0), jnp.zeros_like(a_pos)], axis=-1)
-
-
-def joint_ranges():
-  """(lo, hi) [6] of the actuated joints, read from the XML the env uses."""
-  import mujoco  # pylint: disable=import-outside-toplevel
-  m = mujoco.MjModel.from_xml_path(str(hand_cube.XML_PATH))
-  rng = jnp.array([m.jnt_range[m.joint(j).id] for j in hand_cube.ACTUATED_JOINTS])
-  return rng[:, 0], rng[:, 1]

@@ -35,7 +35,7 @@ ORDER = ["ddpg", "ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo"]
 def cmd_run(args) -> int:
   os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
   import jax
-  from mhsa_clppo import utils
+  from mhsa_clppo import config as config_lib, training, utils
   from mhsa_clppo import evaluate as ev
   from mhsa_clppo.plotting import read_jsonl
   from mhsa_clppo.training import run
@@ -46,16 +46,14 @@ def cmd_run(args) -> int:
   results = pathlib.Path(args.results)
   results.mkdir(parents=True, exist_ok=True)
   for algo in args.algos:
-    cfg = run.default_config(algo)
-    for k, v in defaults.items():
-      if k in cfg:
-        cfg[k] = v
-    cfg.num_envs = args.num_envs or cfg.num_envs
-    cfg.total_steps = args.total_steps
-    cfg.seed = args.seed
-    for item in args.set or []:
-      k, v = item.split("=", 1)
-      cfg[k] = train_cli.parse_value(v)
+    cfg = training.default_config(algo, args.env)
+    over = {k: v for k, v in defaults.items() if k in cfg}
+    over.update(total_steps=args.total_steps, seed=args.seed)
+    if args.num_envs:
+      over["num_envs"] = args.num_envs
+    over.update(config_lib.parse_sets(args.set, "--set"))
+    over.update({f"env.{k}": v for k, v in config_lib.parse_sets(args.env_set, "--env-set").items()})
+    cfg = config_lib.apply_overrides(cfg, over, what="trainer config")
     out = pathlib.Path(args.out) / algo
     print(f"=== {algo}: {args.seeds} seeds x {cfg.total_steps:,} env steps ===", flush=True)
     t0 = time.time()
@@ -173,8 +171,7 @@ def cmd_report(args) -> int:
 def cmd_export(args) -> int:
   """Slim copy of a run's latest checkpoint for evaluation: the env batch cut to one env."""
   import jax
-  from mhsa_clppo import evaluate as ev
-  from mhsa_clppo.training import checkpoint, run
+  from mhsa_clppo.training import checkpoint, loading, run
 
   if args.best:
     rec = _load(pathlib.Path(args.results)).get(args.best)
@@ -186,12 +183,14 @@ def cmd_export(args) -> int:
     args.run = str(run.seed_dirs(pathlib.Path(args.runs) / args.best, rec["num_seeds"])[k])
     print(f"best {args.best} seed: {rec['seeds'][k]['seed']} "
           f"({rec['seeds'][k]['eval']['success_rate']:.4f} success) in {args.run}")
-  loaded = ev.load(args.run)    # agent rebuilt from the saved config, state restored
+  loaded = loading.load(args.run)    # agent rebuilt from the saved config
+  state = checkpoint.restore(loaded.step_dir, loaded.module.init_state(loaded.agent, jax.random.PRNGKey(0)))
   cut = lambda t: jax.tree.map(lambda x: x[:1], t)
-  slim = loaded.state.replace(env_state=cut(loaded.state.env_state), episode=cut(loaded.state.episode))
+  slim = state.replace(env_state=cut(state.env_state), episode=cut(state.episode))
   cfg = loaded.config
-  slim_cfg = dict(cfg.to_dict(), num_envs=1, num_minibatches=1, env_steps_trained=loaded.env_steps,
-                  trained_num_envs=cfg.get("trained_num_envs", cfg.num_envs))
+  slim_cfg = dict(cfg.to_dict(), num_envs=1, env_steps_trained=loaded.env_steps,
+                  trained_num_envs=cfg.get("trained_num_envs", cfg.num_envs),
+                  **({"num_minibatches": 1} if "num_minibatches" in cfg else {}))
   out = pathlib.Path(args.out)
   mgr = checkpoint.manager(out, max_to_keep=1)
   checkpoint.save(mgr, loaded.step, slim, slim_cfg)
@@ -217,6 +216,9 @@ def main(argv=None) -> int:
   r.add_argument("--out", default="runs/grid")
   r.add_argument("--results", default=str(ROOT / "results" / "grid"))
   r.add_argument("--set", action="append", metavar="KEY=VALUE", help="trainer config override")
+  r.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="env config override by dotted key (= --set env.KEY=VALUE)")
+  r.add_argument("--env", default=None, help="registered env name (default: the benchmark env)")
   g = sub.add_parser("report", help="docs/results.md + docs/results_curves.png from results/grid")
   g.add_argument("--results", default=str(ROOT / "results" / "grid"))
   g.add_argument("--doc", default=str(ROOT / "docs" / "results.md"), help="markdown to write")

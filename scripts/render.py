@@ -47,6 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--mjx", action="store_true",
                  help="simulate with the MJX env (jit compile, ~1 min on CPU) instead of MuJoCo")
   p.add_argument("--no-label", action="store_true", help="no step / delta_align text on frames")
+  p.add_argument("--env", default="UnderactuatedHandCubeFlip", help="registered env name")
   args = p.parse_args(argv)
   args.out = args.out or str(ROOT / "docs" / ("flip_strip.png" if args.flip else "scene.png"))
   args.camera = args.camera or ("closeup" if args.flip else "overview")
@@ -62,44 +63,43 @@ def _setup_gl() -> None:
 
 
 class Sim:
-  """The flip in plain MuJoCo, or through the MJX env, exposing an MjData for the renderer."""
+  """The flip in plain MuJoCo (the env's twin) or through the MJX env, exposing an MjData for
+  the renderer. Both use the env's own actuation (mapping, latency, slew)."""
 
   def __init__(self, args):
     import jax  # pylint: disable=import-outside-toplevel
     import mujoco  # pylint: disable=import-outside-toplevel
     import numpy as np  # pylint: disable=import-outside-toplevel
-    from mhsa_clppo import envs, scripted  # pylint: disable=import-outside-toplevel
-    self.np, self.mujoco = np, mujoco
-    self.env = envs.load("UnderactuatedHandCubeFlip")
+    from mhsa_clppo import envs  # pylint: disable=import-outside-toplevel
+    from mhsa_clppo.envs import hand_cube, hand_cube_mujoco  # pylint: disable=import-outside-toplevel
+    self.np, self.mujoco, self.jax = np, mujoco, jax
+    self.env = envs.load(args.env)
+    self.twin = hand_cube_mujoco.HandCubeMujoco(self.env)
     self.m = self.env.mj_model
     self.d = mujoco.MjData(self.m)
-    self.cube = self.m.body("cube").id
     self.use_mjx = args.mjx
     seed = 0 if (args.mjx and args.seed is None) else args.seed
     if seed is not None:         # the env's own randomised reset (one jit of reset)
       self.state0 = jax.jit(self.env.reset)(jax.random.PRNGKey(seed))
       self.qpos0 = np.asarray(self.state0.pipeline_state.qpos)
       self.ctrl0 = np.asarray(self.state0.pipeline_state.ctrl)
-    else:                        # nominal start: the XML's qpos0, cube at config.init.cube_pos
-      self.qpos0, self.ctrl0 = self.m.qpos0.copy(), np.zeros(self.m.nu)
-      pos = self.env.config.init.cube_pos
-      self.qpos0[-7:] = [pos[0], pos[1], pos[2] + 3e-4, 1, 0, 0, 0]
+    else:                        # nominal start: the middle of the start distribution
+      u = np.r_[np.full(3, 0.5), np.zeros(hand_cube.NUM_START_UNIFORMS - 3)]   # joints at 0
+      self.qpos0, self.ctrl0 = self.env.start_state(u, xp=np)
     if self.use_mjx:
       self.step_fn = jax.jit(self.env.step)
-    c = self.env.config
-    self.n_sub = round(c.ctrl_dt / c.sim_dt)
-    self.lo, self.hi = (np.asarray(r) for r in scripted.joint_ranges())
-    self.vel_limit = c.vel_limit
     self.reset()
 
   def reset(self) -> None:
     if self.use_mjx:
       self.state = self.state0
-    self.d.qpos[:], self.d.qvel[:], self.d.ctrl[:] = self.qpos0, 0.0, self.ctrl0
+    self.ep, _ = self.twin.start(self.qpos0, self.ctrl0)
+    self.d = self.ep.data
     self.mujoco.mj_forward(self.m, self.d)
 
   def align(self) -> float:
-    return 0.5 * (self.d.xmat[self.cube][6] + 1.0)
+    from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
+    return float(hand_cube.delta_align_quat(self.env.cube_quat(self.d.qpos)))
 
   def step(self, action) -> None:
     np = self.np
@@ -108,11 +108,7 @@ class Sim:
       self.d.qpos[:] = np.asarray(self.state.pipeline_state.qpos)
       self.mujoco.mj_forward(self.m, self.d)
       return
-    a = np.clip(np.asarray(action), -1, 1)
-    self.d.ctrl[:6] = self.lo + 0.5 * (a[:6] + 1) * (self.hi - self.lo)
-    self.d.ctrl[6:] = a[6:] * self.vel_limit
-    for _ in range(self.n_sub):
-      self.mujoco.mj_step(self.m, self.d)
+    self.twin.step(self.ep, np.asarray(action))
 
 
 def _label(img, text):
@@ -153,8 +149,7 @@ def main(argv=None) -> int:
     rate = scripted.DEFAULT_RATE if args.rate is None else (args.rate or None)
     c = sim.env.config
     release_at = None
-    act = lambda t: np.asarray(scripted.flip_action(t, rate=rate, ctrl_dt=c.ctrl_dt,
-                                                    vel_limit=c.vel_limit, release_at=release_at))
+    act = lambda t: np.asarray(scripted.flip_action(t, sim.env, rate=rate, release_at=release_at))
     # Simulate once to find the span: until the flip completes (delta_align > 0.99), then open the
     # fingers again for --release steps so that the top face is in view; then take the frames.
     n = args.steps

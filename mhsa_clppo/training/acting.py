@@ -4,8 +4,13 @@ The env is wrapped as Brax does it (VmapWrapper inside EpisodeWrapper), and auto
 here rather than in Brax's AutoResetWrapper: a fresh, re-randomised batch of reset states is
 drawn once per rollout (1/T of the cost of resetting every step) and swapped in where an episode
 ended, info included (Brax's wrapper keeps the old info). The curriculum target is written into
-every env's `info["align_target"]` before each step, so it can change mid-rollout without a
+every env's `info[contract.TARGET]` before each step, so it can change mid-rollout without a
 recompile, and the curriculum sees every episode that finishes, in parallel ones included.
+Everything read from the env is a key of mhsa_clppo.envs.contract.
+
+Policies have one signature, Brax's: policy(obs [B, n_obs], key) -> (action [B, n_act], extras),
+extras a dict of [B] arrays (PPO's stochastic policy puts "log_prob" there; it lands in
+Transition.extras).
 """
 
 from __future__ import annotations
@@ -19,9 +24,10 @@ from brax.envs.base import Env, State
 from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from flax import struct
 
+from mhsa_clppo.envs import contract
 from mhsa_clppo.training import curriculum as cl
 
-FINAL_TARGET = 0.9  # evaluation and the "final" success statistic always use the paper's 0.9
+Policy = Callable[[jax.Array, jax.Array], Tuple[jax.Array, Dict[str, jax.Array]]]
 
 
 def wrap_env(env: Env, episode_length: int) -> Env:
@@ -34,7 +40,7 @@ class Transition:
   """One rollout, time-major: obs [T, B, 27], action [T, B, 12], the rest [T, B]."""
   obs: jax.Array
   action: jax.Array
-  logp: jax.Array
+  extras: Dict[str, jax.Array]  # the policy's extras, e.g. "log_prob" [T, B]
   reward: jax.Array
   done: jax.Array         # termination or time limit: ends the GAE recursion
   termination: jax.Array  # success, drop or blow-up: no bootstrap
@@ -115,8 +121,16 @@ def placeholder_env_batch(env: Env, key: jax.Array, num_envs: int, mesh: Any) ->
 
 
 def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
-  """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics."""
+  """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics.
+
+  Leaves whose leading axis is not the batch are left as they are: MuJoCo Warp's Data holds
+  buffers shared by all worlds (as MuJoCo Playground's auto-reset does).
+  """
+  batch = done.shape[0]
+
   def pick(f, s):
+    if s.ndim == 0 or s.shape[0] != batch:
+      return s
     return jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), f, s)
   return stepped.replace(pipeline_state=jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state),
                          obs=pick(fresh.obs, stepped.obs),
@@ -124,47 +138,45 @@ def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
 
 
 def episode_end_stats(nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, jax.Array]:
-  """Sums over the episodes that ended at this step, for logging."""
+  """Sums over the episodes that ended at this step, for logging (contract keys only)."""
   m = nxt.metrics
-  trunc = nxt.info["truncation"]
-  final_ok = (m["delta_align"] > FINAL_TARGET) & (m["dropped"] == 0) & (m["unstable"] == 0)
-  succ = nxt.info["success"] * done
-  return {
+  succ = m[contract.SUCCESS] * done
+  out = {
       "episodes": done.sum(),
       "return_sum": (ep.ret * done).sum(),
       "length_sum": (ep.length * done).sum(),
       "success": succ.sum(),
       "success_length_sum": (ep.length * succ).sum(),
-      "final_success": (final_ok * done).sum(),
-      "dropped": (m["dropped"] * done).sum(),
-      "unstable": (m["unstable"] * done).sum(),
-      "timeout": (trunc * done).sum(),
+      "final_success": (m[contract.FINAL_SUCCESS] * done).sum(),
+      "timeout": (nxt.info["truncation"] * done).sum(),
   }
+  out.update({k: (m[k] * done).sum() for k in contract.FAILURES})
+  return out
 
 
-def rollout(env: Env, policy: Callable[[jax.Array, jax.Array], Tuple[jax.Array, jax.Array]],
+def rollout(env: Env, policy: Policy,
             env_state: State, reset_state: State, curric: cl.CurriculumState, ep: EpisodeAcc,
             key: jax.Array, unroll_length: int, curriculum_kwargs: Dict,
             ) -> Tuple[State, cl.CurriculumState, EpisodeAcc, Transition, Dict[str, jax.Array]]:
-  """Runs `unroll_length` steps of `policy(obs [B, 27], key) -> (action [B, 12], logp [B])`.
+  """Runs `unroll_length` steps of `policy(obs [B, 27], key) -> (action [B, 12], extras)`.
 
   Returns the env state to continue from, the curriculum and episode accumulators after the
   rollout, the Transition batch [T, B, ...] and metric sums over the rollout.
   """
   def step(carry, key_t):
     env_state, curric, ep = carry
-    action, logp = policy(env_state.obs, key_t)
+    action, extras = policy(env_state.obs, key_t)
     target = jnp.broadcast_to(curric.target, env_state.reward.shape)
-    env_state = env_state.replace(info={**env_state.info, "align_target": target})
+    env_state = env_state.replace(info={**env_state.info, contract.TARGET: target})
     nxt = env.step(env_state, action)
     done = nxt.done
     trunc = nxt.info["truncation"]
     ep = EpisodeAcc(ep.ret + nxt.reward, ep.length + 1.0)
     stats = episode_end_stats(nxt, done, ep)
-    stats.update({k: v.sum() for k, v in nxt.metrics.items() if k.startswith("reward/")})
+    stats.update({k: v.sum() for k, v in nxt.metrics.items() if k.startswith(contract.REWARD_PREFIX)})
     stats["reward_sum"] = nxt.reward.sum()
     curric = cl.update(curric, stats["episodes"], stats["success"], **curriculum_kwargs)
-    tr = Transition(obs=env_state.obs, action=action, logp=logp, reward=nxt.reward, done=done,
+    tr = Transition(obs=env_state.obs, action=action, extras=extras, reward=nxt.reward, done=done,
                     termination=done * (1.0 - trunc), next_obs=nxt.obs)
     ep = EpisodeAcc(ep.ret * (1.0 - done), ep.length * (1.0 - done))
     return (swap_in_resets(nxt, reset_state, done), curric, ep), (tr, stats)
@@ -188,13 +200,13 @@ def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
       "episode_length": sums["length_sum"] / eps,
       "success_rate": sums["success"] / eps,
       "final_success_rate": sums["final_success"] / eps,
-      "drop_rate": sums["dropped"] / eps,
       "timeout_rate": sums["timeout"] / eps,
-      "unstable_episodes": sums["unstable"],
       "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
       "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
   }
-  out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items() if k.startswith("reward/")})
+  out.update({f"{k}_rate": sums[k] / eps for k in contract.FAILURES})
+  out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items()
+              if k.startswith(contract.REWARD_PREFIX)})
   out.update({k: float(np.asarray(v).reshape(-1)[-1]) for k, v in metrics.items()
               if not k.startswith("sum/")})
   return out

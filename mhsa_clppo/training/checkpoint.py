@@ -12,6 +12,8 @@ import pathlib
 from typing import Any, Dict, Optional, Tuple
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -63,6 +65,11 @@ def find_step_dir(path: str | pathlib.Path) -> pathlib.Path:
   steps = sorted((int(d.name), d) for d in root.iterdir()
                  if d.is_dir() and d.name.isdigit() and (d / "state").is_dir())
   if not steps:
+    seeds = sorted(d.name for d in p.glob("seed*") if d.is_dir())
+    if seeds:
+      raise CheckpointError(
+          f"{p} holds a multi-seed run ({', '.join(seeds[:4])}{', ...' if len(seeds) > 4 else ''}): "
+          f"pass one seed's folder, e.g. {p / seeds[0]}")
     raise CheckpointError(f"no checkpoint found in {p} (expected a train.py --out folder)")
   return steps[-1][1]
 
@@ -75,15 +82,73 @@ def read_config(step_dir: pathlib.Path) -> Dict[str, Any]:
     raise CheckpointError(f"unreadable checkpoint config {f}: {e.__class__.__name__}") from None
 
 
-def restore(step_dir: pathlib.Path, template: Any) -> Any:
-  """Restores the state saved in `step_dir` into the structure/shapes of `template`."""
-  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _flat(template))
+def saved_shapes(step_dir: pathlib.Path) -> Optional[Dict[str, Tuple[int, ...]]]:
+  """{name: shape} of the arrays saved in a step folder, or None if the metadata is unreadable."""
   try:
     with ocp.StandardCheckpointer() as ckptr:
-      return _unflat(ckptr.restore(step_dir.resolve() / "state", abstract), template)
+      meta = ckptr.metadata(step_dir.resolve() / "state")
+    meta = getattr(meta, "item_metadata", meta)
+    return {k: tuple(v.shape) for k, v in meta.items()}
+  except Exception:  # pylint: disable=broad-except  (restore() reports unreadable files)
+    return None
+
+
+def _check_shapes(step_dir: pathlib.Path, want: Dict[str, Tuple[int, ...]]) -> None:
+  """One-line error naming the first array whose saved shape differs from what is asked for."""
+  have = saved_shapes(step_dir)
+  if have is None:
+    return
+  order = lambda k: ("_opt" in k or "target" in k, k)   # name a network's own array first
+  groups = {k.split("/")[0] for k in want}   # a partial restore checks only its own groups
+  missing = sorted(set(want) - set(have), key=order)
+  extra = sorted((k for k in set(have) - set(want) if k.split("/")[0] in groups), key=order)
+  differ = sorted((k for k in set(want) & set(have) if want[k] != have[k]), key=order)
+  if not (missing or extra or differ):
+    return
+  if differ:
+    k = differ[0]
+    detail = f"{k} is {have[k]} in the files but {want[k]} in the network the config builds"
+  elif missing:
+    detail = f"{missing[0]} is missing from the files"
+  else:
+    detail = f"the files hold {extra[0]}, which the network the config builds has not"
+  n = len(missing) + len(extra) + len(differ)
+  raise CheckpointError(
+      f"{step_dir}: the saved arrays do not match the network/observation size of its config: "
+      f"{detail}" + (f" ({n - 1} more arrays differ)" if n > 1 else ""))
+
+
+def _check_finite(step_dir: pathlib.Path, state: Any) -> None:
+  """Damaged array files can restore without an error; non-finite or absurd weights catch that."""
+  for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
+    a = np.asarray(leaf)
+    if a.size == 0 or not np.issubdtype(a.dtype, np.floating):
+      continue
+    name = jax.tree_util.keystr(path, simple=True, separator="/")
+    if not np.all(np.isfinite(a)):
+      raise CheckpointError(f"{step_dir}: corrupted checkpoint, {name} holds NaN/Inf")
+    if "params" in name and np.max(np.abs(a)) > 1e6:
+      raise CheckpointError(f"{step_dir}: corrupted checkpoint, {name} holds |x| = {np.max(np.abs(a)):.3g}")
+
+
+def restore(step_dir: pathlib.Path, template: Any) -> Any:
+  """The one restore path (resume and evaluation): the state saved in `step_dir`, in the
+  structure and shapes of `template` (arrays or ShapeDtypeStructs), after checking the saved
+  shapes against it, and with every float array checked finite. Raises CheckpointError."""
+  flat = _flat(template)
+  _check_shapes(step_dir, {k: tuple(v.shape) for k, v in flat.items()})
+  abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, flat)
+  try:
+    with ocp.StandardCheckpointer() as ckptr:
+      state = _unflat(ckptr.restore(step_dir.resolve() / "state", abstract), template)
   except Exception as e:  # orbax raises many types for mismatched or damaged files
     msg = str(e).strip().splitlines()[0] if str(e).strip() else e.__class__.__name__
     raise CheckpointError(f"cannot restore {step_dir}: {msg[:300]}") from None
+  # Zero-size leaves are not saved; the template's stand in for them.
+  state = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct)
+                       else x, state)
+  _check_finite(step_dir, state)
+  return state
 
 
 def latest(run_dir: str | pathlib.Path) -> Optional[Tuple[int, pathlib.Path]]:

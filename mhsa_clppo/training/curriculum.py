@@ -1,8 +1,11 @@
 """The paper's curriculum (section 1.3) as on-device state.
 
 Phases Initial (0), Intermediate (1), Final (2). Targets, with n_epi the episodes completed in
-the current phase and R = ramp_episodes (the paper's 200):
-  Initial 0.7;  Intermediate min(0.8, 0.7 + 0.1 n_epi / R);  Final min(0.9, 0.8 + 0.1 n_epi / R).
+the current phase, R = ramp_episodes (the paper's 200) and F the env's final criterion
+(`env.final_target`, the paper's 0.9):
+  Initial F - 0.2;  Intermediate min(F - 0.1, F - 0.2 + 0.1 n_epi / R);
+  Final min(F, F - 0.1 + 0.1 n_epi / R)
+which for F = 0.9 is the paper's 0.7 / min(0.8, 0.7 + 0.1 n/200) / min(0.9, 0.8 + 0.1 n/200).
 The phase advances when the moving-average success rate (an exponentially weighted mean over
 recent finished episodes, window ~`window` episodes) reaches `advance_threshold` and at least
 `min_phase_episodes` episodes finished in the phase. The paper gives no threshold; ours is in
@@ -28,18 +31,20 @@ class CurriculumState:
   target: jax.Array      # [] float32, current success threshold on delta_align
 
 
-def target_for(phase: jax.Array, n_epi: jax.Array, ramp_episodes: float) -> jax.Array:
+def target_for(phase: jax.Array, n_epi: jax.Array, ramp_episodes: float,
+               final: float) -> jax.Array:
   ramp = 0.1 * n_epi / ramp_episodes
   return jnp.select([phase == 0, phase == 1],
-                    [jnp.asarray(0.7), jnp.minimum(0.8, 0.7 + ramp)],
-                    jnp.minimum(0.9, 0.8 + ramp)).astype(jnp.float32)
+                    [jnp.asarray(final - 0.2), jnp.minimum(final - 0.1, final - 0.2 + ramp)],
+                    jnp.minimum(final, final - 0.1 + ramp)).astype(jnp.float32)
 
 
-def init(enabled: bool) -> CurriculumState:
-  """Curriculum on: start in Initial (0.7). Off: Final phase, fixed 0.9 (the final criterion)."""
+def init(enabled: bool, final: float) -> CurriculumState:
+  """Curriculum on: start in Initial (final - 0.2). Off: Final phase at `final` (the env's
+  final criterion) for good."""
   phase = jnp.asarray(0 if enabled else 2, jnp.int32)
   z = jnp.zeros((), jnp.float32)
-  return CurriculumState(phase, z, z, z, jnp.asarray(0.7 if enabled else 0.9, jnp.float32))
+  return CurriculumState(phase, z, z, z, jnp.asarray(final - 0.2 if enabled else final, jnp.float32))
 
 
 def _rate(num: jax.Array, den: jax.Array) -> jax.Array:
@@ -52,7 +57,7 @@ def success_rate(cs: CurriculumState) -> jax.Array:
 
 def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enabled: bool,
            window: float, advance_threshold: float, min_phase_episodes: float,
-           ramp_episodes: float) -> CurriculumState:
+           ramp_episodes: float, final: float) -> CurriculumState:
   """Fold in one env step's finished episodes (n_done of them, n_success successes)."""
   if not enabled:
     return cs
@@ -65,4 +70,4 @@ def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enab
   phase = jnp.where(advance, cs.phase + 1, cs.phase)
   zero = jnp.zeros_like(num)
   n_epi, num, den = (jnp.where(advance, zero, x) for x in (n_epi, num, den))
-  return CurriculumState(phase, n_epi, num, den, target_for(phase, n_epi, ramp_episodes))
+  return CurriculumState(phase, n_epi, num, den, target_for(phase, n_epi, ramp_episodes, final))

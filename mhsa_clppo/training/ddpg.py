@@ -33,14 +33,19 @@ from mhsa_clppo.training import acting, curriculum as cl, networks, ppo
 summarize = acting.summarize
 
 
-def default_config(algo: str = "ddpg") -> ml_collections.ConfigDict:
+# DDPG has no curriculum: the fixed final criterion (cl.update returns at once when disabled).
+CURRICULUM_OFF = dict(enabled=False, window=1.0, advance_threshold=1.0, min_phase_episodes=0.0,
+                      ramp_episodes=1.0, final=1.0)
+
+
+def default_config(algo: str = "ddpg", env_name: str = envs.DEFAULT_ENV) -> ml_collections.ConfigDict:
   if algo != "ddpg":
     raise ValueError(f"ddpg.default_config got algo {algo!r}")
   c = ml_collections.ConfigDict()
   c.algo = "ddpg"
   c.use_cl = False
-  c.env_name = "UnderactuatedHandCubeFlip"
-  c.env_overrides = ml_collections.ConfigDict()
+  c.env_name = env_name
+  c.env = envs.get_default_config(env_name)
   c.seed = 0
   c.num_envs = 64
   c.unroll_length = 32
@@ -59,9 +64,6 @@ def default_config(algo: str = "ddpg") -> ml_collections.ConfigDict:
   c.updates_per_call = 5
   c.checkpoint_every = 50
   c.num_devices = 1               # >1: shard the env batch over that many local devices
-  # Unused by DDPG but accepted so train.py's device defaults apply uniformly.
-  c.num_minibatches = 1
-  c.num_epochs = 1
   return c
 
 
@@ -131,7 +133,7 @@ DDPGAgent = ppo.Agent
 
 def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> DDPGAgent:
   validate(cfg)
-  base = env if env is not None else envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
+  base = env if env is not None else envs.load(cfg.env_name, config=cfg.env)
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
@@ -153,7 +155,7 @@ def _init_state(agent: DDPGAgent, key: jax.Array) -> DDPGState:
   return acting.place(DDPGState(
       actor_params, critic_params, actor_params, critic_params,
       agent.actor_tx.init(actor_params), agent.critic_tx.init(critic_params),
-      networks.normalizer_init(obs_n), cl.init(False), env_state,
+      networks.normalizer_init(obs_n), cl.init(False, agent.final_target), env_state,
       acting.episode_acc_init(cfg.num_envs), replay, key, jnp.zeros((), jnp.int32)),
       agent.mesh, cfg.num_envs)
 
@@ -167,13 +169,14 @@ def replay_insert(rb: Replay, batch: Dict[str, jax.Array]) -> Replay:
   return rb.replace(pos=(rb.pos + m) % cap, size=jnp.minimum(rb.size + m, cap))
 
 
-def make_policy(agent: DDPGAgent, state: DDPGState, deterministic: bool = True):
-  """fn(obs [B, 27], key) -> action [B, 12]: mu(s), plus exploration noise if not deterministic."""
+def make_policy(agent: DDPGAgent, params, deterministic: bool = False) -> acting.Policy:
+  """policy(obs [B, 27], key) -> (action [B, 12], {}): mu(s), plus Gaussian exploration noise
+  unless deterministic. params: a DDPGState or networks.PolicyParams."""
   def policy(obs, key):
-    a = agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))
+    a = agent.actor.apply(params.actor_params, networks.normalize(params.normalizer, obs))
     if deterministic:
-      return a
-    return jnp.clip(a + agent.cfg.exploration_noise * jax.random.normal(key, a.shape), -1, 1)
+      return a, {}
+    return jnp.clip(a + agent.cfg.exploration_noise * jax.random.normal(key, a.shape), -1, 1), {}
   return policy
 
 
@@ -212,12 +215,9 @@ def update(agent: DDPGAgent, state: DDPGState) -> Tuple[DDPGState, Dict[str, jax
                                        agent.mesh, cfg.num_envs)
   first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
   env_state = acting.swap_in_resets(state.env_state, reset_state, first)
-  explore = make_policy(agent, state, deterministic=False)
-  policy = lambda obs, k: (explore(obs, k), jnp.zeros(obs.shape[:1]))
   env_state, curric, ep, traj, stats = acting.rollout(
-      agent.env, policy, env_state, reset_state, state.curriculum, state.episode, k_roll,
-      cfg.unroll_length, dict(enabled=False, window=1.0, advance_threshold=1.0,
-                              min_phase_episodes=0.0, ramp_episodes=1.0))
+      agent.env, make_policy(agent, state), env_state, reset_state, state.curriculum,
+      state.episode, k_roll, cfg.unroll_length, CURRICULUM_OFF)
   normalizer = networks.normalizer_update(state.normalizer, traj.obs)
   n = agent.steps_per_update
   flat = lambda x: x.reshape((n,) + x.shape[2:])

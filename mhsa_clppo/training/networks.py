@@ -160,3 +160,11 @@ def actor_attention(actor: Actor, params, s_norm: jax.Array) -> jax.Array:
   """Attention weights [..., heads, 27, 27] of an MHSA actor on normalised states s_norm [..., 27]."""
   _, inter = actor.apply(params, s_norm, mutable=["intermediates"])
   return inter["intermediates"]["mhsa"]["attention"][0]
+
+
+@struct.dataclass
+class PolicyParams:
+  """What acting needs and nothing else: actor params and the observation normaliser. The
+  trainers' make_policy takes this or their whole learner state (same two fields)."""
+  actor_params: dict
+  normalizer: NormalizerState

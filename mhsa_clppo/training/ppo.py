@@ -32,16 +32,17 @@ from mhsa_clppo.training import acting, curriculum as cl, losses, networks
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo")
 
 
-def default_config(algo: str = "mhsa-cl-ppo") -> ml_collections.ConfigDict:
-  """Trainer settings; Table 3 of the paper where it gives them."""
+def default_config(algo: str = "mhsa-cl-ppo",
+                   env_name: str = envs.DEFAULT_ENV) -> ml_collections.ConfigDict:
+  """Trainer settings; Table 3 of the paper where it gives them. `env` is the env's whole config."""
   if algo not in ALGOS:
     raise ValueError(f"unknown algo {algo!r}; choose from {', '.join(ALGOS)}")
   c = ml_collections.ConfigDict()
   c.algo = algo
   c.use_mhsa = algo.startswith("mhsa")
   c.use_cl = "cl" in algo
-  c.env_name = "UnderactuatedHandCubeFlip"
-  c.env_overrides = ml_collections.ConfigDict()   # dotted env-config overrides
+  c.env_name = env_name
+  c.env = envs.get_default_config(env_name)
   c.seed = 0
   c.num_envs = 64
   c.unroll_length = 32
@@ -123,14 +124,19 @@ class Agent:
     c = self.cfg.curriculum
     return dict(enabled=bool(self.cfg.use_cl), window=c.window,
                 advance_threshold=c.advance_threshold,
-                min_phase_episodes=c.min_phase_episodes, ramp_episodes=c.ramp_episodes)
+                min_phase_episodes=c.min_phase_episodes, ramp_episodes=c.ramp_episodes,
+                final=self.final_target)
+
+  @property
+  def final_target(self) -> float:
+    return float(self.env.final_target)
 
 
 def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> Agent:
   """Builds the env (from the registry unless given), networks and optimisers."""
   validate(cfg)
-  base = env if env is not None else envs.load(cfg.env_name, config_overrides=cfg.env_overrides.to_dict())
-  episode_length = base.config.episode_length if hasattr(base, "config") else 100
+  base = env if env is not None else envs.load(cfg.env_name, config=cfg.env)
+  episode_length = base.config.episode_length
   actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std)
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
@@ -152,29 +158,25 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
   return acting.place(LearnerState(
       actor_params=actor_params, critic_params=critic_params,
       actor_opt=agent.actor_tx.init(actor_params), critic_opt=agent.critic_tx.init(critic_params),
-      normalizer=networks.normalizer_init(obs_size), curriculum=cl.init(bool(cfg.use_cl)),
+      normalizer=networks.normalizer_init(obs_size),
+      curriculum=cl.init(bool(cfg.use_cl), agent.final_target),
       env_state=env_state, episode=acting.episode_acc_init(cfg.num_envs), rng=key,
       update=jnp.zeros((), jnp.int32)), agent.mesh, cfg.num_envs)
 
 
-def policy_sample(agent: Agent, actor_params, normalizer, obs, key):
-  """Stochastic action a = mu + sigma * xi and its log-probability. obs [B, 27]."""
-  mean, std = agent.actor.apply(actor_params, networks.normalize(normalizer, obs))
-  action = mean + std * jax.random.normal(key, mean.shape)
-  return action, networks.gaussian_log_prob(action, mean, std)
+def make_policy(agent: Agent, params, deterministic: bool = False) -> acting.Policy:
+  """policy(obs [B, 27], key) -> (action [B, 12], extras) of `params` (a LearnerState or a
+  networks.PolicyParams: anything with actor_params and normalizer).
 
-
-def make_policy(agent: Agent, state: LearnerState, deterministic: bool = True):
-  """The acting policy of a learner state, for evaluation: fn(obs [B, 27], key) -> action [B, 12].
-
-  Deterministic: the Gaussian's mean; otherwise a sample mean + std * xi (key used only then).
-  Works inside jit with a traced `state`. Every trainer module provides one of these
-  (evaluate.py calls `trainer_module(algo).make_policy`).
+  Stochastic: a = mu + sigma * xi, extras {"log_prob": [B]}; deterministic: the Gaussian's
+  mean, extras {} (key unused). Works inside jit with traced params.
   """
   def policy(obs, key):
-    if not deterministic:
-      return policy_sample(agent, state.actor_params, state.normalizer, obs, key)[0]
-    return agent.actor.apply(state.actor_params, networks.normalize(state.normalizer, obs))[0]
+    mean, std = agent.actor.apply(params.actor_params, networks.normalize(params.normalizer, obs))
+    if deterministic:
+      return mean, {}
+    action = mean + std * jax.random.normal(key, mean.shape)
+    return action, {"log_prob": networks.gaussian_log_prob(action, mean, std)}
   return policy
 
 
@@ -230,7 +232,7 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   key, k_roll, k_reset, k_sgd = jax.random.split(state.rng, 4)
   reset_state = acting.constrain_batch(agent.env.reset(jax.random.split(k_reset, cfg.num_envs)),
                                        agent.mesh, cfg.num_envs)
-  policy = functools.partial(policy_sample, agent, state.actor_params, state.normalizer)
+  policy = make_policy(agent, state)
   first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
   env_state = acting.swap_in_resets(state.env_state, reset_state, first)
   env_state, curric, ep, traj, stats = acting.rollout(
@@ -245,7 +247,8 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
                                 traj.termination, traj.done, cfg.gamma, cfg.gae_lambda)
 
   n = agent.steps_per_update
-  data = {"obs": obs, "action": traj.action, "logp": traj.logp, "adv": adv, "ret": ret}
+  data = {"obs": obs, "action": traj.action, "logp": traj.extras["log_prob"], "adv": adv,
+          "ret": ret}
   data = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), data)
 
   carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import ml_collections
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import acting, checkpoint, curriculum as cl
+from mhsa_clppo.training import acting, checkpoint, curriculum as cl, trainer_module
 
 # Config keys that may differ between a run and its resumption; all others must match.
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices")
@@ -26,19 +26,6 @@ RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_de
 
 class ConfigMismatch(Exception):
   pass
-
-
-def trainer_module(algo: str):
-  """The trainer module for an algo name (ppo.py for the PPO family, ddpg.py for DDPG)."""
-  if algo == "ddpg":
-    from mhsa_clppo.training import ddpg
-    return ddpg
-  from mhsa_clppo.training import ppo
-  return ppo
-
-
-def default_config(algo: str) -> ml_collections.ConfigDict:
-  return trainer_module(algo).default_config(algo)
 
 
 def seed_dirs(out: pathlib.Path, num_seeds: int) -> List[pathlib.Path]:
@@ -86,7 +73,7 @@ def format_line(row: Dict[str, Any], total_updates: int) -> str:
   return (f"update {row['update']:>5}/{total_updates} | steps {row['env_steps']:>11,} | "
           f"{row['steps_per_second']:>9,.0f} sps | ep_reward {row['episode_reward']:7.2f} | "
           f"success {row['success_rate']:.3f} (final {row['final_success_rate']:.3f}) | "
-          f"drop {row['drop_rate']:.3f} | {phase} target {row['align_target']:.3f}")
+          f"drop {row['dropped_rate']:.3f} | {phase} target {row['align_target']:.3f}")
 
 
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
@@ -107,7 +94,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   # Seed k of a vmapped group is exactly the run `--seed cfg.seed + k`.
   seeds = [cfg.seed + k for k in range(num_seeds)]
   seed_cfgs = [dict(cfg_dict, seed=s) for s in seeds]
-  if resume and checkpoint.latest(dirs[0]) is not None:
+  if resume and checkpoint.latest(dirs[0]) is None:
+    raise checkpoint.CheckpointError(f"--resume: no checkpoint to resume in {dirs[0]} "
+                                     f"(drop --resume to start a fresh run there)")
+  if resume:
     states = []
     template = mod.init_state(agent, jax.random.PRNGKey(0))
     for d in dirs:

@@ -1,0 +1,91 @@
+"""The one path for config overrides: dotted keys, type checks, unknown-key errors.
+
+Trainer configs and env configs are `ml_collections.ConfigDict`s; the trainer's holds the env's
+whole config under `env`, so `--env-set init.cube_yaw_noise=0.1` is the same override as
+`--set env.init.cube_yaw_noise=0.1`. Every caller (train.py, envs.load, scripts/grid.py, the
+checkpoint loader) goes through `apply_overrides`, so a typo or a wrong type is one clear
+`ConfigError` everywhere.
+"""
+
+from __future__ import annotations
+
+import ast
+import difflib
+from typing import Any, Iterable, Mapping, Optional
+
+import ml_collections
+
+
+class ConfigError(ValueError):
+  """A bad override (unknown key, wrong type, bad KEY=VALUE text), with a one-line message."""
+
+
+def parse_value(text: str) -> Any:
+  """'1e-4' -> 1e-4, '(0.1, 0.2)' -> (0.1, 0.2), 'True' -> True, anything else -> the string."""
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def parse_sets(items: Optional[Iterable[str]], flag: str = "--set") -> dict:
+  """['a.b=1', 'c=x'] -> {'a.b': 1, 'c': 'x'}."""
+  out = {}
+  for item in items or []:
+    if "=" not in item:
+      raise ConfigError(f"{flag} expects KEY=VALUE, got {item!r}")
+    k, v = item.split("=", 1)
+    if not k.strip():
+      raise ConfigError(f"{flag} expects KEY=VALUE, got {item!r}")
+    out[k.strip()] = parse_value(v.strip())
+  return out
+
+
+def _coerce(key: str, old: Any, value: Any) -> Any:
+  """`value` in the type of the field it replaces (ints widen to floats), or ConfigError."""
+  if isinstance(old, bool) or isinstance(value, bool):
+    if isinstance(old, bool) and isinstance(value, bool):
+      return value
+  elif isinstance(old, float) and isinstance(value, (int, float)):
+    return float(value)
+  elif isinstance(old, int) and isinstance(value, int):
+    return value
+  elif isinstance(old, str) and isinstance(value, str):
+    return value
+  elif isinstance(old, (tuple, list)) and isinstance(value, (tuple, list)):
+    if len(value) != len(old):
+      raise ConfigError(f"{key} takes {len(old)} values like {tuple(old)}, got {tuple(value)}")
+    return type(old)(_coerce(f"{key}[{i}]", o, v) for i, (o, v) in enumerate(zip(old, value)))
+  elif old is None:
+    return value
+  raise ConfigError(f"{key} must be {type(old).__name__} like {old!r}, got {value!r}")
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Optional[Mapping[str, Any]],
+                    what: str = "config") -> ml_collections.ConfigDict:
+  """A copy of `config` with dotted-key overrides, e.g. {"env.init.cube_yaw_noise": 0.1}.
+
+  Unknown keys and values of the wrong type raise ConfigError naming the key (and the nearest
+  known key, for typos). A whole sub-config may be replaced by a mapping of its keys.
+  """
+  config = ml_collections.ConfigDict(config.to_dict())
+  for key, value in (overrides or {}).items():
+    node, parts = config, str(key).split(".")
+    for depth, part in enumerate(parts):
+      if not isinstance(node, ml_collections.ConfigDict) or part not in node:
+        known = list(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+        near = difflib.get_close_matches(part, known, n=1)
+        where = ".".join(parts[:depth]) or what
+        hint = f" (did you mean {'.'.join(parts[:depth] + near)!r}?)" if near else ""
+        raise ConfigError(f"unknown {what} key {key!r}: {where} has no {part!r}{hint}")
+      if depth < len(parts) - 1:
+        node = node[part]
+    last = parts[-1]
+    if isinstance(node[last], ml_collections.ConfigDict):
+      if not isinstance(value, Mapping):
+        raise ConfigError(f"{what} key {key!r} is a group of settings; give one of its keys "
+                          f"({', '.join(node[last].keys())})")
+      node[last] = apply_overrides(node[last], value, what=f"{what} {key}")
+    else:
+      node[last] = _coerce(key, node[last], value)
+  return config

@@ -1,0 +1,275 @@
+"""Episode runners for evaluation: batched MJX on the device, and plain MuJoCo on the CPU.
+
+Both run N fresh episodes of a `loading.Loaded` policy with the env's final criterion and return
+per-episode arrays (index, outcome, length, return, final/max delta_align), a few recorded
+trajectories for video, and optionally the summed MHSA attention. Episode i's start state and
+action noise depend only on (seed, i), so the same seed gives the same numbers, --num-envs changes
+them at most through float rounding of batched maths, and the two backends start episode i from
+the same state.
+
+mjx: num_envs slots batched on the device (jit(vmap) env inside a lax.while_loop over the steps;
+a slot whose episode ends starts the next episode index, CHUNK_ROUNDS x num_envs episodes per
+device call). mujoco: the env's plain-MuJoCo twin (envs/hand_cube_mujoco.py), float64, a few
+episodes at a time in a Python loop: a cross-check of the MJX physics that does not scale.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable, Dict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mhsa_clppo.envs import contract, hand_cube
+from mhsa_clppo.training import acting
+from mhsa_clppo.training.loading import Loaded
+
+# Episode outcomes, per episode.
+TIMEOUT, SUCCESS, DROPPED, UNSTABLE = 0, 1, 2, 3
+OUTCOME_NAMES = {TIMEOUT: "timeout", SUCCESS: "success", DROPPED: "dropped", UNSTABLE: "unstable"}
+RECORD_EPISODES = 4  # MJX: the first episodes of every chunk keep their qpos trajectory (--video)
+CHUNK_ROUNDS = 8     # MJX: one device call runs 8 x num_envs episodes (slots refill)
+
+
+class RunnerError(Exception):
+  """An episode runner that cannot run this checkpoint (one-line message)."""
+
+
+def outcome_code(success, dropped, unstable, xp=jnp):
+  """Per-episode outcome code from the step's flags (success first, then drop, blow-up)."""
+  return xp.where(success > 0, SUCCESS, xp.where(dropped > 0, DROPPED,
+                  xp.where(unstable > 0, UNSTABLE, TIMEOUT)))
+
+
+def episode_keys(root: jax.Array, idx: jax.Array):
+  """Per-episode reset and action keys, from (seed key, episode index) only."""
+  k_reset, k_act = jax.random.split(root)
+  fold = jax.vmap(jax.random.fold_in, (None, 0))
+  return fold(k_reset, idx), fold(k_act, idx)
+
+
+def actions(loaded: Loaded, deterministic: bool, params, obs, act_keys, t):
+  """The policy per episode, with a key from (episode key, step t of that episode [B] or [])
+  each, so that actions don't depend on the batch. obs [B, n] -> actions [B, A]."""
+  policy = loaded.module.make_policy(loaded.agent, params, deterministic)
+  t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), act_keys.shape[:1])
+  keys = jax.vmap(jax.random.fold_in)(act_keys, t)
+  return jax.vmap(lambda o, k: policy(o[None], k)[0][0])(obs, keys)
+
+
+def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_attention: bool):
+  """jit(fn(state, root_key, e0, n_total)): runs episodes e0 .. min(e0 + C, n_total) - 1 to the end.
+
+  C = CHUNK_ROUNDS * num_envs episodes per call (static, so n_total does not recompile). The
+  num_envs slots start with the first episodes; a slot whose episode ends takes the next index
+  (reset with that episode's own key) until the chunk's episodes are all started, so slots idle
+  only in the chunk's last episode length. Per-episode results come back in episode order [C].
+  """
+  env = acting.wrap_env(loaded.env, loaded.episode_length)
+  B, C = num_envs, CHUNK_ROUNDS * num_envs
+  R = min(RECORD_EPISODES, C)
+  L = loaded.episode_length
+  n_obs = loaded.env.observation_size
+
+  target = jnp.full((B,), loaded.env.final_target, jnp.float32)
+  attention = loaded.attention_fn() if with_attention else None
+
+  def chunk_fn(params, root, e0, n_total):
+    end = jnp.minimum(e0 + C, n_total)
+    attn = None if attention is None else (lambda obs: attention(params, obs))
+
+    def fresh(idx):
+      s = env.reset(episode_keys(root, idx)[0])
+      return s.replace(info={**s.info, contract.TARGET: target})
+
+    idx = e0 + jnp.arange(B, dtype=jnp.int32)
+    s = fresh(idx)
+    heads = jax.eval_shape(attn, s.obs).shape[1] if attn is not None else 1
+    nq = s.pipeline_state.qpos.shape[-1]
+    local = idx - e0
+    rec_q = jnp.zeros((L + 1, R, nq)).at[0, local].set(s.pipeline_state.qpos, mode="drop")
+    rec_a = jnp.zeros((L + 1, R)).at[0, local].set(s.metrics["delta_align"], mode="drop")
+    zeros = jnp.zeros((B,))
+    slot = dict(idx=idx, active=idx < end, len=jnp.zeros((B,), jnp.int32), ret=zeros,
+                max_align=s.metrics["delta_align"])
+    out = dict(outcome=jnp.full((C,), -1, jnp.int32), length=jnp.zeros((C,), jnp.int32),
+               ret=jnp.zeros((C,)), final_align=jnp.zeros((C,)), max_align=jnp.zeros((C,)),
+               rec_qpos=rec_q, rec_align=rec_a, attn_sum=jnp.zeros((heads, n_obs, n_obs)),
+               attn_n=jnp.zeros(()))
+
+    def body(carry):
+      t, s, slot, nxt_idx, out = carry
+      slot, out = dict(slot), dict(out)
+      active = slot["active"]
+      if attn is not None:
+        w = active.astype(jnp.float32)
+        out["attn_sum"] = out["attn_sum"] + jnp.einsum("b,bhqk->hqk", w, attn(s.obs))
+        out["attn_n"] = out["attn_n"] + w.sum()
+      act_keys = episode_keys(root, slot["idx"])[1]
+      stepped = env.step(s, actions(loaded, deterministic, params, s.obs, act_keys, slot["len"]))
+      m, align = stepped.metrics, stepped.metrics["delta_align"]
+      done = active & (stepped.done > 0)
+      slot["len"] = slot["len"] + active
+      slot["ret"] = slot["ret"] + jnp.where(active, stepped.reward, 0.0)
+      slot["max_align"] = jnp.where(active, jnp.maximum(slot["max_align"], align), slot["max_align"])
+      local = slot["idx"] - e0
+      rec = jnp.where(active & (local < R), local, R)          # R: out of range, dropped
+      out["rec_qpos"] = out["rec_qpos"].at[slot["len"], rec].set(stepped.pipeline_state.qpos, mode="drop")
+      out["rec_align"] = out["rec_align"].at[slot["len"], rec].set(align, mode="drop")
+      code = outcome_code(m[contract.SUCCESS], m["dropped"], m["unstable"])
+      at = jnp.where(done, local, C)
+      for k, v in (("outcome", code), ("length", slot["len"]), ("ret", slot["ret"]),
+                   ("final_align", align), ("max_align", slot["max_align"])):
+        out[k] = out[k].at[at].set(v, mode="drop")
+      # Refill: the slots whose episode ended take the next episode indices, in slot order.
+      new_idx = nxt_idx + jnp.cumsum(done, dtype=jnp.int32) - 1
+      take = done & (new_idx < end)
+      new = fresh(jnp.where(take, new_idx, 0))
+      s = acting.swap_in_resets(stepped, new, take)
+      s = s.replace(info={**s.info, contract.TARGET: target})
+      slot["idx"] = jnp.where(take, new_idx, slot["idx"])
+      slot["active"] = (active & ~done) | take
+      slot["len"] = jnp.where(take, 0, slot["len"])
+      slot["ret"] = jnp.where(take, 0.0, slot["ret"])
+      slot["max_align"] = jnp.where(take, new.metrics["delta_align"], slot["max_align"])
+      local = jnp.where(take, new_idx - e0, R)
+      out["rec_qpos"] = out["rec_qpos"].at[0, local].set(new.pipeline_state.qpos, mode="drop")
+      out["rec_align"] = out["rec_align"].at[0, local].set(new.metrics["delta_align"], mode="drop")
+      return t + 1, s, slot, nxt_idx + jnp.sum(done, dtype=jnp.int32), out
+
+    def cond(carry):
+      t, _, slot, _, _ = carry
+      return jnp.any(slot["active"]) & (t < (CHUNK_ROUNDS + 1) * L)
+
+    t, _, _, _, out = jax.lax.while_loop(
+        cond, body, (jnp.zeros((), jnp.int32), s, slot, e0 + B, out))
+    return dict(out, steps_run=t)
+
+  return jax.jit(chunk_fn)
+
+
+def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
+             with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
+  key = (num_envs, deterministic, with_attention, jax.config.jax_default_matmul_precision)
+  if key not in loaded.cache:
+    loaded.cache[key] = [_mjx_chunk_fn(loaded, *key[:3]), None]
+  entry = loaded.cache[key]
+  root = jax.random.PRNGKey(seed)
+  args = (loaded.params, root, jnp.int32(0), jnp.int32(n))
+  t0 = time.time()
+  if entry[1] is None:
+    entry[1] = entry[0].lower(*args).compile()
+  compiled = entry[1]
+  compile_s = time.time() - t0
+  C = CHUNK_ROUNDS * num_envs
+  chunks = math.ceil(n / C)
+  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
+  records, attn_sum, attn_n, steps = [], None, 0.0, 0
+  t0 = time.time()
+  for c in range(chunks):
+    e0 = c * C
+    o = jax.device_get(compiled(loaded.params, root, jnp.int32(e0), jnp.int32(n)))
+    m = min(C, n - e0)
+    if np.any(o["outcome"][:m] < 0):
+      raise RunnerError("internal: an episode of the chunk did not finish")
+    per["idx"].append(e0 + np.arange(m))
+    for k in ("ret", "length", "outcome", "final_align", "max_align"):
+      per[k].append(o[k][:m])
+    for j in range(min(o["rec_qpos"].shape[1], m)):
+      length = int(o["length"][j])
+      records.append(dict(index=e0 + j, qpos=o["rec_qpos"][:length + 1, j],
+                          align=o["rec_align"][:length + 1, j], length=length,
+                          outcome=int(o["outcome"][j])))
+    if with_attention:
+      attn_sum = o["attn_sum"] if attn_sum is None else attn_sum + o["attn_sum"]
+      attn_n += float(o["attn_n"])
+    steps += int(o["steps_run"])
+    if chunks > 1:
+      log(f"  chunk {c + 1}/{chunks}: {e0 + m:,}/{n:,} episodes, {time.time() - t0:.1f} s")
+  per_ep = {k: np.concatenate(v) for k, v in per.items()}
+  return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
+              compile_s=compile_s, run_s=time.time() - t0, rounds=chunks, loop_steps=steps)
+
+
+def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
+               with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
+  from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
+  if not isinstance(loaded.env, hand_cube.HandCubeFlip):
+    raise RunnerError(f"--backend mujoco supports the hand-cube env only, not {loaded.config.env_name}")
+  sim = hand_cube_mujoco.HandCubeMujoco(loaded.env)
+  length = loaded.episode_length
+  if "mujoco" not in loaded.cache:   # jit compiles lazily
+    attention = loaded.attention_fn()
+    loaded.cache["mujoco"] = dict(
+        reset=jax.jit(jax.vmap(loaded.env.reset)),
+        keys=jax.jit(episode_keys),
+        act={d: jax.jit(lambda p, o, k, t, d=d: actions(loaded, d, p, o, k, t)) for d in (True, False)},
+        attn=None if attention is None else jax.jit(attention))
+  fns = loaded.cache["mujoco"]
+  root = jax.random.PRNGKey(seed)
+  B = num_envs
+  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
+  records, attn_sum, attn_n = [], None, 0.0
+  t0 = time.time()
+  rounds = math.ceil(n / B)
+  for r in range(rounds):
+    idx = r * B + np.arange(B, dtype=np.int32)
+    reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
+    start = fns["reset"](reset_keys)
+    qpos0, ctrl0 = np.asarray(start.pipeline_state.qpos), np.asarray(start.pipeline_state.ctrl)
+    active = idx < n
+    eps, obs = [], np.zeros((B, loaded.env.observation_size))
+    for i in range(B):
+      ep, obs[i] = sim.start(qpos0[i], ctrl0[i])
+      eps.append(ep)
+    ret, steps = np.zeros(B), np.zeros(B, np.int32)
+    outcome = np.full(B, -1, np.int32)
+    final_align = np.asarray(obs[:, 0], np.float64).copy()
+    max_align = final_align.copy()
+    traj = [[eps[i].data.qpos.copy()] for i in range(B)]
+    aligns = [[float(obs[i, 0])] for i in range(B)]
+    for t in range(length):
+      if not active.any():
+        break
+      obs_j = jnp.asarray(obs, jnp.float32)
+      if with_attention:
+        a_t = np.asarray(fns["attn"](loaded.params, obs_j))
+        w = active.astype(np.float64)
+        s_t = np.einsum("b,bhqk->hqk", w, a_t)
+        attn_sum = s_t if attn_sum is None else attn_sum + s_t
+        attn_n += w.sum()
+      act = np.asarray(fns["act"][deterministic](loaded.params, obs_j, act_keys, jnp.int32(t)))
+      flags = {k: np.zeros(B) for k in ("align", "success", "dropped", "unstable")}
+      reward = np.zeros(B)
+      for i in np.flatnonzero(active):
+        obs[i], reward[i], _, f = sim.step(eps[i], act[i])
+        for k in flags:
+          flags[k][i] = f[k]
+        traj[i].append(eps[i].data.qpos.copy())
+        aligns[i].append(f["align"])
+      ret += np.where(active, reward, 0.0)
+      steps += active
+      terminated = (flags["success"] + flags["dropped"] + flags["unstable"]) > 0
+      done = active & (terminated | (t + 1 >= length))
+      code = outcome_code(flags["success"], flags["dropped"], flags["unstable"], xp=np)
+      outcome = np.where(done, code, outcome)
+      final_align = np.where(done, flags["align"], final_align)
+      max_align = np.where(active, np.maximum(max_align, flags["align"]), max_align)
+      active = active & ~done
+    for i in np.flatnonzero(idx < n):
+      per["idx"].append(idx[i])
+      per["ret"].append(ret[i])
+      per["length"].append(steps[i])
+      per["outcome"].append(outcome[i])
+      per["final_align"].append(final_align[i])
+      per["max_align"].append(max_align[i])
+      records.append(dict(index=int(idx[i]), qpos=np.array(traj[i]), align=np.array(aligns[i]),
+                          length=int(steps[i]), outcome=int(outcome[i])))
+    if rounds > 1:
+      log(f"  batch {r + 1}/{rounds}: {min((r + 1) * B, n):,}/{n:,} episodes, {time.time() - t0:.1f} s")
+  per_ep = {k: np.asarray(v) for k, v in per.items()}
+  return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
+              compile_s=0.0, run_s=time.time() - t0, rounds=rounds)

@@ -1,0 +1,120 @@
+"""Rebuild a trained policy from its checkpoint folder: config -> agent -> checked restore.
+
+The saved config alone decides what is built (trainer module, networks, env and its config);
+`checkpoint.restore` is the one restore path, with its shape and finite checks, here and in
+train.py --resume alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Any, Dict, Optional
+
+import jax
+import ml_collections
+
+from mhsa_clppo import config as config_lib, training
+from mhsa_clppo.training import checkpoint, networks
+
+
+# Written by `scripts/grid.py export` beside the trainer settings.
+METADATA_KEYS = ("env_steps_trained", "trained_num_envs")
+# Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
+LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
+
+
+class LoadError(Exception):
+  """A checkpoint whose config cannot be turned back into an agent (one-line message)."""
+
+
+def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
+  """The trainer ConfigDict a run was saved with: its algo's defaults for its env, overridden by
+  every saved value (type-checked). Runs saved before the env config lived under `env` kept
+  only dotted `env_overrides`; those are applied to the env's defaults."""
+  if not isinstance(saved, dict) or "algo" not in saved:
+    raise LoadError("the saved config names no algo")
+  saved = dict(saved)
+  legacy = saved.pop("env_overrides", None)
+  if legacy is not None and "env" not in saved:
+    saved["env"] = {}
+  for k in METADATA_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
+    saved.pop(k, None)
+  try:
+    cfg = training.default_config(saved["algo"], saved.get("env_name"))
+    if legacy:
+      cfg.env = config_lib.apply_overrides(cfg.env, legacy, what="env config")
+    return config_lib.apply_overrides(cfg, _flatten(saved), what="saved config")
+  except (ValueError, KeyError, TypeError) as e:
+    msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+    raise LoadError(f"cannot rebuild the agent from its config: {msg}") from None
+
+
+def _flatten(d: Dict[str, Any], prefix: str = "") -> Dict[str, Any]:
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, dict) and v:
+      out.update(_flatten(v, f"{prefix}{k}."))
+    elif not isinstance(v, dict):
+      out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
+  return out
+
+
+@dataclasses.dataclass
+class Loaded:
+  """A restored checkpoint: what acting needs, rebuilt from the saved config alone."""
+  step_dir: pathlib.Path
+  config: ml_collections.ConfigDict   # the trainer config
+  module: Any                         # the trainer module (ppo.py, ddpg.py)
+  agent: Any
+  params: networks.PolicyParams       # actor params + observation normaliser
+  step: int                           # the checkpoint's step (updates done)
+  env_steps: Optional[int]            # env steps trained
+  cache: Dict = dataclasses.field(default_factory=dict)   # compiled runners, by their settings
+
+  @property
+  def algo(self) -> str:
+    return str(self.config.algo)
+
+  @property
+  def env(self):
+    """The env, unwrapped (the agent's is batched and episode-wrapped)."""
+    return self.agent.env.unwrapped
+
+  @property
+  def episode_length(self) -> int:
+    return int(self.env.config.episode_length)
+
+  def policy(self, deterministic: bool = True):
+    """policy(obs [B, n], key) -> (action [B, A], extras), traced over self.params."""
+    return self.module.make_policy(self.agent, self.params, deterministic)
+
+  def attention_fn(self):
+    """fn(params, obs [B, n]) -> attention [B, heads, n, n], or None without an MHSA layer."""
+    actor = self.agent.actor
+    if not (isinstance(actor, networks.Actor) and actor.use_mhsa):
+      return None
+    return lambda params, obs: networks.actor_attention(
+        actor, params.actor_params, networks.normalize(params.normalizer, obs))
+
+
+def load(path) -> Loaded:
+  """Finds the step folder, rebuilds the agent from its saved config and restores the policy."""
+  step_dir = checkpoint.find_step_dir(path)
+  saved = checkpoint.read_config(step_dir)
+  try:
+    cfg = config_from_saved(saved)
+    module = training.trainer_module(cfg.algo)
+    agent = module.make_agent(cfg)
+  except (LoadError, ValueError, KeyError, TypeError) as e:
+    msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+    raise LoadError(f"{step_dir}: {msg}") from None
+  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  template = jax.eval_shape(lambda k: module.init_state(agent, k), jax.random.PRNGKey(0))
+  template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), template)
+  state = checkpoint.restore(step_dir, template)
+  params = networks.PolicyParams(state.actor_params, state.normalizer)
+  step = int(step_dir.name) if step_dir.name.isdigit() else int(state.update)
+  # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
+  env_steps = saved.get("env_steps_trained", int(state.update) * int(agent.steps_per_update))
+  return Loaded(step_dir, cfg, module, agent, params, step, env_steps)
