@@ -206,8 +206,7 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
 
 def _ours_cfg(algo: str, num_envs: int, env_name: str):
   from mhsa_clppo.training import ppo
-  cfg = ppo.default_config(algo)
-  cfg.env_name = env_name
+  cfg = ppo.default_config(algo, env_name)
   cfg.num_envs = num_envs
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)

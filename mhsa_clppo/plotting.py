@@ -30,8 +30,9 @@ def learning_curve(rows: Sequence[Dict], out_png: str | pathlib.Path, title: str
   ax1.set_ylabel("average episode reward")
   ax1.grid(alpha=0.3)
   ax2.plot(steps, [r["success_rate"] for r in rows], label="success (current target)")
-  ax2.plot(steps, [r["final_success_rate"] for r in rows], label="success (final 0.9)")
-  ax2.plot(steps, [r["dropped_rate"] for r in rows], label="drop", alpha=0.7)
+  ax2.plot(steps, [r["final_success_rate"] for r in rows], label="success (final criterion)")
+  if rows and "dropped_rate" in rows[0]:
+    ax2.plot(steps, [r["dropped_rate"] for r in rows], label="drop", alpha=0.7)
   ax2.plot(steps, [r["align_target"] for r in rows], "k--", label="curriculum target", alpha=0.6)
   ax2.set_ylim(-0.02, 1.02)
   ax2.set_xlabel("env steps")

@@ -19,7 +19,7 @@ import pytest
 from brax.envs.wrappers import training as brax_training
 
 from mhsa_clppo import envs, scripted
-from mhsa_clppo.envs import hand_cube
+from mhsa_clppo.envs import contract, hand_cube
 
 ENV_NAME = "UnderactuatedHandCubeFlip"
 B = 16                     # batch size of every compiled call below
@@ -56,18 +56,21 @@ def state0(sim):
 
 
 @pytest.fixture(scope="module")
-def joint_range():
+def joint_range(sim):
   """(lo, hi) of the 6 actuated joints, from the XML."""
-  return scripted.joint_ranges()
+  return sim.env.jnt_lo, sim.env.jnt_hi
+
+
+_ENV = envs.load(ENV_NAME)   # for the scripted actions' mapping (no compile)
 
 
 def _hold(state, joint_range):
   """[B, 12] action holding each env's actuated joints where they are (velocity target 0)."""
-  return scripted.hold_action(state.obs[:, 2:8], *joint_range)
+  return scripted.hold_action(state.obs[:, 2:8], _ENV)
 
 
 def _flip(t, rate=scripted.DEFAULT_RATE):
-  return jnp.broadcast_to(scripted.flip_action(t, rate=rate), (B, hand_cube.ACTION_SIZE))
+  return jnp.broadcast_to(scripted.flip_action(t, _ENV, rate=rate), (B, hand_cube.ACTION_SIZE))
 
 
 def _with_qpos(state, env_idx, sl, values):
@@ -77,7 +80,7 @@ def _with_qpos(state, env_idx, sl, values):
 
 
 def _with_target(state, target):
-  return state.replace(info={**state.info, "align_target": target})
+  return state.replace(info={**state.info, contract.TARGET: target})
 
 
 def _check_reward_sum(state):
@@ -130,15 +133,21 @@ def _rot_z(angle):
   return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+def _quat(mat):
+  q = np.zeros(4)
+  mujoco.mju_mat2Quat(q, np.asarray(mat, np.float64).reshape(9))
+  return q
+
+
 def test_delta_align_on_rotation_matrices():
-  da = lambda r: float(hand_cube.delta_align(jnp.asarray(r, jnp.float32)))
+  da = lambda r: float(hand_cube.delta_align_quat(jnp.asarray(_quat(r), jnp.float32)))
   assert da(np.eye(3)) == pytest.approx(0.5, abs=1e-6)             # start: E horizontal
   assert da(_rot_z(0.7)) == pytest.approx(0.5, abs=1e-6)           # yaw keeps E horizontal
   assert da(_rot_y(-np.pi / 2)) == pytest.approx(1.0, abs=1e-6)    # local +x (E) -> world +z
   assert da(_rot_y(np.pi / 2)) == pytest.approx(0.0, abs=1e-6)     # E down
   assert da(_rot_y(-np.pi / 4)) == pytest.approx(0.5 * (np.sin(np.pi / 4) + 1), abs=1e-6)
-  batch = hand_cube.delta_align(jnp.asarray(np.stack([np.eye(3), _rot_y(-np.pi / 2)])))
-  np.testing.assert_allclose(np.asarray(batch), [0.5, 1.0], atol=1e-6)
+  batch = hand_cube.delta_align_quat(np.stack([_quat(np.eye(3)), _quat(_rot_y(-np.pi / 2))]))
+  np.testing.assert_allclose(batch, [0.5, 1.0], atol=1e-6)    # numpy in, numpy out
 
 
 def test_delta_align_from_quaternion_matches_rotation_matrix():
@@ -147,10 +156,10 @@ def test_delta_align_from_quaternion_matches_rotation_matrix():
   mats = np.zeros((32, 9))
   for i, q in enumerate(quats):
     mujoco.mju_quat2Mat(mats[i], q)
+  e_world = mats.reshape(32, 3, 3) @ np.asarray(hand_cube.FACE_E_LOCAL)   # face E's normal
   np.testing.assert_allclose(
       np.asarray(hand_cube.delta_align_quat(jnp.asarray(quats, jnp.float32))),
-      np.asarray(hand_cube.delta_align(jnp.asarray(mats.reshape(32, 3, 3), jnp.float32))),
-      atol=1e-5)
+      0.5 * (e_world[:, 2] + 1.0), atol=1e-5)
   e_up = jnp.array([np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])   # -90 deg about y
   assert float(hand_cube.delta_align_quat(e_up)) == pytest.approx(1.0, abs=1e-6)
   assert float(hand_cube.delta_align_quat(jnp.array([1.0, 0, 0, 0]))) == pytest.approx(0.5)
@@ -167,7 +176,7 @@ def test_delta_align_in_env_at_reset_and_with_face_e_up(sim, state0, joint_range
   assert float(nxt.obs[0, 0]) > 0.99 and float(nxt.metrics["delta_align"][0]) > 0.99
   # The others settle onto fingers flexed up to 0.05 rad at reset: tilted by a degree or two.
   np.testing.assert_allclose(np.asarray(nxt.obs[1:, 0]), 0.5, atol=0.02)
-  assert float(nxt.info["success"][0]) == 1.0 and float(nxt.done[0]) == 1.0
+  assert float(nxt.metrics["success"][0]) == 1.0 and float(nxt.done[0]) == 1.0
 
 
 # --- rewards --------------------------------------------------------------------------------
@@ -209,11 +218,11 @@ def test_drop_ends_the_episode_with_penalty(sim, state0, joint_range):
   nxt = sim.step(state, _hold(state, joint_range))
   _check_reward_sum(nxt)
   for i in (1, 2):
-    assert float(nxt.done[i]) == 1.0 and float(nxt.info["dropped"][i]) == 1.0
+    assert float(nxt.done[i]) == 1.0
     assert float(nxt.metrics["dropped"][i]) == 1.0 and float(nxt.obs[i, 1]) == 1.0
     assert float(nxt.metrics["reward/drop"][i]) == -10.0
     assert float(nxt.reward[i]) <= -10.0 + 0.05 + 1e-3   # drop + (align <= 0.05) + potential ~0
-    assert float(nxt.info["success"][i]) == 0.0
+    assert float(nxt.metrics["success"][i]) == 0.0
   others = np.array([i for i in range(B) if i not in (1, 2)])
   assert not np.asarray(nxt.done)[others].any()
   assert not np.asarray(nxt.obs)[others, 1].any()
@@ -304,7 +313,7 @@ def test_success_threshold_follows_align_target(sim):
     state = sim.step(state, _flip(t, rate=None))
     _check_reward_sum(state)
     align.append(np.asarray(state.obs[:, 0]))
-    success.append(np.asarray(state.info["success"]))
+    success.append(np.asarray(state.metrics["success"]))
     np.testing.assert_allclose(np.asarray(state.metrics["reward/success"]), 70.0 * success[-1])
   align, success = np.stack(align), np.stack(success)
   lo, hi = slice(0, B // 2), slice(B // 2, B)
@@ -324,7 +333,7 @@ def test_changing_align_target_does_not_recompile(sim, state0, joint_range):
   action = _hold(state0, joint_range)
   counts = []
   for value in (0.55, 0.7, 0.9):
-    sim.step(_with_target(state0, jnp.full_like(state0.info["align_target"], value)), action)
+    sim.step(_with_target(state0, jnp.full_like(state0.info[contract.TARGET], value)), action)
     counts.append(sim.traces["step"])
   # One trace in all: these calls and every other test's calls share it.
   assert counts == [1, 1, 1], dict(sim.traces)
@@ -351,7 +360,7 @@ def test_brax_training_wrappers(sim):
     state = step(state, jnp.where(flips, _flip(t, rate=None), open_hand))
     for k in ("truncation", "steps"):
       rec[k].append(np.asarray(state.info[k]))
-    rec["success"].append(np.asarray(state.info["success"]))
+    rec["success"].append(np.asarray(state.metrics["success"]))
     rec["done"].append(np.asarray(state.done))
     rec["potential"].append(np.asarray(state.metrics["reward/potential"]))
     rec["obs"].append(np.asarray(state.obs))
@@ -386,15 +395,17 @@ def test_scripted_actions_map_to_the_intended_targets(sim, joint_range):
   env, (lo, hi) = sim.env, joint_range
   to_q = lambda a: np.asarray(lo) + 0.5 * (np.asarray(a[:6]) + 1) * (np.asarray(hi) - np.asarray(lo))
   q = np.array([0.3, 0.2, 0.5, 1.0, 0.0, 1.62])
-  np.testing.assert_allclose(to_q(scripted.hold_action(jnp.asarray(q), lo, hi)), q, atol=1e-6)
-  full = np.asarray(scripted.flip_action(0, rate=None))
+  np.testing.assert_allclose(to_q(scripted.hold_action(jnp.asarray(q), env)), q, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(env.command(scripted.hold_action(jnp.asarray(q), env)))[:6],
+                             q, atol=1e-6)    # the env's own mapping agrees
+  full = np.asarray(scripted.flip_action(0, env, rate=None))
   np.testing.assert_allclose(to_q(full), [0, 0, 1.62, 1.62, 0, 0], atol=1e-6)
-  np.testing.assert_allclose(full[6:] * env.config.vel_limit, [0, 0, 2, 2, 0, 0])
-  ramp = np.stack([np.asarray(scripted.flip_action(t)) for t in (0, 9, 100)])
+  np.testing.assert_allclose(full[6:] * np.asarray(env.config.vel_limit), [0, 0, 2, 2, 0, 0])
+  ramp = np.stack([np.asarray(scripted.flip_action(t, env)) for t in (0, 9, 100)])
   np.testing.assert_allclose([to_q(a)[2] for a in ramp], [0.04, 0.4, 1.62], atol=1e-5)
-  released = np.asarray(scripted.flip_action(50, release_at=40))
+  released = np.asarray(scripted.flip_action(50, env, release_at=40))
   assert to_q(released)[2] == pytest.approx(0.0) and released[8] == -1.0
-  traced = jax.jit(jax.vmap(scripted.flip_action))(jnp.arange(3))    # works inside jit / scan
+  traced = jax.jit(jax.vmap(lambda t: scripted.flip_action(t, env)))(jnp.arange(3))  # in jit/scan
   assert traced.shape == (3, 12) and np.all(np.abs(np.asarray(traced)) <= 1.0)
 
 
@@ -412,9 +423,9 @@ def test_scripted_flip_succeeds_from_most_starts(sim, joint_range):
       obs = np.asarray(state.obs)
       assert np.isfinite(obs).all() and not np.asarray(state.metrics["unstable"]).any()
       assert (np.abs(obs[:, 14:20]) <= caps + 1e-4).all()
-      now = np.asarray(state.info["success"]) > 0
+      now = np.asarray(state.metrics["success"]) > 0
       first_success = np.where(now & (first_success == 10 ** 6), t, first_success)
-      now = np.asarray(state.info["dropped"]) > 0
+      now = np.asarray(state.metrics["dropped"]) > 0
       first_drop = np.where(now & (first_drop == 10 ** 6), t, first_drop)
     ok.append((first_success < 10 ** 6) & (first_success < first_drop))
     steps.append(first_success)

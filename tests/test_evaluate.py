@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mhsa_clppo import envs, evaluate as ev, mujoco_backend, utils
-from mhsa_clppo.envs import hand_cube
+from mhsa_clppo import envs, evaluate as ev, utils
+from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
 from mhsa_clppo.training import checkpoint, ppo, run
 from tests.toy_env import ToyReach, default_config as toy_config
 
@@ -116,7 +116,7 @@ def test_restores_agent_from_saved_config(loaded, run_dir):
   assert loaded.algo == "mhsa-cl-ppo" and loaded.config.hidden == 32
   assert loaded.step == 1 and loaded.env_steps == 64
   assert loaded.step_dir == checkpoint.find_step_dir(run_dir)
-  restored = loaded.state.actor_params["params"]["fc"]["kernel"]
+  restored = loaded.params.actor_params["params"]["fc"]["kernel"]
   assert restored.shape == (27, 32) and np.all(np.isfinite(restored))
   # The same policy as the trainer's own state at the end of training.
   saved = checkpoint.restore(loaded.step_dir, ppo.init_state(loaded.agent, jax.random.PRNGKey(0)))
@@ -218,25 +218,26 @@ def test_mujoco_backend_obs_match_mjx(mjx_env):
   1e-4 rad, cube 0.4 mm and 0.003 in its quaternion after 5 steps), so the tolerances are a few
   times that, far below what a wrong obs construction or action mapping gives."""
   env, reset, step = mjx_env
-  sim = mujoco_backend.HandCubeMujoco(env.config)
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
   state = reset(jax.random.split(jax.random.PRNGKey(1), 2))
-  d, obs = sim.start(np.asarray(state.pipeline_state.qpos[0]), np.asarray(state.pipeline_state.ctrl[0]))
+  ep, obs = sim.start(np.asarray(state.pipeline_state.qpos[0]), np.asarray(state.pipeline_state.ctrl[0]))
   np.testing.assert_allclose(obs, np.asarray(state.obs[0]), atol=1e-6)
   action = np.array([0.2, 0.4, -0.2, -0.2, -0.3, -0.3, 0.5, 0.5, 0.5, 0.5, 0.0, 0.0])
   tol = [(slice(0, 2), 1e-2), (slice(2, 8), 1e-3), (slice(8, 14), 0.05), (slice(14, 20), 5e-3),
          (slice(20, 23), 1e-3), (slice(23, 27), 1e-2)]   # align+drop, q, qd, tau, cube pos, quat
   for t in range(5):
     state = step(state, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (2, 12)))
-    obs, flags = sim.step(d, action, float(state.info["align_target"][0]))
+    obs, reward, done, flags = sim.step(ep, action, float(state.info["target"][0]))
     mjx_obs = np.asarray(state.obs[0])
-    np.testing.assert_allclose(np.asarray(state.pipeline_state.ctrl[0]), d.ctrl, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.pipeline_state.ctrl[0]), ep.data.ctrl, atol=1e-6)
     for sl, atol in tol:
       np.testing.assert_allclose(obs[sl], mjx_obs[sl], atol=atol, err_msg=f"step {t}, obs[{sl}]")
-    assert obs[0] == pytest.approx(float(mujoco_backend.delta_align_quat(obs[23:27])), abs=1e-9)
+    assert obs[0] == pytest.approx(float(hand_cube.delta_align_quat(obs[23:27])), abs=1e-9)
     assert obs[0] == pytest.approx(float(mjx_obs[0]), abs=1e-2) and flags["align"] == obs[0]
-    assert flags["dropped"] == float(state.info["dropped"][0])
-    assert flags["success"] == float(state.info["success"][0])
-    assert flags["unstable"] == float(state.info["unstable"][0]) == 0.0
+    for k in ("dropped", "success", "unstable"):
+      assert flags[k] == float(state.metrics[k][0]), k
+    assert flags["unstable"] == 0.0 and done == bool(state.done[0])
+    assert reward == pytest.approx(float(state.reward[0]), abs=0.05)
 
 
 def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
@@ -289,6 +290,8 @@ def test_error_network_or_obs_size_mismatch(run_dir, tmp_path, capsys, sentinels
   meta = step / "config" / "metadata"
   cfg = json.loads(meta.read_text())
   cfg[key] = value
+  if key == "env_name":   # a whole other env: its own config too
+    cfg["env"] = envs.get_default_config(value).to_dict()
   meta.write_text(json.dumps(cfg))
   _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), "do not match")
 
@@ -357,12 +360,12 @@ def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):
 
 def test_nan_weights_are_reported(loaded):
   """Damaged array bytes can restore without an orbax error; non-finite weights are caught."""
-  bad = jax.tree.map(lambda x: x, loaded.state)
+  bad = jax.tree.map(lambda x: x, loaded.params)
   kernel = np.array(bad.actor_params["params"]["fc"]["kernel"])
   kernel[3, 4] = np.nan
   bad.actor_params["params"]["fc"]["kernel"] = kernel
   with pytest.raises(checkpoint.CheckpointError, match="actor_params/params/fc/kernel holds NaN"):
-    ev._check_finite(loaded.step_dir, bad)  # pylint: disable=protected-access
+    checkpoint._check_finite(loaded.step_dir, bad)  # pylint: disable=protected-access
 
 
 @pytest.mark.slow

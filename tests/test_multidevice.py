@@ -18,8 +18,8 @@ SCRIPT = textwrap.dedent("""
     assert jax.device_count() == 2, jax.devices()
     out = {}
     for n in (1, 2):
-      c = ppo.default_config("mhsa-cl-ppo")
-      c.update(env_name="ToyReach", num_envs=32, unroll_length=8, num_minibatches=4, num_epochs=2,
+      c = ppo.default_config("mhsa-cl-ppo", "ToyReach")
+      c.update(num_envs=32, unroll_length=8, num_minibatches=4, num_epochs=2,
                lr_actor=3e-3, lr_critic=3e-3, head_dim=4, hidden=32, num_devices=n)
       agent = ppo.make_agent(c, mesh=acting.make_mesh(n))
       st = ppo.init_state(agent, jax.random.PRNGKey(0))

@@ -17,8 +17,7 @@ envs.register("ToyReach", ToyReach, toy_config)
 
 
 def toy_cfg(**kw):
-  c = ppo.default_config("mhsa-cl-ppo")
-  c.env_name = "ToyReach"
+  c = ppo.default_config("mhsa-cl-ppo", "ToyReach")
   c.num_envs = 32
   c.unroll_length = 8
   c.num_minibatches = 4
@@ -159,8 +158,8 @@ def test_normalizer_matches_numpy():
 # --- curriculum --------------------------------------------------------------------------------
 def test_curriculum_targets_and_transitions():
   kw = dict(enabled=True, window=50.0, advance_threshold=0.8, min_phase_episodes=200.0,
-            ramp_episodes=200.0)
-  cs = cl.init(True)
+            ramp_episodes=200.0, final=0.9)
+  cs = cl.init(True, 0.9)
   assert int(cs.phase) == 0 and float(cs.target) == pytest.approx(0.7)
   # 100 episodes at 50% success: no advance.
   for _ in range(10):
@@ -186,16 +185,16 @@ def test_curriculum_targets_and_transitions():
 
 
 def test_curriculum_off_is_final_criterion():
-  cs = cl.init(False)
+  cs = cl.init(False, 0.9)
   cs2 = cl.update(cs, jnp.float32(10), jnp.float32(10), enabled=False, window=10.0,
-                  advance_threshold=0.8, min_phase_episodes=1.0, ramp_episodes=200.0)
+                  advance_threshold=0.8, min_phase_episodes=1.0, ramp_episodes=200.0, final=0.9)
   assert float(cs2.target) == pytest.approx(0.9) and int(cs2.phase) == 2
 
 
 def test_parallel_episodes_all_count():
   kw = dict(enabled=True, window=100.0, advance_threshold=0.99, min_phase_episodes=1e9,
-            ramp_episodes=200.0)
-  a = cl.update(cl.init(True), jnp.float32(64), jnp.float32(16), **kw)
+            ramp_episodes=200.0, final=0.9)
+  a = cl.update(cl.init(True, 0.9), jnp.float32(64), jnp.float32(16), **kw)
   assert float(a.n_epi) == 64 and float(cl.success_rate(a)) == pytest.approx(0.25)
 
 
@@ -234,10 +233,10 @@ def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
   assert step_dir.name == "10" and checkpoint.read_config(step_dir)["env_name"] == "ToyReach"
   restored = checkpoint.restore(step_dir, ppo.init_state(toy_agent, jax.random.PRNGKey(0)))
   obs = jax.random.normal(jax.random.PRNGKey(5), (16, 4))
-  a1 = ppo.policy_sample(toy_agent, state.actor_params, state.normalizer, obs, jax.random.PRNGKey(7))
-  a2 = ppo.policy_sample(toy_agent, restored.actor_params, restored.normalizer, obs,
-                         jax.random.PRNGKey(7))
-  np.testing.assert_array_equal(a1[0], a2[0])
+  a1, e1 = ppo.make_policy(toy_agent, state)(obs, jax.random.PRNGKey(7))
+  a2, e2 = ppo.make_policy(toy_agent, restored)(obs, jax.random.PRNGKey(7))
+  np.testing.assert_array_equal(a1, a2)
+  np.testing.assert_array_equal(e1["log_prob"], e2["log_prob"])
   for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
     np.testing.assert_array_equal(x, y)
 
@@ -287,8 +286,8 @@ def test_bad_config_is_rejected():
 
 def test_ddpg_runs_on_device_and_fills_its_replay_buffer(tmp_path):
   from mhsa_clppo.training import ddpg
-  c = ddpg.default_config()
-  c.update(env_name="ToyReach", num_envs=16, unroll_length=8, learning_starts=64, buffer_size=256,
+  c = ddpg.default_config("ddpg", "ToyReach")
+  c.update(num_envs=16, unroll_length=8, learning_starts=64, buffer_size=256,
            grad_steps=4, batch_size=32, hidden=32, updates_per_call=3, total_steps=16 * 8 * 3,
            checkpoint_every=3)
   res = run.train(c, tmp_path, log=lambda _: None, plot=False)

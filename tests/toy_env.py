@@ -1,15 +1,18 @@
 """A tiny problem with a known answer for the trainer tests: move the action onto a target.
 
 obs = [target (2), zeros (2)], action (2). Reward = -|a - target|^2 + 1 on success; the episode
-terminates with success once |a - target| < 0.15 (and after `episode_length` steps otherwise).
-The optimal policy's mean is the target itself, so a trainer that works must learn mean ~ target.
-It provides the same info/metrics keys as the hand env, so the whole trainer runs on it.
+terminates with success once |a - target| < tolerance (and after `episode_length` steps
+otherwise). The optimal policy's mean is the target itself, so a trainer that works must learn
+mean ~ target. It meets mhsa_clppo.envs.contract with its own rules: success is reaching the
+target (the curriculum's info["target"] is unused), and it has no way to fail early.
 """
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 from brax.envs.base import Env, State
+
+from mhsa_clppo.envs import contract
 
 
 def default_config():
@@ -26,14 +29,16 @@ class ToyReach(Env):
   observation_size = 4
   action_size = 2
   backend = "toy"
+  final_target = 0.9      # unused by its rules; the curriculum's scale only
+  failure_modes = ()
 
   def reset(self, rng):
     rng, k = jax.random.split(rng)
     target = jax.random.uniform(k, (2,), minval=-0.5, maxval=0.5)
     obs = jnp.concatenate([target, jnp.zeros(2)])
     z = jnp.zeros(())
-    info = {"rng": rng, "align_target": jnp.asarray(0.9), "success": z}
-    metrics = {"delta_align": z, "dropped": z, "unstable": z, "reward/dist": z, "reward/success": z}
+    info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target)}
+    metrics = {contract.SUCCESS: z, contract.FINAL_SUCCESS: z, "reward/dist": z, "reward/success": z}
     return State(target, obs, z, z, metrics, info)
 
   def step(self, state, action):
@@ -41,6 +46,6 @@ class ToyReach(Env):
     err = jnp.sum((jnp.clip(action, -1, 1) - target) ** 2)
     success = (jnp.sqrt(err) < self.config.tolerance).astype(jnp.float32)
     reward = -err + success
-    metrics = dict(state.metrics, delta_align=success, **{"reward/dist": -err, "reward/success": success})
-    info = dict(state.info, success=success)
-    return state.replace(reward=reward, done=success, metrics=metrics, info=info)
+    metrics = dict(state.metrics, **{contract.SUCCESS: success, contract.FINAL_SUCCESS: success,
+                                     "reward/dist": -err, "reward/success": success})
+    return state.replace(reward=reward, done=success, metrics=metrics)

@@ -5,6 +5,7 @@ action_size) plus:
 
   config.episode_length   time limit in control steps (applied by Brax's EpisodeWrapper)
   final_target            the task's own success threshold (the paper's final criterion)
+  failure_modes           names of the ways an episode can fail early, e.g. ("dropped",)
 
 and these keys in every State it returns (scalars per env, float32):
 
@@ -12,8 +13,8 @@ and these keys in every State it returns (scalars per env, float32):
                           current target here before each step; reset sets final_target
   metrics[SUCCESS]        1.0 on the step the episode ends successfully against info[TARGET]
   metrics[FINAL_SUCCESS]  1.0 on the step it ends successfully against final_target
-  metrics[FAILURES...]    1.0 on the step it ends by that failure (e.g. a drop); 0 if the task
-                          has none. Logged as rates; episodes ending otherwise are time-outs
+  metrics[<failure mode>] 1.0 on the step it ends by that failure; logged as <mode>_rate.
+                          Episodes that end otherwise are successes or time-outs
   metrics["reward/<term>"] each scaled reward term (they sum to State.reward)
 
 Success and failures must also set State.done. Episodes that neither succeed nor fail end at the
@@ -29,7 +30,6 @@ import jax
 TARGET = "target"
 SUCCESS = "success"
 FINAL_SUCCESS = "final_success"
-FAILURES: Tuple[str, ...] = ("dropped", "unstable")
 REWARD_PREFIX = "reward/"
 
 
@@ -38,6 +38,7 @@ class TaskEnv(Protocol):
   observation_size: int
   action_size: int
   final_target: float
+  failure_modes: Tuple[str, ...]
 
   def reset(self, rng: jax.Array): ...
 
@@ -46,7 +47,7 @@ class TaskEnv(Protocol):
 
 def check(env) -> None:
   """Raises TypeError naming what an env lacks (shapes only: nothing is compiled or run)."""
-  for attr in ("observation_size", "action_size", "final_target", "config"):
+  for attr in ("observation_size", "action_size", "final_target", "failure_modes", "config"):
     if not hasattr(env, attr):
       raise TypeError(f"{type(env).__name__} lacks {attr!r} (mhsa_clppo.envs.contract)")
   if "episode_length" not in env.config:
@@ -54,7 +55,7 @@ def check(env) -> None:
   s0 = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
   s1 = jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((env.action_size,), "float32"))
   for s, where in ((s0, "reset"), (s1, "step")):
-    missing = [k for k in (SUCCESS, FINAL_SUCCESS) + FAILURES if k not in s.metrics]
+    missing = [k for k in (SUCCESS, FINAL_SUCCESS) + tuple(env.failure_modes) if k not in s.metrics]
     missing += [f"info[{TARGET!r}]"] if TARGET not in s.info else []
     if missing:
       raise TypeError(f"{type(env).__name__}.{where} lacks {', '.join(missing)}")

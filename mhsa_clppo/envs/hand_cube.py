@@ -201,6 +201,10 @@ class HandCubeFlip(Env):
     return float(self._config.success_align)
 
   @property
+  def failure_modes(self) -> Tuple[str, ...]:
+    return ("dropped", "unstable")
+
+  @property
   def n_substeps(self) -> int:
     return self._n_substeps
 
@@ -315,7 +319,7 @@ class HandCubeFlip(Env):
     info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, jnp.float32),
             "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE))}
     metrics = {f"reward/{k}": z for k in self._config.reward_config.scales}
-    metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS) + contract.FAILURES},
+    metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS) + self.failure_modes},
                    delta_align=align)
     obs = self.observation(qpos, data.qvel, data.qfrc_actuator, align, z)
     return State(data, obs, z, z, metrics, info)

@@ -137,7 +137,7 @@ def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
                          info=jax.tree.map(pick, fresh.info, stepped.info))
 
 
-def episode_end_stats(nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, jax.Array]:
+def episode_end_stats(env: Env, nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, jax.Array]:
   """Sums over the episodes that ended at this step, for logging (contract keys only)."""
   m = nxt.metrics
   succ = m[contract.SUCCESS] * done
@@ -150,7 +150,7 @@ def episode_end_stats(nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, 
       "final_success": (m[contract.FINAL_SUCCESS] * done).sum(),
       "timeout": (nxt.info["truncation"] * done).sum(),
   }
-  out.update({k: (m[k] * done).sum() for k in contract.FAILURES})
+  out.update({f"fail/{k}": (m[k] * done).sum() for k in env.failure_modes})
   return out
 
 
@@ -172,7 +172,7 @@ def rollout(env: Env, policy: Policy,
     done = nxt.done
     trunc = nxt.info["truncation"]
     ep = EpisodeAcc(ep.ret + nxt.reward, ep.length + 1.0)
-    stats = episode_end_stats(nxt, done, ep)
+    stats = episode_end_stats(env, nxt, done, ep)
     stats.update({k: v.sum() for k, v in nxt.metrics.items() if k.startswith(contract.REWARD_PREFIX)})
     stats["reward_sum"] = nxt.reward.sum()
     curric = cl.update(curric, stats["episodes"], stats["success"], **curriculum_kwargs)
@@ -204,7 +204,7 @@ def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
       "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
       "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
   }
-  out.update({f"{k}_rate": sums[k] / eps for k in contract.FAILURES})
+  out.update({f"{k[5:]}_rate": v / eps for k, v in sums.items() if k.startswith("fail/")})
   out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items()
               if k.startswith(contract.REWARD_PREFIX)})
   out.update({k: float(np.asarray(v).reshape(-1)[-1]) for k, v in metrics.items()

@@ -68,12 +68,18 @@ class _Logger:
       self.tb.flush()
 
 
-def format_line(row: Dict[str, Any], total_updates: int) -> str:
+def format_line(row: Dict[str, Any], total_updates: int, final_target: float) -> str:
+  """One progress line: the final-criterion success first, the curriculum's own beside it."""
   phase = cl.PHASE_NAMES[int(row["phase"])]
+  fails = " | ".join(f"{k[:-5]} {v:.3f}" for k, v in row.items()
+                     if k.endswith("_rate") and k not in ("success_rate", "final_success_rate",
+                                                           "timeout_rate", "cl_success_rate"))
+  curric = ("" if row["align_target"] >= final_target else
+            f" | curriculum {phase}: {row['success_rate']:.3f} at target {row['align_target']:.3f}")
   return (f"update {row['update']:>5}/{total_updates} | steps {row['env_steps']:>11,} | "
           f"{row['steps_per_second']:>9,.0f} sps | ep_reward {row['episode_reward']:7.2f} | "
-          f"success {row['success_rate']:.3f} (final {row['final_success_rate']:.3f}) | "
-          f"drop {row['dropped_rate']:.3f} | {phase} target {row['align_target']:.3f}")
+          f"success {row['final_success_rate']:.3f} (> {final_target:g}){curric}"
+          f"{' | ' + fails if fails else ''}")
 
 
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
@@ -148,7 +154,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
              "wall_s": time.time() - t_start, **mod.summarize(m)}
       rows[k].append(row)
       loggers[k].write(row)
-    log(format_line(rows[0][-1], total_updates))
+    log(format_line(rows[0][-1], total_updates, agent.final_target))
     if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
       for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
         s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
