@@ -73,6 +73,48 @@ def build_parser() -> argparse.ArgumentParser:
   return p
 
 
+def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: int = 1):
+  """(trainer ConfigDict, run folder) from parsed flags: the run's saved settings with --resume,
+  else the algo's defaults for the env and device; then flags, --set and --env-set on top, each
+  through the one override path (unknown keys and wrong types are ValueErrors)."""
+  from mhsa_clppo import config as config_lib, training  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import checkpoint, loading  # pylint: disable=import-outside-toplevel
+  out = args.out or default_out(args.algo or "mhsa-cl-ppo", args.seed or 0, args.resume)
+  if os.path.exists(out) and not os.path.isdir(out):
+    raise ValueError(f"--out {out} is a file, not a run folder")
+  overrides = {k: getattr(args, flag) for flag, k in FLAG_KEYS.items()
+               if getattr(args, flag) is not None}
+  if args.resume:
+    # The run's own settings, then whatever this command line overrides.
+    first = out if args.num_seeds == 1 else os.path.join(out, "seed0")
+    found = checkpoint.latest(first)
+    if found is None:
+      raise ValueError(f"--resume: no checkpoint to resume in {first} (drop --resume to start "
+                       f"a fresh run)")
+    cfg = loading.config_from_saved(checkpoint.read_config(found[1]))
+    for name, key in (("algo", "algo"), ("env", "env_name")):
+      if getattr(args, name) is not None and getattr(args, name) != cfg[key]:
+        raise ValueError(f"--resume: the run in {out} trains {key}={cfg[key]!r}, not "
+                         f"{getattr(args, name)!r}")
+  else:
+    if checkpoint.latest(out) is not None:
+      raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
+                       f"or choose another --out")
+    cfg = training.default_config(args.algo or "mhsa-cl-ppo", args.env)
+    defaults = GPU_DEFAULTS if backend != "cpu" else CPU_DEFAULTS
+    cfg = config_lib.apply_overrides(cfg, {k: v for k, v in defaults.items() if k in cfg})
+  overrides.update(config_lib.parse_sets(args.set, "--set"))
+  overrides.update({f"env.{k}": v for k, v in config_lib.parse_sets(args.env_set, "--env-set").items()})
+  cfg = config_lib.apply_overrides(cfg, overrides, what="trainer config")
+  # Data parallel over all devices by default (one device: the plain single-device path).
+  cfg.num_devices = args.devices if args.devices is not None else (
+      1 if args.num_seeds > 1 else device_count)
+  # Build the env once here: a bad env setting (a negative range, ...) stops before any output.
+  from mhsa_clppo import envs  # pylint: disable=import-outside-toplevel
+  envs.load(cfg.env_name, config=cfg.env)
+  return cfg, out
+
+
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   if args.algo is not None and args.algo not in ALGOS:
@@ -88,7 +130,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
 
   import jax  # after XLA_FLAGS
-  from mhsa_clppo import config as config_lib, training, utils
+  from mhsa_clppo import utils
   from mhsa_clppo.training import checkpoint, loading, run
 
   if os.environ.get("JAX_COORDINATOR_ADDRESS"):
@@ -99,36 +141,7 @@ def main(argv=None) -> int:
         process_id=int(os.environ["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in os.environ else None)
   utils.enable_compile_cache()
   try:
-    out = args.out or default_out(args.algo or "mhsa-cl-ppo", args.seed or 0, args.resume)
-    if os.path.exists(out) and not os.path.isdir(out):
-      raise ValueError(f"--out {out} is a file, not a run folder")
-    overrides = {k: getattr(args, flag) for flag, k in FLAG_KEYS.items()
-                 if getattr(args, flag) is not None}
-    if args.resume:
-      # The run's own settings, then whatever this command line overrides.
-      first = out if args.num_seeds == 1 else os.path.join(out, "seed0")
-      found = checkpoint.latest(first)
-      if found is None:
-        raise ValueError(f"--resume: no checkpoint to resume in {first} (drop --resume to start "
-                         f"a fresh run)")
-      cfg = loading.config_from_saved(checkpoint.read_config(found[1]))
-      for name, key in (("algo", "algo"), ("env", "env_name")):
-        if getattr(args, name) is not None and getattr(args, name) != cfg[key]:
-          raise ValueError(f"--resume: the run in {out} trains {key}={cfg[key]!r}, not "
-                           f"{getattr(args, name)!r}")
-    else:
-      if checkpoint.latest(out) is not None:
-        raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
-                         f"or choose another --out")
-      cfg = training.default_config(args.algo or "mhsa-cl-ppo", args.env)
-      defaults = GPU_DEFAULTS if jax.default_backend() != "cpu" else CPU_DEFAULTS
-      cfg = config_lib.apply_overrides(cfg, {k: v for k, v in defaults.items() if k in cfg})
-    overrides.update(config_lib.parse_sets(args.set, "--set"))
-    overrides.update({f"env.{k}": v for k, v in config_lib.parse_sets(args.env_set, "--env-set").items()})
-    cfg = config_lib.apply_overrides(cfg, overrides, what="trainer config")
-    # Data parallel over all devices by default (one device: the plain single-device path).
-    cfg.num_devices = args.devices if args.devices is not None else (
-        1 if args.num_seeds > 1 else jax.device_count())
+    cfg, out = make_config(args, jax.default_backend(), jax.device_count())
     result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
   except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
           loading.LoadError) as e:

@@ -1,0 +1,80 @@
+"""train.py's command line: overrides through the one config path, and every bad input gets one
+line on stderr, exit code 2 and no output written (table-driven; nothing here compiles)."""
+
+from __future__ import annotations
+
+import pytest
+
+import train
+from mhsa_clppo import config as config_lib, training
+
+
+def _cfg(argv, tmp_path):
+  args = train.build_parser().parse_args(["--out", str(tmp_path / "run"), *argv])
+  return train.make_config(args)[0]
+
+
+def test_set_and_dotted_env_set_reach_the_config(tmp_path):
+  cfg = _cfg(["--set", "lr_actor=1e-4", "--set", "curriculum.window=50",
+              "--env-set", "init.cube_yaw_noise=0.1", "--set", "env.drop.max_dist=0.08",
+              "--env-set", "init.cube_xy_noise=(0.001, 0.002)", "--num-envs", "8"], tmp_path)
+  assert cfg.lr_actor == 1e-4 and cfg.curriculum.window == 50.0 and cfg.num_envs == 8
+  assert cfg.env.init.cube_yaw_noise == 0.1 and cfg.env.drop.max_dist == 0.08
+  assert tuple(cfg.env.init.cube_xy_noise) == (0.001, 0.002)
+  assert isinstance(cfg.curriculum.window, float)       # int 50 widened to the field's float
+
+
+def test_overrides_are_copies_and_type_checked():
+  base = training.default_config("ppo")
+  out = config_lib.apply_overrides(base, {"env.init.finger_noise": 0.0})
+  assert base.env.init.finger_noise != 0.0 and out.env.init.finger_noise == 0.0
+  with pytest.raises(config_lib.ConfigError, match="did you mean 'lr_actor'"):
+    config_lib.apply_overrides(base, {"lr_actr": 1e-3})
+  with pytest.raises(config_lib.ConfigError, match="group of settings"):
+    config_lib.apply_overrides(base, {"env.init": 3})
+  with pytest.raises(config_lib.ConfigError, match="must be bool"):
+    config_lib.apply_overrides(base, {"use_cl": 1})
+
+
+BAD = [
+    (["--set", "lr_actor=notanumber"], "lr_actor must be float"),
+    (["--set", "nope=1"], "unknown trainer config key 'nope'"),
+    (["--set", "lr_actor"], "--set expects KEY=VALUE"),
+    (["--env-set", "init.cube_yaw_noise=-1"], "init.cube_yaw_noise must be >= 0"),
+    (["--env-set", "init.finger_noise=-0.1"], "init.finger_noise must be >= 0"),
+    (["--env-set", "init.cube_xy_noise=(0.1,)"], "takes 2 values"),
+    (["--env-set", "init.cube_xy_noise=(-0.1, 0.1)"], "init.cube_xy_noise must be >= 0"),
+    (["--env-set", "align_target=0.8"], "unknown trainer config key 'env.align_target'"),
+    (["--env-set", "success_align=1.5"], "success_align must lie in"),
+    (["--env-set", "sim_dt=0.003"], "whole multiple"),
+    (["--env-set", "episode_length=0"], "episode_length must be positive"),
+    (["--env-set", "drop.max_dist=-0.07"], "drop.max_dist must be positive"),
+    (["--env-set", "vel_limit=(1, 1, 1, 1, 1, 0)"], "vel_limit needs 6 positive"),
+    (["--num-envs", "0"], "--num-envs must be positive"),
+    (["--algo", "a2c"], "unknown --algo"),
+    (["--env", "Nope"], "unknown env 'Nope'"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_is_one_line_and_writes_nothing(argv, needle, tmp_path, capsys):
+  out = tmp_path / "run"
+  rc = train.main(["--out", str(out), "--no-plot", *argv])
+  _, err = capsys.readouterr()
+  lines = [l for l in err.splitlines() if l.strip() and "Failed to import warp" not in l]
+  assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+  assert needle in lines[0], lines[0]
+  assert not out.exists()
+
+
+def test_out_that_is_a_file_and_resume_with_nothing(tmp_path, capsys):
+  f = tmp_path / "a_file"
+  f.write_text("keep me")
+  assert train.main(["--out", str(f)]) == 2
+  assert "is a file" in capsys.readouterr().err and f.read_text() == "keep me"
+  (tmp_path / "empty").mkdir()
+  for target in (tmp_path / "empty", tmp_path / "missing"):
+    assert train.main(["--out", str(target), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint to resume" in err and "drop --resume" in err
+  assert not (tmp_path / "missing").exists() and not any((tmp_path / "empty").iterdir())
