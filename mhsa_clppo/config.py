@@ -89,3 +89,15 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Optional[Mappi
     else:
       node[last] = _coerce(key, node[last], value)
   return config
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict:
+  """{"a": {"b": 1}, "c": [1, 2]} -> {"a.b": 1, "c": (1, 2)}: a saved (JSON) config as dotted
+  overrides, so that re-applying it goes through the type checks."""
+  out = {}
+  for k, v in d.items():
+    if isinstance(v, Mapping):
+      out.update(flatten(v, f"{prefix}{k}."))
+    else:
+      out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
+  return out

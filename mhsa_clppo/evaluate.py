@@ -53,7 +53,7 @@ media.setup_gl()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import episodes  # noqa: E402
+from mhsa_clppo import episodes as runners  # noqa: E402
 from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
 from mhsa_clppo.training import checkpoint, loading  # noqa: E402
 from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)
@@ -63,7 +63,7 @@ DEFAULT_EPISODES = {"mjx": 10_000, "mujoco": 200}
 VIDEO_EXTS = (".gif", ".mp4")
 MATMUL_PRECISIONS = ("highest", "default")
 # What stops an evaluation with a one-line message (the CLI prints it and exits 2).
-ERRORS = (checkpoint.CheckpointError, loading.LoadError, episodes.RunnerError, media.RenderError,
+ERRORS = (checkpoint.CheckpointError, loading.LoadError, runners.RunnerError, media.RenderError,
           ValueError)
 
 
@@ -207,7 +207,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     raise EvaluationError(f"the {loaded.algo} policy has no attention (no MHSA layer): --attention "
                           f"needs an MHSA checkpoint (mhsa-ppo, mhsa-cl-ppo)")
   B = int(num_envs) if num_envs is not None else min(default_num_envs(backend), n)
-  runner = episodes.run_mjx if backend == "mjx" else episodes.run_mujoco
+  runner = runners.run_mjx if backend == "mjx" else runners.run_mujoco
   precision = None if matmul_precision == "default" else matmul_precision
   with jax.default_matmul_precision(precision):   # traced (and cached) per precision
     out = runner(loaded, n, int(seed), bool(deterministic), B, attention is not None, log)

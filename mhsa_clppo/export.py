@@ -138,25 +138,19 @@ def check_onnx(path, fn: Callable, normalizer: networks.NormalizerState, n: int 
 # --- from a checkpoint ----------------------------------------------------------------------------
 def load_checkpoint(path):
   """(actor, actor_params, normalizer, metadata) of a train.py checkpoint (run, checkpoints/ or
-  step folder). The one place that knows where checkpoint loading lives."""
+  step folder), restored through the project's one loading path."""
   from mhsa_clppo import evaluate  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.training import checkpoint  # pylint: disable=import-outside-toplevel
-  errors = tuple(getattr(evaluate, "ERRORS", ())) + (
-      getattr(evaluate, "EvaluationError", ValueError), checkpoint.CheckpointError, ValueError)
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
   try:
-    loaded = evaluate.load(path)
-  except errors as e:
+    loaded = loading.load(path)
+  except evaluate.ERRORS as e:
     raise ExportError(str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__) from None
-  state, agent = loaded.state, loaded.agent
-  actor = getattr(agent, "actor", None)
-  if actor is None or not hasattr(state, "actor_params") or not hasattr(state, "normalizer"):
-    raise ExportError(f"{loaded.step_dir}: a {loaded.algo} checkpoint has no actor network and "
-                      f"observation normaliser to export")
+  actor = loaded.agent.actor
   meta = {"algo": str(loaded.algo), "env_steps_trained": loaded.env_steps,
           "checkpoint_step": int(loaded.step), "checkpoint": str(loaded.step_dir),
-          "env_name": str(loaded.config.get("env_name", "")),
+          "env_name": str(loaded.config.env_name), "env_config": loaded.config.env.to_dict(),
           "mhsa": bool(getattr(actor, "use_mhsa", False))}
-  return actor, state.actor_params, state.normalizer, meta
+  return actor, loaded.params.actor_params, loaded.params.normalizer, meta
 
 
 def layout_metadata(obs_size: int, action_size: int) -> Dict[str, Any]:

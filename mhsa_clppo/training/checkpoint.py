@@ -131,16 +131,30 @@ def _check_finite(step_dir: pathlib.Path, state: Any) -> None:
       raise CheckpointError(f"{step_dir}: corrupted checkpoint, {name} holds |x| = {np.max(np.abs(a)):.3g}")
 
 
-def restore(step_dir: pathlib.Path, template: Any) -> Any:
+def restore(step_dir: pathlib.Path, template: Any, partial: bool = False) -> Any:
   """The one restore path (resume and evaluation): the state saved in `step_dir`, in the
   structure and shapes of `template` (arrays or ShapeDtypeStructs), after checking the saved
-  shapes against it, and with every float array checked finite. Raises CheckpointError."""
+  shapes against it, and with every float array checked finite. Raises CheckpointError.
+
+  partial: `template` names only some of the saved arrays (e.g. networks.PolicyParams, whose
+  field names are the learner state's): only those are read, so what else was saved (the
+  physics state of the env batch, which differs between MJX backends) does not matter.
+  """
+  _quiet_orbax_logs()
   flat = _flat(template)
   _check_shapes(step_dir, {k: tuple(v.shape) for k, v in flat.items()})
   abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, flat)
+  path = step_dir.resolve() / "state"
   try:
-    with ocp.StandardCheckpointer() as ckptr:
-      state = _unflat(ckptr.restore(step_dir.resolve() / "state", abstract), template)
+    if partial:
+      restore_args = jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), abstract)
+      with ocp.PyTreeCheckpointer() as ckptr:
+        restored = ckptr.restore(path, args=ocp.args.PyTreeRestore(
+            item=abstract, restore_args=restore_args, partial_restore=True))
+    else:
+      with ocp.StandardCheckpointer() as ckptr:
+        restored = ckptr.restore(path, abstract)
+    state = _unflat(restored, template)
   except Exception as e:  # orbax raises many types for mismatched or damaged files
     msg = str(e).strip().splitlines()[0] if str(e).strip() else e.__class__.__name__
     raise CheckpointError(f"cannot restore {step_dir}: {msg[:300]}") from None
@@ -149,6 +163,13 @@ def restore(step_dir: pathlib.Path, template: Any) -> Any:
                        else x, state)
   _check_finite(step_dir, state)
   return state
+
+
+def _quiet_orbax_logs() -> None:
+  """Orbax logs absl warnings for harmless absences (e.g. "Metadata file does not exist" for
+  checkpoints written without a CheckpointManager); errors are raised, so keep only those."""
+  import logging  # pylint: disable=import-outside-toplevel
+  logging.getLogger("absl").setLevel(logging.ERROR)
 
 
 def latest(run_dir: str | pathlib.Path) -> Optional[Tuple[int, pathlib.Path]]:

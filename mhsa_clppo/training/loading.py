@@ -44,20 +44,10 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
     cfg = training.default_config(saved["algo"], saved.get("env_name"))
     if legacy:
       cfg.env = config_lib.apply_overrides(cfg.env, legacy, what="env config")
-    return config_lib.apply_overrides(cfg, _flatten(saved), what="saved config")
+    return config_lib.apply_overrides(cfg, config_lib.flatten(saved), what="saved config")
   except (ValueError, KeyError, TypeError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     raise LoadError(f"cannot rebuild the agent from its config: {msg}") from None
-
-
-def _flatten(d: Dict[str, Any], prefix: str = "") -> Dict[str, Any]:
-  out = {}
-  for k, v in d.items():
-    if isinstance(v, dict) and v:
-      out.update(_flatten(v, f"{prefix}{k}."))
-    elif not isinstance(v, dict):
-      out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
-  return out
 
 
 @dataclasses.dataclass
@@ -110,11 +100,16 @@ def load(path) -> Loaded:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     raise LoadError(f"{step_dir}: {msg}") from None
   dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-  template = jax.eval_shape(lambda k: module.init_state(agent, k), jax.random.PRNGKey(0))
+  full = jax.eval_shape(lambda k: module.init_state(agent, k), jax.random.PRNGKey(0))
+  # Only what a policy needs is read: the checkpoint's env batch (MJX physics state, whose
+  # layout depends on the physics backend and the env version) is left on disk.
+  template = {"actor_params": full.actor_params, "normalizer": full.normalizer,
+              "update": full.update}     # the learner state's names, hence its saved keys
   template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev), template)
-  state = checkpoint.restore(step_dir, template)
-  params = networks.PolicyParams(state.actor_params, state.normalizer)
-  step = int(step_dir.name) if step_dir.name.isdigit() else int(state.update)
+  got = checkpoint.restore(step_dir, template, partial=True)
+  params = networks.PolicyParams(got["actor_params"], got["normalizer"])
+  update = int(got["update"])
+  step = int(step_dir.name) if step_dir.name.isdigit() else update
   # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
-  env_steps = saved.get("env_steps_trained", int(state.update) * int(agent.steps_per_update))
+  env_steps = saved.get("env_steps_trained", update * int(agent.steps_per_update))
   return Loaded(step_dir, cfg, module, agent, params, step, env_steps)

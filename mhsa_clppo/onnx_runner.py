@@ -1,0 +1,134 @@
+"""Run an exported ONNX policy on plain MuJoCo: the sim-to-sim check before touching hardware.
+
+  python -m mhsa_clppo.export --checkpoint checkpoints/mhsa-cl-ppo --onnx policy.onnx
+  python -m mhsa_clppo.onnx_runner --onnx policy.onnx --episodes 200
+
+The policy runs in onnxruntime, the physics in MuJoCo (C, float64) and the task's rules (start
+distribution, actuation with latency, termination, success) are the env's own, called with numpy
+through its plain-MuJoCo twin (mhsa_clppo/envs/hand_cube_mujoco.py): no JAX computation. The env
+and its config come from the ONNX file's metadata (written by the export), so the episodes are
+those the policy was trained on. Prints the success rate with its 95% Wilson interval, the drop /
+time-out rates and the steps of successful episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any, Dict, Optional, Sequence
+
+import numpy as np
+
+
+class RunnerError(Exception):
+  """One-line message for the user."""
+
+
+def load_session(path: str):
+  """(onnxruntime session, its metadata dict) of an exported policy."""
+  try:
+    import onnxruntime as ort  # pylint: disable=import-outside-toplevel
+  except ImportError:
+    raise RunnerError("onnxruntime is not installed (pip install -e '.[onnx]')") from None
+  try:
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+  except Exception as e:  # pylint: disable=broad-except  (missing or not an ONNX file)
+    msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    raise RunnerError(f"cannot load {path}: {msg[:200]}") from None
+  meta = dict(sess.get_modelmeta().custom_metadata_map)
+  return sess, meta
+
+
+def make_env(meta: Dict[str, str]):
+  """The env the policy was exported from (name and config in the ONNX metadata)."""
+  from mhsa_clppo import config as config_lib, envs  # pylint: disable=import-outside-toplevel
+  name = meta.get("env_name")
+  if not name:
+    raise RunnerError("the ONNX file names no env (export it with python -m mhsa_clppo.export)")
+  saved = json.loads(meta.get("env_config", "{}"))
+  return envs.load(name, config_overrides=config_lib.flatten(saved))
+
+
+def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None) -> Dict[str, Any]:
+  """Success statistics of the ONNX policy at `path` on `episodes` plain-MuJoCo episodes."""
+  from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
+  if episodes <= 0:
+    raise RunnerError(f"--episodes must be positive, got {episodes}")
+  t0 = time.time()
+  sess, meta = load_session(path)
+  env = make_env(meta)
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
+  inp, out = sess.get_inputs()[0].name, sess.get_outputs()[0].name
+  rng = np.random.default_rng(seed)
+  started = [sim.reset(rng) for _ in range(episodes)]
+  eps = [e for e, _ in started]
+  obs = np.stack([o for _, o in started]).astype(np.float32)
+  active = np.ones(episodes, bool)
+  outcome = np.array(["timeout"] * episodes, dtype=object)
+  length = np.zeros(episodes, int)
+  for t in range(int(env.config.episode_length)):
+    idx = np.flatnonzero(active)
+    if idx.size == 0:
+      break
+    actions = sess.run([out], {inp: obs[idx]})[0]
+    for i, a in zip(idx, actions):
+      o, _, done, info = sim.step(eps[i], a)
+      obs[i] = o
+      length[i] = t + 1
+      if done:
+        active[i] = False
+        outcome[i] = ("success" if info["success"] else "dropped" if info["dropped"]
+                      else "unstable")
+    if (t + 1) % 25 == 0:
+      log(f"  step {t + 1}: {int((outcome == 'success').sum())}/{episodes} flipped so far")
+  succ = outcome == "success"
+  k = int(succ.sum())
+  return {"onnx": str(path), "env": meta.get("env_name"), "episodes": episodes, "seed": seed,
+          "successes": k, "success_rate": k / episodes,
+          "success_ci95": wilson_interval(k, episodes),
+          "drop_rate": float(np.mean(outcome == "dropped")),
+          "timeout_rate": float(np.mean(outcome == "timeout")),
+          "unstable_rate": float(np.mean(outcome == "unstable")),
+          "avg_steps": float(length[succ].mean()) if k else None,
+          "min_steps": int(length[succ].min()) if k else None,
+          "algo": meta.get("algo"), "backend": "mujoco (C) + onnxruntime",
+          "wall_s": time.time() - t0}
+
+
+def format_result(r: Dict[str, Any]) -> str:
+  lo, hi = r["success_ci95"]
+  steps = ("n/a" if r["avg_steps"] is None else f"avg {r['avg_steps']:.1f}   min {r['min_steps']}")
+  return "\n".join([
+      f"{r['onnx']} ({r['algo']}) on {r['env']}: {r['episodes']:,} episodes, {r['backend']}, seed {r['seed']}",
+      f"  success rate   {100 * r['success_rate']:6.2f} %   (95% CI {100 * lo:.2f} - {100 * hi:.2f} %)",
+      f"  drop rate      {100 * r['drop_rate']:6.2f} %",
+      f"  timeout rate   {100 * r['timeout_rate']:6.2f} %",
+      f"  unstable rate  {100 * r['unstable_rate']:6.2f} %",
+      f"  steps to success  {steps}",
+      f"  wall {r['wall_s']:.1f} s"])
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m mhsa_clppo.onnx_runner", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--onnx", required=True, help="policy file from python -m mhsa_clppo.export")
+  p.add_argument("--episodes", type=int, default=200, help="episodes to run (default 200)")
+  p.add_argument("--seed", type=int, default=0, help="seed of the start states (numpy)")
+  p.add_argument("--json", action="store_true", help="also print the result as one JSON line")
+  args = p.parse_args(argv)
+  try:
+    res = run(args.onnx, args.episodes, args.seed, log=lambda s: print(s, file=sys.stderr, flush=True))
+  except (RunnerError, ValueError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(format_result(res))
+  if args.json:
+    print(json.dumps(res))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
