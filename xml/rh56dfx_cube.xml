@@ -102,12 +102,6 @@
       <!-- Armature: reflected inertia of the geared linear actuator (lead screw, not
            back-drivable in the real hand); sets the servo's bandwidth with kp, see below. -->
       <joint type="hinge" damping="0.02" armature="0.002" frictionloss="0.002"/>
-      <!-- Servo: tau = kp (q* - q) + kv (qd* - qd), capped by the joint's actuatorfrcrange.
-           kp 10 N m/rad: the rated torque is reached at ~3 deg of error (a stiff position
-           servo, as the real hand); kv 0.25 ~ critical damping with armature 0.002
-           (2 sqrt(kp I) = 0.28). Measured: docs/task_design_notes.md. -->
-      <position kp="10" kv="0"/>
-      <velocity kv="0.25"/>
       <default class="palm">
         <!-- Hard plastic palm shell: mu 0.5. -->
         <geom type="box" friction="0.5 0.005 0.0001" material="shell"/>
@@ -142,14 +136,16 @@
     <light pos="-0.2 0.1 0.3" dir="0.5 -0.2 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <geom name="table" type="plane" size="0.3 0.3 0.01" pos="0 0 -0.15" material="floor"
           contype="0" conaffinity="0"/>
-    <!-- Cameras aimed at the cube region (palm centre): overview from the fingertips' side and
-         above; closeup large on the cube; side along +y (the flip's plane); top = plan view. -->
-    <camera name="overview" pos="0.150 -0.150 0.170" xyaxes="0.707 0.707 0 -0.424 0.424 0.800"
-            fovy="45"/>
-    <camera name="closeup" pos="0.060 -0.070 0.065" xyaxes="0.759 0.651 0 -0.365 0.425 0.828"
+    <!-- Cameras aimed at the cube region (front of the palm), all from the little-finger (+y)
+         side, away from the thumb: overview = hand and cube from the fingertips' side and above
+         (faces A, B, E visible); closeup = the cube large; side = looking along -y, in the
+         flip's plane (E turns from facing +x to facing up); top = plan view. -->
+    <camera name="overview" pos="0.140 0.120 0.150" xyaxes="-0.651 0.759 0 -0.463 -0.397 0.792"
             fovy="40"/>
-    <camera name="side" pos="0.010 -0.150 0.030" xyaxes="1 0 0 0 0.174 0.985" fovy="40"/>
-    <camera name="top" pos="0.010 0 0.30" xyaxes="1 0 0 0 1 0" fovy="40"/>
+    <camera name="closeup" pos="0.075 0.060 0.060" xyaxes="-0.625 0.781 0 -0.398 -0.318 0.860"
+            fovy="35"/>
+    <camera name="side" pos="0.012 0.150 0.040" xyaxes="-1 0 0 0 -0.170 0.985" fovy="35"/>
+    <camera name="top" pos="0.012 0 0.28" xyaxes="1 0 0 0 1 0" fovy="35"/>
 
     <!-- The hand in [M]'s base frame, rotated palm-up (x_b -> -z, y_b -> -x, z_b -> +y) and
          shifted so that the front palm block's top surface centre is the world origin. -->
@@ -286,21 +282,30 @@
   </equality>
 
   <actuator>
-    <!-- First 6: position targets (ctrl = q*, rad); last 6: velocity targets (ctrl = qd*,
+    <!-- Servo per actuated joint: tau = kp (q* - q) + kv (qd* - qd), clamped to the joint's
+         actuatorfrcrange (the torque caps above). kp 10 N m/rad: the finger's cap (0.54 N m) is
+         reached at 3 deg of error, a stiff position servo like the real (non-back-drivable)
+         hand; kv 0.25 N m s/rad ~ critical damping with armature 0.002 (2 sqrt(kp I) = 0.28).
+         Measured with the env's target slew at the speed caps: full finger close 0 -> 95 % in
+         0.34 s (datasheet: ~0.4 s), thumb flexion 0.54 s, rotation 0.66 s; tracking lag < 0.05
+         rad; stable with Euler (eulerdamp off) at dt 5 ms: kv dt / armature = 0.63 < 2.
+         kp/kv are set on each actuator (actuator defaults share one slot across position and
+         velocity shortcuts, so a class default would mix them up).
+         First 6: position targets (ctrl = q*, rad); last 6: velocity targets (ctrl = qd*,
          rad/s). Speed caps [D], enforced by the env (target slew + velocity clip): fingers
          260 deg/s = 4.538 rad/s, thumb flexion 70 deg/s = 1.222 rad/s, thumb rotation
          107 deg/s = 1.868 rad/s; the ctrlranges below are those caps. -->
-    <position name="thumb_rot_p" joint="thumb_rot" class="hand" ctrlrange="0 1.30"/>
-    <position name="thumb_flex_p" joint="thumb_flex" class="hand" ctrlrange="0 0.68"/>
-    <position name="index_p" joint="index_prox" class="hand" ctrlrange="0 1.62"/>
-    <position name="middle_p" joint="middle_prox" class="hand" ctrlrange="0 1.62"/>
-    <position name="ring_p" joint="ring_prox" class="hand" ctrlrange="0 1.62"/>
-    <position name="little_p" joint="little_prox" class="hand" ctrlrange="0 1.62"/>
-    <velocity name="thumb_rot_v" joint="thumb_rot" class="hand" ctrlrange="-1.868 1.868"/>
-    <velocity name="thumb_flex_v" joint="thumb_flex" class="hand" ctrlrange="-1.222 1.222"/>
-    <velocity name="index_v" joint="index_prox" class="hand" ctrlrange="-4.538 4.538"/>
-    <velocity name="middle_v" joint="middle_prox" class="hand" ctrlrange="-4.538 4.538"/>
-    <velocity name="ring_v" joint="ring_prox" class="hand" ctrlrange="-4.538 4.538"/>
-    <velocity name="little_v" joint="little_prox" class="hand" ctrlrange="-4.538 4.538"/>
+    <position name="thumb_rot_p" joint="thumb_rot" kp="10" ctrlrange="0 1.30"/>
+    <position name="thumb_flex_p" joint="thumb_flex" kp="10" ctrlrange="0 0.68"/>
+    <position name="index_p" joint="index_prox" kp="10" ctrlrange="0 1.62"/>
+    <position name="middle_p" joint="middle_prox" kp="10" ctrlrange="0 1.62"/>
+    <position name="ring_p" joint="ring_prox" kp="10" ctrlrange="0 1.62"/>
+    <position name="little_p" joint="little_prox" kp="10" ctrlrange="0 1.62"/>
+    <velocity name="thumb_rot_v" joint="thumb_rot" kv="0.25" ctrlrange="-1.868 1.868"/>
+    <velocity name="thumb_flex_v" joint="thumb_flex" kv="0.25" ctrlrange="-1.222 1.222"/>
+    <velocity name="index_v" joint="index_prox" kv="0.25" ctrlrange="-4.538 4.538"/>
+    <velocity name="middle_v" joint="middle_prox" kv="0.25" ctrlrange="-4.538 4.538"/>
+    <velocity name="ring_v" joint="ring_prox" kv="0.25" ctrlrange="-4.538 4.538"/>
+    <velocity name="little_v" joint="little_prox" kv="0.25" ctrlrange="-4.538 4.538"/>
   </actuator>
 </mujoco>
