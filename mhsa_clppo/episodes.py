@@ -68,7 +68,7 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
   (reset with that episode's own key) until the chunk's episodes are all started, so slots idle
   only in the chunk's last episode length. Per-episode results come back in episode order [C].
   """
-  env = acting.wrap_env(loaded.env, loaded.episode_length)
+  env = acting.wrap_env(loaded.env, loaded.episode_length, num_envs)
   B, C = num_envs, CHUNK_ROUNDS * num_envs
   R = min(RECORD_EPISODES, C)
   L = loaded.episode_length
@@ -220,10 +220,12 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
     reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
     start = fns["reset"](reset_keys)
     qpos0, ctrl0 = np.asarray(start.pipeline_state.qpos), np.asarray(start.pipeline_state.ctrl)
+    dr0 = jax.tree.map(np.asarray, start.info["dr"])
     active = idx < n
     eps, obs = [], np.zeros((B, loaded.env.observation_size))
     for i in range(B):
-      ep, obs[i] = sim.start(qpos0[i], ctrl0[i])
+      ep, obs[i] = sim.start(qpos0[i], ctrl0[i], {k: v[i] for k, v in dr0.items()},
+                             np.random.default_rng([seed, int(idx[i])]))
       eps.append(ep)
     ret, steps = np.zeros(B), np.zeros(B, np.int32)
     outcome = np.full(B, -1, np.int32)

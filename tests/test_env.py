@@ -1,4 +1,5 @@
-"""Tests of the MJX hand-cube flip env (mhsa_clppo/envs/hand_cube.py, xml/hand_cube.xml).
+"""Tests of the MJX hand-cube flip env (mhsa_clppo/envs/hand_cube.py) on the first hand
+(xml/hand_cube.xml, UnderactuatedHandCubeFlipLegacy); tests/test_task.py covers the RH56DFX variants.
 
 Compiling the env is the cost here (~20 s per jitted function on a 2-core CPU), so every test
 shares three compiled functions from module-scoped fixtures: `sim.reset` = jit(vmap(reset)),
@@ -21,7 +22,7 @@ from brax.envs.wrappers import training as brax_training
 from mhsa_clppo import envs, scripted
 from mhsa_clppo.envs import contract, hand_cube
 
-ENV_NAME = "UnderactuatedHandCubeFlip"
+ENV_NAME = "UnderactuatedHandCubeFlipLegacy"   # the first hand: these tests pin its physics
 B = 16                     # batch size of every compiled call below
 CUBE_Q = slice(-7, None)   # the cube's free joint is the last joint in qpos
 CUBE_POS, CUBE_QUAT = slice(-7, -4), slice(-4, None)

@@ -237,7 +237,7 @@ def test_mujoco_backend_obs_match_mjx(mjx_env):
     for k in ("dropped", "success", "unstable"):
       assert flags[k] == float(state.metrics[k][0]), k
     assert flags["unstable"] == 0.0 and done == bool(state.done[0])
-    assert reward == pytest.approx(float(state.reward[0]), abs=0.05)
+    assert reward == pytest.approx(float(state.reward[0]), abs=0.2)   # 8 x the align drift
 
 
 def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):

@@ -25,6 +25,11 @@ The mapped command reaches the actuators `latency_steps` control steps later (a 
 state); with `slew` on, the position target then moves towards it at most vel_limit * ctrl_dt per
 control step (the servo's speed cap).
 
+Domain randomisation (config.randomize, drawn per episode at reset and kept in info["dr"]):
+contact friction, cube mass and edge, position-servo gain, joint damping and the latency; and
+Gaussian observation noise (config.obs_noise, drawn every step). Success and termination always
+use the true state.
+
 An episode ends on success (delta_align > info["target"] and not dropped), on a drop, on a
 blown-up simulation (metrics["unstable"]), or at the time limit `episode_length` control steps,
 which Brax's EpisodeWrapper applies and marks as truncation (not termination).
@@ -56,16 +61,40 @@ OBS_NAMES = (["delta_align", "drop_flag"]
              + [f"tau_{j}" for j in ACTUATED_JOINTS]
              + ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz"])
 OBS_SIZE = 27
+# Model fields that domain randomisation changes (model_fields).
+DR_FIELDS = ("geom_friction", "body_mass", "body_inertia", "geom_size", "geom_rbound",
+             "actuator_gainprm", "actuator_biasprm", "dof_damping")
 ACTION_SIZE = 12
 # Face E is the cube's local +x face (see the XML). A is +z.
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
+# Start regions of the RH56DFX variants (palm frame, m / rad): docs/task.md says how they were
+# chosen and what a constant action, the open-loop script and trained policies get on them.
+HARD_START = {"cube_pos": (0.0, 0.0, 0.0103), "cube_xy_noise": (0.01, 0.02),
+              "cube_yaw_noise": 0.5, "finger_noise": 0.05}
+EASY_START = {"cube_pos": (0.0285, 0.0, 0.0103), "cube_xy_noise": (0.003, 0.01),
+              "cube_yaw_noise": 0.25, "finger_noise": 0.05}
+RH56_DROP_DIST = 0.09      # m from the palm centre: past the fingertips' reach
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
+IMPLS = ("auto", "jax", "warp")
+# MuJoCo Warp's per-world overflow bits (mujoco_warp OverflowType) that mean lost contacts or
+# constraint rows: NEFC 1, NJMAX_NNZ 2, BROADPHASE 4, NARROWPHASE 8, CCD 16, NVMAX 128. Bits
+# 512/1024 (solver/linesearch iteration limit) are normal with iterations=4 and not counted.
+WARP_CAPACITY_OVERFLOW = 1 | 2 | 4 | 8 | 16 | 128
+WARP_ITERATION_WARNINGS = 512 | 1024
 # Uniform draws one start takes (start_state): cube x, y, yaw, then one per actuated joint.
 NUM_START_UNIFORMS = 3 + len(ACTUATED_JOINTS)
+# Per-episode physics parameters (sample_dr): each from one uniform draw.
+DR_NAMES = ("friction", "cube_mass", "cube_edge", "actuator_gain", "damping", "latency")
+NOMINAL_EDGE = 0.02        # m, the XML's cube
+# Observation noise groups and their slices of the observation (delta_align follows the quat).
+NOISE_SLICES = {"joint_pos": slice(2, 8), "joint_vel": slice(8, 14), "torque": slice(14, 20),
+                "cube_pos": slice(20, 23), "cube_quat": slice(23, 27)}
 
 
-def default_config() -> ml_collections.ConfigDict:
-  """The env's settings; change them with dotted overrides, e.g. {"reward_config.scales.drop": -5}."""
+def legacy_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlipLegacy: the project's first hand (xml/hand_cube.xml) and its
+  knuckle-line start, where a constant action solves most starts. Kept so that the results and
+  the checkpoint trained on it stay reproducible; every other variant is the RH56DFX hand."""
   c = ml_collections.ConfigDict()
   c.model_xml = "hand_cube.xml"   # in the package's xml/ folder (mhsa_clppo.resources)
   c.ctrl_dt = 0.02          # control step, s (50 Hz); the paper's flips take 20-45 steps
@@ -75,6 +104,17 @@ def default_config() -> ml_collections.ConfigDict:
   c.vel_limit = (2.0,) * 6
   c.slew = False            # position target moves at most vel_limit * ctrl_dt per step
   c.latency_steps = 0       # control steps between an action and the actuators seeing it
+  c.randomize = ml_collections.ConfigDict()
+  c.randomize.enabled = False       # off: every episode has the nominal values (1 x, 2 cm, latency)
+  c.randomize.friction = (1.0, 1.0)       # x every geom's sliding friction, uniform [lo, hi]
+  c.randomize.cube_mass = (1.0, 1.0)      # x the cube's mass (and inertia)
+  c.randomize.cube_edge = (NOMINAL_EDGE, NOMINAL_EDGE)   # m
+  c.randomize.actuator_gain = (1.0, 1.0)  # x the position servos' kp
+  c.randomize.damping = (1.0, 1.0)        # x joint damping
+  c.randomize.latency = (0, 0)            # control steps, uniform integer in [lo, hi]
+  c.obs_noise = ml_collections.ConfigDict()   # std of Gaussian noise added to the observation
+  for k in NOISE_SLICES:
+    c.obs_noise[k] = 0.0
   c.success_align = FINAL_TARGET  # success: delta_align above this and not dropped
   c.align_min = 0.5         # r_align is paid only above this alignment
   c.init = ml_collections.ConfigDict()
@@ -88,6 +128,13 @@ def default_config() -> ml_collections.ConfigDict:
   c.drop.min_z = -0.01      # cube centre below palm plane - half edge: fell off the palm
   c.drop.max_dist = 0.07    # or farther than this (m) from the palm centre
   c.unstable_qvel = 100.0   # |qvel| above this (or NaN) is a blown-up simulation
+  # Physics backend: "jax" (MJX), "warp" (MuJoCo Warp, CUDA GPUs; needs warp-lang) or "auto"
+  # (Warp on a CUDA GPU when warp-lang imports, else JAX: on a CPU Warp is far slower).
+  c.impl = "auto"
+  # MuJoCo Warp's buffers: contacts per env (all worlds share naconmax * batch) and constraint
+  # rows per env. Measured maxima: docs/task_design_notes.md; these leave headroom.
+  c.naconmax = 32
+  c.njmax = 160
   c.reward_config = ml_collections.ConfigDict()
   c.reward_config.scales = ml_collections.ConfigDict()
   c.reward_config.scales.align = 0.05     # r_align = 0.05 * delta_align if delta_align > 0.5
@@ -97,8 +144,94 @@ def default_config() -> ml_collections.ConfigDict:
   return c
 
 
+# RH56DFX speed caps (vendor datasheet, xml/rh56dfx_cube.xml): thumb rotation 107 deg/s, thumb
+# flexion 70 deg/s, fingers 260 deg/s.
+RH56_SPEED = (1.868, 1.222, 4.538, 4.538, 4.538, 4.538)
+# RH56DFX command-to-motion latency ~66 ms (p99 70 ms): 3 control steps of 20 ms.
+RH56_LATENCY_STEPS = 3
+
+
+def _rh56_config() -> ml_collections.ConfigDict:
+  c = legacy_config()
+  c.model_xml = "rh56dfx_cube.xml"
+  c.vel_limit = RH56_SPEED
+  c.slew = True
+  c.latency_steps = RH56_LATENCY_STEPS
+  return c
+
+
+def default_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlip, the benchmark: the RH56DFX hand with its latency and speed caps,
+  the cube anywhere in the start region documented in docs/task.md. Change settings with dotted
+  overrides, e.g. {"reward_config.scales.drop": -5}."""
+  c = _rh56_config()
+  c.init.cube_pos = HARD_START["cube_pos"]
+  c.init.cube_xy_noise = HARD_START["cube_xy_noise"]
+  c.init.cube_yaw_noise = HARD_START["cube_yaw_noise"]
+  c.init.finger_noise = HARD_START["finger_noise"]
+  c.drop.max_dist = RH56_DROP_DIST
+  return c
+
+
+def easy_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlipEasy: the RH56DFX hand with the old knuckle-line start (the cube
+  across the palm's front edge and the proximal finger links), for smoke tests and comparison."""
+  c = default_config()
+  c.init.cube_pos = EASY_START["cube_pos"]
+  c.init.cube_xy_noise = EASY_START["cube_xy_noise"]
+  c.init.cube_yaw_noise = EASY_START["cube_yaw_noise"]
+  c.init.finger_noise = EASY_START["finger_noise"]
+  return c
+
+
+def dr_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlipDR: the benchmark plus domain randomisation and observation noise.
+
+  Ranges follow MuJoCo Playground's LEAP cube reorient (friction U(0.5, 1.0) on the fingertips,
+  kp and damping x U(0.8, 1.2), link masses x U(0.9, 1.1), joint noise U+-0.05 rad) and
+  DeXtreme (friction x [0.2, 1.2], object mass x [0.5, 1.5], object scale x [0.95, 1.05], damping
+  x [0.3, 3], stiffness x [0.75, 1.5], obs noise N(0, 0.005) + 0.01, action latency), widened to
+  cover this project's robustness table (friction x 0.5..1.5, cube mass x 0.5..2, edge 1.8..2.2
+  cm, gain x 0.7) and the real hand's 0-3 steps of latency; noise scaled to a 2 cm cube."""
+  c = default_config()
+  r = c.randomize
+  r.enabled = True
+  r.friction = (0.5, 1.5)
+  r.cube_mass = (0.5, 2.0)
+  r.cube_edge = (0.018, 0.022)
+  r.actuator_gain = (0.7, 1.3)
+  r.damping = (0.5, 2.0)
+  r.latency = (0, 3)
+  c.obs_noise.joint_pos = 0.01      # rad
+  c.obs_noise.joint_vel = 0.05      # rad/s
+  c.obs_noise.torque = 0.01         # N m
+  c.obs_noise.cube_pos = 0.001      # m (a tracker's ~1 mm)
+  c.obs_noise.cube_quat = 0.01
+  return c
+
+
+def resolve_impl(impl: str) -> str:
+  """"jax" or "warp" for a config's impl ("auto": Warp on a CUDA GPU when warp-lang imports)."""
+  if impl not in IMPLS:
+    raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
+  if impl != "auto":
+    return impl
+  if jax.default_backend() != "gpu":
+    return "jax"
+  try:
+    import warp  # pylint: disable=import-outside-toplevel
+  except ImportError:
+    return "jax"
+  warp.config.log_level = warp.LOG_WARNING   # no init banner, no per-module load lines
+  return "warp"
+
+
 def validate_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError (one line) for settings that make no sense."""
+  if c.impl not in IMPLS:
+    raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {c.impl!r}")
+  if int(c.naconmax) <= 0 or int(c.njmax) <= 0:
+    raise ValueError(f"naconmax and njmax must be positive, got {c.naconmax}, {c.njmax}")
   n_sub = round(c.ctrl_dt / c.sim_dt)
   if c.sim_dt <= 0 or n_sub < 1 or abs(n_sub * c.sim_dt - c.ctrl_dt) > 1e-9:
     raise ValueError(f"ctrl_dt {c.ctrl_dt} must be a positive whole multiple of sim_dt {c.sim_dt}")
@@ -108,6 +241,15 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     raise ValueError(f"vel_limit needs {len(ACTUATED_JOINTS)} positive rad/s, got {c.vel_limit}")
   if int(c.latency_steps) < 0:
     raise ValueError(f"latency_steps must be >= 0, got {c.latency_steps}")
+  for k in DR_NAMES:
+    lo, hi = c.randomize[k]
+    if not 0 <= lo <= hi or (k != "latency" and lo <= 0):
+      raise ValueError(f"randomize.{k} must be a range 0 < lo <= hi, got {tuple(c.randomize[k])}")
+  if any(int(v) != v for v in c.randomize.latency):
+    raise ValueError(f"randomize.latency must be whole control steps, got {tuple(c.randomize.latency)}")
+  for k in NOISE_SLICES:
+    if c.obs_noise[k] < 0:
+      raise ValueError(f"obs_noise.{k} must be >= 0, got {c.obs_noise[k]}")
   if not 0.5 < c.success_align < 1.0:
     raise ValueError(f"success_align must lie in (0.5, 1), got {c.success_align}")
   for name in ("cube_xy_noise",):
@@ -142,7 +284,13 @@ class HandCubeFlip(Env):
     self._n_substeps = round(c.ctrl_dt / c.sim_dt)
     self.mj_model = mujoco.MjModel.from_xml_path(str(resources.xml_path(c.model_xml)))
     self.mj_model.opt.timestep = c.sim_dt
-    self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+    self.impl = resolve_impl(c.impl)
+    self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl)
+    if self.impl == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
+      w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
+      self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
+    self._batch_size = 1
+    self._data_cache: Dict[int, Any] = {}
     m = self.mj_model
     # Constants as numpy arrays: the rules below use them with numpy and with jax alike.
     jid = [m.joint(j).id for j in ACTUATED_JOINTS]
@@ -153,6 +301,11 @@ class HandCubeFlip(Env):
     self.vel_limit = np.asarray(c.vel_limit, np.float64)
     self._coupled_q, self._coupled_src, self._coupled_ratio = self._coupling(m)
     self.cube_qadr = int(m.jnt_qposadr[m.joint("cube").id])
+    # Nominal values of the fields domain randomisation scales (model_fields), and masks.
+    self._nominal = {f: np.array(getattr(m, f), np.float64) for f in DR_FIELDS}
+    self._cube_body = np.eye(m.nbody)[m.body("cube").id]
+    self._cube_geom = np.eye(m.ngeom)[m.geom("cube").id]
+    self._position_servo = (np.arange(m.nu) < len(ACTUATED_JOINTS)) * 1.0
     # The palm is fixed to the world: its frame is a constant, read once on the host.
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
@@ -204,21 +357,85 @@ class HandCubeFlip(Env):
   def failure_modes(self) -> Tuple[str, ...]:
     return ("dropped", "unstable")
 
+  def set_batch_size(self, n: int) -> None:
+    """Envs per vmapped batch. MuJoCo Warp allocates contacts for the whole batch (naconmax *
+    n, shared by all worlds), so reset() must know it; no effect with impl="jax"."""
+    self._batch_size = int(n)
+
+  def _make_data(self) -> mjx.Data:
+    """The initial Data (qpos0, zeros), built once on the host per batch size."""
+    if self.impl == "jax":
+      return mjx.make_data(self.mjx_model, impl="jax")
+    if self._batch_size not in self._data_cache:
+      # reset() runs under jit/vmap: concrete arrays, not tracers that would leak into the cache.
+      with jax.ensure_compile_time_eval():
+        self._data_cache[self._batch_size] = mjx.make_data(
+            self.mj_model, impl="warp", naconmax=int(self._config.naconmax) * self._batch_size,
+            njmax=int(self._config.njmax))
+    return self._data_cache[self._batch_size]
+
+  def _overflow(self, data: mjx.Data) -> jax.Array:
+    """1.0 if MuJoCo Warp dropped contacts or constraint rows in this episode (the bits are
+    sticky until reset), else 0.0 (always with impl="jax", which never drops them)."""
+    if self.impl != "warp":
+      return jnp.zeros(())
+    return ((data._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0).astype(jnp.float32)  # pylint: disable=protected-access
+
   @property
   def n_substeps(self) -> int:
     return self._n_substeps
 
   @property
   def queue_length(self) -> int:
-    """Commands held in the latency queue (the newest one included)."""
-    return int(self._config.latency_steps) + 1
+    """Commands held in the latency queue (the newest one included): the longest latency + 1."""
+    c = self._config
+    return int(max(c.latency_steps, c.randomize.latency[1] if c.randomize.enabled else 0)) + 1
 
   # --- the rules, for numpy or jax.numpy (xp) ------------------------------------------------
-  def start_state(self, u, xp=jnp) -> Tuple[Any, Any]:
+  def sample_dr(self, u, xp=jnp) -> Dict[str, Any]:
+    """Per-episode physics parameters from len(DR_NAMES) uniforms u in [0, 1): each uniform in
+    config.randomize's range (latency a whole number of steps), or the nominal values."""
+    r = self._config.randomize
+    if not r.enabled:
+      return self.nominal_dr(xp)
+    out = {k: r[k][0] + u[i] * (r[k][1] - r[k][0]) for i, k in enumerate(DR_NAMES[:-1])}
+    lo, hi = (int(v) for v in r.latency)
+    out["latency"] = xp.minimum(lo + xp.floor(u[-1] * (hi - lo + 1)), hi).astype(xp.int32)
+    return out
+
+  def nominal_dr(self, xp=jnp) -> Dict[str, Any]:
+    """The physics parameters of the XML (and config.latency_steps): no randomisation."""
+    f = lambda v: xp.asarray(v, xp.float32 if xp is jnp else xp.float64)
+    return {"friction": f(1.0), "cube_mass": f(1.0), "cube_edge": f(NOMINAL_EDGE),
+            "actuator_gain": f(1.0), "damping": f(1.0),
+            "latency": xp.asarray(int(self._config.latency_steps), xp.int32)}
+
+  def model_fields(self, dr: Dict[str, Any], xp=jnp) -> Dict[str, Any]:
+    """The model arrays of one episode's physics parameters (the nominal XML's, scaled): for
+    mjx.Model.replace(**...) and for setting on a MuJoCo MjModel alike."""
+    n = self._nominal
+    edge = dr["cube_edge"] / NOMINAL_EDGE
+    one = lambda mask, scale: 1.0 + (scale - 1.0) * mask
+    return {
+        "geom_friction": n["geom_friction"] * xp.stack([dr["friction"], 1.0 + 0.0 * edge,
+                                                        1.0 + 0.0 * edge]),
+        "body_mass": n["body_mass"] * one(self._cube_body, dr["cube_mass"]),
+        # A cube's inertia is mass * edge^2 / 6 about every axis.
+        "body_inertia": n["body_inertia"] * one(self._cube_body, dr["cube_mass"] * edge ** 2)[:, None],
+        "geom_size": n["geom_size"] * one(self._cube_geom, edge)[:, None],
+        "geom_rbound": n["geom_rbound"] * one(self._cube_geom, edge),
+        # Position servos: force = kp q* - kp q (gain kp, bias -kp).
+        "actuator_gainprm": n["actuator_gainprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
+        "actuator_biasprm": n["actuator_biasprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
+        "dof_damping": n["dof_damping"] * dr["damping"],
+    }
+
+  def start_state(self, u, xp=jnp, cube_edge=NOMINAL_EDGE) -> Tuple[Any, Any]:
     """(qpos [nq], ctrl [12]) of a start from NUM_START_UNIFORMS uniforms u in [0, 1).
 
-    Cube face A up at config.init.cube_pos +- cube_xy_noise, yaw +- cube_yaw_noise, actuated
-    joints in [0, finger_noise] with their coupled joints following, at rest (ctrl = q, 0).
+    Cube face A up at config.init.cube_pos +- cube_xy_noise (its height follows the cube's
+    edge), yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their coupled joints
+    following, at rest (ctrl = q, 0).
     """
     c = self._config.init
     sym = 2.0 * u - 1.0
@@ -227,7 +444,7 @@ class HandCubeFlip(Env):
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
     zero = 0.0 * yaw
     # 0.3 mm above the resting height so that the first contact is gentle, not penetrating.
-    cube = xp.stack([xy[0], xy[1], zero + (c.cube_pos[2] + 3e-4),
+    cube = xp.stack([xy[0], xy[1], zero + (c.cube_pos[2] + 3e-4) + 0.5 * (cube_edge - NOMINAL_EDGE),
                      xp.cos(yaw / 2), zero, zero, xp.sin(yaw / 2)])
     qpos = xp.array(self.qpos0)
     if xp is np:
@@ -246,15 +463,15 @@ class HandCubeFlip(Env):
     q_tgt = self.jnt_lo + 0.5 * (a[..., :6] + 1.0) * (self.jnt_hi - self.jnt_lo)
     return xp.concatenate([q_tgt, a[..., 6:] * self.vel_limit], axis=-1)
 
-  def actuate(self, queue, ctrl_prev, action, xp=jnp):
+  def actuate(self, queue, ctrl_prev, action, latency, xp=jnp):
     """One control step of the actuation chain: (queue [L, 12], ctrl [12]) after `action`.
 
-    The new command enters the back of the latency queue; the actuators get the front one
-    (latency_steps steps old); with `slew`, their position target moves towards it by at most
+    The new command enters the back of the latency queue; the actuators get the one `latency`
+    steps older; with `slew`, their position target moves towards it by at most
     vel_limit * ctrl_dt from the previous ctrl.
     """
     queue = xp.concatenate([queue[1:], self.command(action, xp)[None]], axis=0)
-    cmd = queue[0]
+    cmd = queue[queue.shape[0] - 1 - latency]
     q_tgt = cmd[:6]
     if self._config.slew:
       step = self.vel_limit * self._config.ctrl_dt
@@ -297,39 +514,58 @@ class HandCubeFlip(Env):
     }
     return {k: v * self._config.reward_config.scales[k] for k, v in terms.items()}
 
-  def observation(self, qpos, qvel, qfrc_actuator, align, drop_flag, xp=jnp):
-    """[27] observation in the documented order (OBS_NAMES)."""
-    return xp.concatenate([xp.stack([align, drop_flag * 1.0]), qpos[self.qadr], qvel[self.dadr],
-                           qfrc_actuator[self.dadr], self.cube_pos_palm(qpos), self.cube_quat(qpos)])
+  def observation(self, qpos, qvel, qfrc_actuator, drop_flag, noise=None, xp=jnp):
+    """[27] observation in the documented order (OBS_NAMES); noise: standard normal draws [27]
+    scaled by config.obs_noise per group, with delta_align then read off the noisy quaternion."""
+    obs = xp.concatenate([xp.stack([0.0 * drop_flag, drop_flag * 1.0]), qpos[self.qadr],
+                          qvel[self.dadr], qfrc_actuator[self.dadr], self.cube_pos_palm(qpos),
+                          self.cube_quat(qpos)])
+    if noise is not None and self.has_obs_noise:
+      std = np.zeros(OBS_SIZE)
+      for k, sl in NOISE_SLICES.items():
+        std[sl] = self._config.obs_noise[k]
+      obs = obs + std * noise
+    align = delta_align_quat(obs[23:27])
+    return xp.concatenate([align[None], obs[1:]])
+
+  @property
+  def has_obs_noise(self) -> bool:
+    return any(self._config.obs_noise[k] > 0 for k in NOISE_SLICES)
 
   # --- Brax Env interface ------------------------------------------------------------------
   def reset(self, rng: jax.Array) -> State:
-    """A start from `start_state`, drawn with jax.random."""
+    """A start from `start_state` and physics parameters from `sample_dr`, drawn with jax.random."""
     rng, k_xy, k_yaw, k_joints = jax.random.split(rng, 4)
+    rng, k_dr, k_noise = jax.random.split(rng, 3)
     u = jnp.concatenate([jax.random.uniform(k_xy, (2,)), jax.random.uniform(k_yaw, (1,)),
                          jax.random.uniform(k_joints, (len(ACTUATED_JOINTS),))])
-    qpos, ctrl = self.start_state(u)
+    dr = self.sample_dr(jax.random.uniform(k_dr, (len(DR_NAMES),)))
+    qpos, ctrl = self.start_state(u, cube_edge=dr["cube_edge"])
     # No mjx.forward here: mjx.step recomputes kinematics, contacts and forces from qpos/qvel,
     # and the observation below needs only qpos (actuator torques are exactly 0 at rest with
     # targets = positions). Skipping it halves the MJX compile of a training update. Run
     # mjx.forward on state.pipeline_state before reading derived fields such as xpos.
-    data = mjx.make_data(self.mjx_model, impl="jax").replace(qpos=qpos, ctrl=ctrl)
-    align = delta_align_quat(self.cube_quat(qpos))
+    data = self._make_data().replace(qpos=qpos, ctrl=ctrl)
     z = jnp.zeros(())
     info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, jnp.float32),
-            "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE))}
+            "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE)), "dr": dr}
     metrics = {f"reward/{k}": z for k in self._config.reward_config.scales}
     metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS) + self.failure_modes},
-                   delta_align=align)
-    obs = self.observation(qpos, data.qvel, data.qfrc_actuator, align, z)
+                   delta_align=delta_align_quat(self.cube_quat(qpos)), overflow=z)
+    obs = self.observation(qpos, data.qvel, data.qfrc_actuator, z,
+                           jax.random.normal(k_noise, (OBS_SIZE,)))
     return State(data, obs, z, z, metrics, info)
 
   def step(self, state: State, action: jax.Array) -> State:
     """One control step: actuate (latency, slew), run the substeps, score, terminate."""
     data0 = state.pipeline_state
-    queue, ctrl = self.actuate(state.info["ctrl_queue"], data0.ctrl, action)
+    dr = state.info["dr"]
+    queue, ctrl = self.actuate(state.info["ctrl_queue"], data0.ctrl, action, dr["latency"])
     data0 = data0.replace(ctrl=ctrl)
-    data = jax.lax.fori_loop(0, self._n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data0)
+    model = self.mjx_model
+    if self._config.randomize.enabled:   # static: the nominal env keeps the constant model
+      model = model.replace(**self.model_fields(dr))
+    data = jax.lax.fori_loop(0, self._n_substeps, lambda _, d: mjx.step(model, d), data0)
 
     # A blown-up env keeps its previous (finite) state and ends its episode; the batch is safe.
     # Only the fields the next step and the observation read are selected (not the whole Data).
@@ -347,12 +583,16 @@ class HandCubeFlip(Env):
     reward = sum(scaled.values())
     done = (out["success"] | out["dropped"] | unstable).astype(jnp.float32)
 
-    obs = self.observation(data.qpos, data.qvel, data.qfrc_actuator, out["align"], out["dropped"])
+    rng, noise = state.info["rng"], None
+    if self.has_obs_noise:
+      rng, k_noise = jax.random.split(rng)
+      noise = jax.random.normal(k_noise, (OBS_SIZE,))
+    obs = self.observation(data.qpos, data.qvel, data.qfrc_actuator, out["dropped"], noise)
     flags = {contract.SUCCESS: out["success"], contract.FINAL_SUCCESS: out["final_success"],
              "dropped": out["dropped"], "unstable": unstable}
     flags = {k: v.astype(jnp.float32) for k, v in flags.items()}
-    metrics = dict(state.metrics, delta_align=out["align"], **flags)
+    metrics = dict(state.metrics, delta_align=out["align"], overflow=self._overflow(data), **flags)
     metrics.update({f"reward/{k}": v for k, v in scaled.items()})
-    info = dict(state.info, ctrl_queue=queue)
+    info = dict(state.info, ctrl_queue=queue, rng=rng)
     return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                          metrics=metrics, info=info)

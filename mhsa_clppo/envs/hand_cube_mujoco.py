@@ -1,13 +1,14 @@
 """The hand-cube flip stepped with plain MuJoCo (C, CPU, float64) instead of MJX.
 
 `HandCubeMujoco` runs the same task on `mujoco.MjData`: the model, sim_dt / substeps, the start
-distribution, actuation (latency, slew), observation, termination and reward all come from the
-MJX env's own rule methods (`HandCubeFlip.start_state`, `.actuate`, `.outcome`, ...) called with
-numpy; nothing is restated here. Uses: evaluation's `--backend mujoco` cross-check, the renderer,
-the constant-action / scripted baselines and the ONNX runner (no JAX computation involved).
+distribution, domain randomisation, actuation (latency, slew), observation (and its noise),
+termination and reward all come from the MJX env's own rule methods (`HandCubeFlip.start_state`,
+`.sample_dr`, `.model_fields`, `.actuate`, `.outcome`, ...) called with numpy; nothing is
+restated here. Uses: evaluation's `--backend mujoco` cross-check, the renderer, the
+constant-action / scripted baselines and the ONNX runner (no JAX computation involved).
 
-Start states either come from numpy uniforms (`reset`) or from given qpos/ctrl (`start`), e.g. an
-MJX reset's, so that the two simulators can be compared episode by episode.
+Start states either come from numpy draws (`reset`) or from given qpos/ctrl/physics parameters
+(`start`), e.g. an MJX reset's, so that the two simulators can be compared episode by episode.
 
 Differences that remain are the simulators' own: MJX's contact generation (e.g. box-box gives MJX
 at most 4 contacts, MuJoCo up to 8), solver details and float32 vs float64. MuJoCo may also reset
@@ -17,8 +18,9 @@ here, like a non-finite or too fast state in the MJX env.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import mujoco
 import numpy as np
@@ -28,9 +30,13 @@ from mhsa_clppo.envs import hand_cube
 
 @dataclasses.dataclass
 class Episode:
-  """One episode's simulator state: the MjData and the actuation queue [L, 12]."""
+  """One episode's simulator state: its model (randomised or the env's), data, actuation queue
+  [L, 12], physics parameters and the generator of its observation noise."""
+  model: mujoco.MjModel
   data: mujoco.MjData
   queue: np.ndarray
+  dr: Dict[str, Any]
+  rng: np.random.Generator
 
 
 class HandCubeMujoco:
@@ -41,20 +47,37 @@ class HandCubeMujoco:
     self.config = self.env.config
     self.model = self.env.mj_model   # the env's own MjModel (same XML and timestep)
 
-  def start(self, qpos: np.ndarray, ctrl: np.ndarray) -> Tuple[Episode, np.ndarray]:
-    """An episode at rest at `qpos` with `ctrl` (e.g. an MJX reset's) and its observation."""
-    d = mujoco.MjData(self.model)
+  def _model(self, dr: Dict[str, Any]) -> mujoco.MjModel:
+    if not self.config.randomize.enabled:
+      return self.model
+    m = copy.copy(self.model)
+    for field, value in self.env.model_fields(dr, xp=np).items():
+      getattr(m, field)[...] = value
+    return m
+
+  def start(self, qpos: np.ndarray, ctrl: np.ndarray, dr: Optional[Dict[str, Any]] = None,
+            rng: Optional[np.random.Generator] = None) -> Tuple[Episode, np.ndarray]:
+    """An episode at rest at `qpos` with `ctrl` and physics parameters `dr` (default the
+    nominal ones; e.g. an MJX reset's info["dr"]) and its observation."""
+    dr = self.env.nominal_dr(xp=np) if dr is None else dr
+    dr = {k: np.asarray(v) for k, v in dr.items()}
+    rng = np.random.default_rng(0) if rng is None else rng
+    model = self._model(dr)
+    d = mujoco.MjData(model)
     d.qpos[:] = qpos
     d.ctrl[:] = ctrl
     queue = np.broadcast_to(np.asarray(ctrl, np.float64), (self.env.queue_length, len(ctrl))).copy()
-    align = hand_cube.delta_align_quat(self.env.cube_quat(d.qpos))
     # Like the env's reset: no forward pass, so qfrc_actuator is 0 (exact at rest, ctrl = q).
-    return Episode(d, queue), self.env.observation(d.qpos, d.qvel, d.qfrc_actuator, align, 0.0, xp=np)
+    obs = self.env.observation(d.qpos, d.qvel, d.qfrc_actuator, np.float64(0.0),
+                               rng.standard_normal(hand_cube.OBS_SIZE), xp=np)
+    return Episode(model, d, queue, dr, rng), obs
 
   def reset(self, rng: np.random.Generator) -> Tuple[Episode, np.ndarray]:
-    """A start drawn with numpy from the env's start distribution."""
-    qpos, ctrl = self.env.start_state(rng.random(hand_cube.NUM_START_UNIFORMS), xp=np)
-    return self.start(qpos, ctrl)
+    """A start and physics parameters drawn with numpy from the env's distributions."""
+    dr = self.env.sample_dr(rng.random(len(hand_cube.DR_NAMES)), xp=np)
+    qpos, ctrl = self.env.start_state(rng.random(hand_cube.NUM_START_UNIFORMS), xp=np,
+                                      cube_edge=dr["cube_edge"])
+    return self.start(qpos, ctrl, dr, rng)
 
   def step(self, ep: Episode, action: np.ndarray, target: Optional[float] = None
            ) -> Tuple[np.ndarray, float, bool, Dict[str, float]]:
@@ -65,13 +88,14 @@ class HandCubeMujoco:
     """
     env, d = self.env, ep.data
     target = env.final_target if target is None else target
-    ep.queue, ctrl = env.actuate(ep.queue, d.ctrl.copy(), np.asarray(action, np.float64), xp=np)
+    ep.queue, ctrl = env.actuate(ep.queue, d.ctrl.copy(), np.asarray(action, np.float64),
+                                 int(ep.dr["latency"]), xp=np)
     d.ctrl[:] = ctrl
     saved = (d.qpos.copy(), d.qvel.copy(), d.qfrc_actuator.copy(), d.act.copy(), d.time)
     align_prev = hand_cube.delta_align_quat(env.cube_quat(saved[0]))
     bad0 = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
     for _ in range(env.n_substeps):
-      mujoco.mj_step(self.model, d)
+      mujoco.mj_step(ep.model, d)
     unstable = np.bool_(env.is_unstable(d.qpos, d.qvel, xp=np)
                         | (d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad0))
     if unstable:  # the env keeps the pre-step state of a blown-up sim
@@ -83,5 +107,6 @@ class HandCubeMujoco:
                 success=float(out["success"]), final_success=float(out["final_success"]),
                 dropped=float(out["dropped"]), unstable=float(unstable),
                 **{f"reward/{k}": 0.0 if unstable else float(v) for k, v in terms.items()})
-    obs = env.observation(d.qpos, d.qvel, d.qfrc_actuator, out["align"], out["dropped"], xp=np)
+    noise = ep.rng.standard_normal(hand_cube.OBS_SIZE) if env.has_obs_noise else None
+    obs = env.observation(d.qpos, d.qvel, d.qfrc_actuator, out["dropped"], noise, xp=np)
     return obs, reward, bool(out["success"] | out["dropped"] | unstable), info

@@ -15,6 +15,7 @@ Transition.extras).
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Callable, Dict, Tuple
 
 import jax
@@ -30,8 +31,14 @@ from mhsa_clppo.training import curriculum as cl
 Policy = Callable[[jax.Array, jax.Array], Tuple[jax.Array, Dict[str, jax.Array]]]
 
 
-def wrap_env(env: Env, episode_length: int) -> Env:
-  """Batched env with a time limit: reset(keys [B, 2]) and step(state, actions [B, A])."""
+def wrap_env(env: Env, episode_length: int, batch_size: int | None = None) -> Env:
+  """Batched env with a time limit: reset(keys [B, 2]) and step(state, actions [B, A]).
+
+  batch_size: B, for envs that allocate per batch (MuJoCo Warp's shared contact buffers).
+  """
+  if batch_size is not None and hasattr(env, "set_batch_size"):
+    env = copy.copy(env)  # the caller's env keeps its own batch size
+    env.set_batch_size(batch_size)
   return EpisodeWrapper(VmapWrapper(env), episode_length, action_repeat=1)
 
 
@@ -175,6 +182,8 @@ def rollout(env: Env, policy: Policy,
     stats = episode_end_stats(env, nxt, done, ep)
     stats.update({k: v.sum() for k, v in nxt.metrics.items() if k.startswith(contract.REWARD_PREFIX)})
     stats["reward_sum"] = nxt.reward.sum()
+    if "overflow" in nxt.metrics:   # MuJoCo Warp ran out of contact / constraint buffers
+      stats["overflow"] = nxt.metrics["overflow"].sum()
     curric = cl.update(curric, stats["episodes"], stats["success"], **curriculum_kwargs)
     tr = Transition(obs=env_state.obs, action=action, extras=extras, reward=nxt.reward, done=done,
                     termination=done * (1.0 - trunc), next_obs=nxt.obs)
@@ -204,6 +213,8 @@ def summarize(metrics: Dict[str, Any]) -> Dict[str, float]:
       "avg_success_steps": sums["success_length_sum"] / max(sums["success"], 1.0),
       "step_reward": sums["reward_sum"] / max(sums["steps"], 1.0),
   }
+  if "overflow" in sums:
+    out["overflow_steps"] = sums["overflow"]
   out.update({f"{k[5:]}_rate": v / eps for k, v in sums.items() if k.startswith("fail/")})
   out.update({k: v / max(sums["steps"], 1.0) for k, v in sums.items()
               if k.startswith(contract.REWARD_PREFIX)})

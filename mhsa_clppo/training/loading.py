@@ -18,8 +18,9 @@ from mhsa_clppo import config as config_lib, training
 from mhsa_clppo.training import checkpoint, networks
 
 
-# Written by `scripts/grid.py export` beside the trainer settings.
-METADATA_KEYS = ("env_steps_trained", "trained_num_envs")
+# Written beside the trainer settings: by `scripts/grid.py export`, and the physics backend the
+# run's env batch ran on (run.train).
+METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "physics")
 # Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
 LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
 
@@ -38,6 +39,9 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
   legacy = saved.pop("env_overrides", None)
   if legacy is not None and "env" not in saved:
     saved["env"] = {}
+    # Before the env config moved under `env`, the benchmark name meant the first hand.
+    if saved.get("env_name") == "UnderactuatedHandCubeFlip":
+      saved["env_name"] = "UnderactuatedHandCubeFlipLegacy"
   for k in METADATA_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
     saved.pop(k, None)
   try:
@@ -88,12 +92,18 @@ class Loaded:
         actor, params.actor_params, networks.normalize(params.normalizer, obs))
 
 
-def load(path) -> Loaded:
-  """Finds the step folder, rebuilds the agent from its saved config and restores the policy."""
+def load(path, impl: Optional[str] = "jax") -> Loaded:
+  """Finds the step folder, rebuilds the agent from its saved config and restores the policy.
+
+  impl: the physics backend to act in, whatever the run trained with (default "jax": MJX is
+  bit-reproducible with deterministic GPU ops, MuJoCo Warp is not); None keeps the saved one.
+  """
   step_dir = checkpoint.find_step_dir(path)
   saved = checkpoint.read_config(step_dir)
   try:
     cfg = config_from_saved(saved)
+    if impl is not None and "impl" in cfg.env:
+      cfg.env.impl = impl
     module = training.trainer_module(cfg.algo)
     agent = module.make_agent(cfg)
   except (LoadError, ValueError, KeyError, TypeError) as e:

@@ -142,7 +142,7 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
-  return Agent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, episode_length),
+  return Agent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, episode_length, cfg.num_envs),
                actor, networks.Critic(), tx(cfg.lr_actor), tx(cfg.lr_critic), mesh)
 
 

@@ -21,7 +21,7 @@ from mhsa_clppo import plotting
 from mhsa_clppo.training import acting, checkpoint, curriculum as cl, trainer_module
 
 # Config keys that may differ between a run and its resumption; all others must match.
-RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices")
+RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics")
 
 
 class ConfigMismatch(Exception):
@@ -94,12 +94,20 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   if mesh is not None and num_seeds > 1:
     raise ValueError("--num-seeds > 1 runs on one device; drop --devices or train seeds apart")
   agent = mod.make_agent(cfg, mesh=mesh)
+  if getattr(agent.env, "impl", None) == "warp" and (num_seeds > 1 or mesh is not None):
+    # Warp's contact buffers are shared by all worlds of a batch: vmapped seeds would share one
+    # and per-seed slicing breaks them; sharding them over devices is untested.
+    raise ValueError("MuJoCo Warp physics trains one seed on one device: drop --num-seeds / "
+                     "--devices, or pass --env-set impl=jax")
   cfg_dict = cfg.to_dict()
   mgrs = [checkpoint.manager(d) for d in dirs]
 
   # Seed k of a vmapped group is exactly the run `--seed cfg.seed + k`.
   seeds = [cfg.seed + k for k in range(num_seeds)]
-  seed_cfgs = [dict(cfg_dict, seed=s) for s in seeds]
+  # "physics" records the backend the env batch in the checkpoints runs on (env.impl "auto"
+  # resolves per machine), so that a resume elsewhere knows whether it can keep that batch.
+  physics = getattr(agent.env, "impl", None)
+  seed_cfgs = [dict(cfg_dict, seed=s, **({"physics": physics} if physics else {})) for s in seeds]
   if resume and checkpoint.latest(dirs[0]) is None:
     raise checkpoint.CheckpointError(f"--resume: no checkpoint to resume in {dirs[0]} "
                                      f"(drop --resume to start a fresh run there)")
@@ -110,8 +118,21 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       found = checkpoint.latest(d)
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
-      check_resumable(checkpoint.read_config(found[1]), seed_cfgs[len(states)])
-      states.append(checkpoint.restore(found[1], template))
+      saved = checkpoint.read_config(found[1])
+      check_resumable(saved, seed_cfgs[len(states)])
+      if saved.get("physics", physics) == physics:
+        states.append(checkpoint.restore(found[1], template))
+        continue
+      # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
+      # Data layouts): restore the learner, start a fresh env batch (as the first update does).
+      log(f"resume: {d} ran its envs on {saved['physics']} physics, this run on {physics}: "
+          f"keeping the learner, starting a fresh batch of envs")
+      learner = {f: getattr(template, f) for f in template.__dataclass_fields__
+                 if f not in ("env_state", "episode")}
+      got = checkpoint.restore(found[1], learner, partial=True)
+      keys = jax.random.split(jax.random.fold_in(got["rng"], 1), cfg.num_envs)
+      fresh = acting.constrain_batch(jax.jit(agent.env.reset)(keys), mesh, cfg.num_envs)
+      states.append(template.replace(**got, env_state=fresh))
     state = states[0] if num_seeds == 1 else jax.tree.map(lambda *x: jnp.stack(x), *states)
     log(f"resumed from {dirs[0]} at update {int(states[0].update)}")
   else:
@@ -126,7 +147,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   per_call = int(cfg.updates_per_call)
   total_updates = per_call * math.ceil(cfg.total_steps / agent.steps_per_update / per_call)
   update0 = int(jnp.ravel(state.update)[0])
-  log(f"{cfg.algo}: {cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
+  log(f"{cfg.algo} on {cfg.env_name} (physics: {getattr(agent.env, 'impl', 'n/a')}): "
+      f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
       f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
       f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
       f"{jax.devices()[0].device_kind}")
@@ -155,6 +177,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       rows[k].append(row)
       loggers[k].write(row)
     log(format_line(rows[0][-1], total_updates, agent.final_target))
+    if rows[0][-1].get("overflow_steps", 0) > 0:
+      log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
+          f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
+          f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
     if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
       for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
         s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)

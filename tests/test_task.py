@@ -1,0 +1,144 @@
+"""The RH56DFX hand and its task variants (issue 12): mass, caps, latency, randomisation, and the
+baseline script. Most checks run the env's own rules through its plain-MuJoCo twin (no compile);
+one jitted MJX reset/step of the DR variant checks the same on the device path."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mhsa_clppo import envs
+from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+RH56 = ("UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR", "UnderactuatedHandCubeFlipEasy")
+B = 8
+
+
+@pytest.fixture(scope="module")
+def bench():
+  return envs.load("UnderactuatedHandCubeFlip")
+
+
+@pytest.fixture(scope="module")
+def dr_mjx():
+  env = envs.load("UnderactuatedHandCubeFlipDR")
+  return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+
+
+def test_variants_share_the_hand_and_the_paper_interface():
+  for name in RH56:
+    env = envs.load(name)
+    assert env.config.model_xml == "rh56dfx_cube.xml"
+    assert env.observation_size == 27 and env.action_size == 12 and env.final_target == 0.9
+    assert env.config.latency_steps == hand_cube.RH56_LATENCY_STEPS and env.config.slew
+  bench, easy = envs.load(RH56[0]), envs.load(RH56[2])
+  assert bench.config.init.cube_yaw_noise >= 0.5          # the benchmark's yaw range
+  assert easy.config.init.cube_pos[0] > bench.config.init.cube_pos[0]   # easy: knuckle line
+
+
+def test_cube_is_10_grams_and_the_hand_about_540(bench):
+  m = bench.mj_model
+  cube = m.body("cube").id
+  assert m.body_subtreemass[cube] == pytest.approx(0.010, abs=1e-9)      # face plates: no mass
+  hand = sum(m.body_mass[i] for i in range(m.nbody) if i != cube)
+  assert 0.50 < hand < 0.58, hand
+
+
+def test_latency_delays_the_command_by_the_configured_steps(bench):
+  env = envs.load("UnderactuatedHandCubeFlip", config_overrides={"slew": False})
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
+  ep, _ = sim.reset(np.random.default_rng(0))
+  actions = np.random.default_rng(1).uniform(-1, 1, (8, 12))
+  ctrls = []
+  for a in actions:
+    sim.step(ep, a)
+    ctrls.append(ep.data.ctrl.copy())
+  L = env.config.latency_steps
+  assert L == 3
+  for t in range(L, 8):
+    np.testing.assert_allclose(ctrls[t], env.command(actions[t - L], xp=np), atol=1e-12)
+  for t in range(L):         # before that, the start's own command (hold still)
+    np.testing.assert_allclose(ctrls[t][6:], 0.0)
+
+
+def test_speed_and_torque_caps_hold_under_a_saturating_action(bench):
+  sim = hand_cube_mujoco.HandCubeMujoco(bench)
+  ep, _ = sim.reset(np.random.default_rng(2))
+  m = bench.mj_model
+  caps = np.array([m.jnt_actfrcrange[m.joint(j).id][1] for j in hand_cube.ACTUATED_JOINTS])
+  speed, torque, prev = [], [], ep.data.ctrl[:6].copy()
+  for t in range(40):
+    a = np.ones(12) if t < 20 else -np.ones(12)            # full close, then full open
+    sim.step(ep, a)
+    slew = np.abs(ep.data.ctrl[:6] - prev) / bench.dt
+    prev = ep.data.ctrl[:6].copy()
+    assert np.all(slew <= bench.vel_limit * (1 + 1e-9))     # the target moves at most the cap
+    speed.append(np.abs(ep.data.qvel[bench.dadr]))
+    torque.append(np.abs(ep.data.qfrc_actuator[bench.dadr]))
+  speed, torque = np.max(speed, axis=0), np.max(torque, axis=0)
+  assert np.all(torque <= caps + 1e-6), (torque, caps)
+  assert np.all(speed <= 1.15 * bench.vel_limit), (speed, bench.vel_limit)
+  assert np.all(speed >= 0.5 * bench.vel_limit), (speed, bench.vel_limit)   # and it does move
+
+
+def test_dr_ranges_are_honoured_numpy_and_mjx(dr_mjx):
+  env, reset, step = dr_mjx
+  r = env.config.randomize
+  draws = [env.sample_dr(u, xp=np) for u in np.random.default_rng(3).random((2000, 6))]
+  for k in hand_cube.DR_NAMES:
+    v = np.array([d[k] for d in draws])
+    assert r[k][0] <= v.min() and v.max() <= r[k][1], k
+    assert v.max() - v.min() > 0.8 * (r[k][1] - r[k][0]), k          # the whole range is used
+  assert set(np.unique([d["latency"] for d in draws])) == set(range(r.latency[0], r.latency[1] + 1))
+  state = reset(jax.random.split(jax.random.PRNGKey(4), B))
+  dr = jax.tree.map(np.asarray, state.info["dr"])
+  for k in hand_cube.DR_NAMES:
+    assert np.all((r[k][0] <= dr[k]) & (dr[k] <= r[k][1])), k
+  # The drawn values reach the physics: the cube's mass and edge, the servos' gain.
+  f = env.model_fields({k: v[0] for k, v in dr.items()}, xp=np)
+  cube = env.mj_model.body("cube").id
+  assert f["body_mass"][cube] == pytest.approx(0.010 * dr["cube_mass"][0], rel=1e-6)
+  assert f["geom_size"][env.mj_model.geom("cube").id][0] == pytest.approx(dr["cube_edge"][0] / 2, rel=1e-6)
+  assert f["actuator_gainprm"][0, 0] == pytest.approx(env.mj_model.actuator_gainprm[0, 0] * dr["actuator_gain"][0], rel=1e-6)
+  # The start height follows the edge: each cube rests on the palm.
+  z = np.asarray(state.pipeline_state.qpos[:, env.cube_qadr + 2])
+  np.testing.assert_allclose(z - dr["cube_edge"] / 2, env.config.init.cube_pos[2] - 0.01 + 3e-4, atol=1e-6)
+  for _ in range(3):
+    state = step(state, jnp.zeros((B, 12)))
+  assert np.isfinite(np.asarray(state.obs)).all() and not np.asarray(state.done).any()
+  # The observation is noisy (obs_noise), the rules are not: delta_align metric is the true one.
+  true = hand_cube.delta_align_quat(np.asarray(state.pipeline_state.qpos[:, -4:]))
+  np.testing.assert_allclose(np.asarray(state.metrics["delta_align"]), true, atol=1e-5)
+  assert np.abs(np.asarray(state.obs[:, 23:27]) - np.asarray(state.pipeline_state.qpos[:, -4:])).max() > 1e-4
+
+
+def test_twin_applies_the_same_randomised_physics(dr_mjx):
+  env = dr_mjx[0]
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
+  ep, obs = sim.reset(np.random.default_rng(5))
+  cube = env.mj_model.body("cube").id
+  assert ep.model is not env.mj_model
+  assert ep.model.body_mass[cube] == pytest.approx(0.010 * ep.dr["cube_mass"])
+  assert env.mj_model.body_mass[cube] == pytest.approx(0.010)          # the env's model untouched
+  assert obs.shape == (27,) and np.isfinite(obs).all()
+
+
+def test_baseline_script_runs(tmp_path):
+  out = tmp_path / "b.json"
+  proc = subprocess.run([sys.executable, "scripts/baselines.py", "--env", "UnderactuatedHandCubeFlipEasy",
+                         "--starts", "4", "--search", "3", "--search-starts", "2", "--out", str(out)],
+                        capture_output=True, text=True, cwd=ROOT, timeout=900,
+                        env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  res = json.loads(out.read_text())
+  assert [b["name"] for b in res["baselines"]] == ["best constant action", "open-loop scripted flip",
+                                                   "random actions"]
+  assert all(0.0 <= b["success_rate"] <= 1.0 and b["starts"] == 4 for b in res["baselines"])
