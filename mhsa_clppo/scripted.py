@@ -27,6 +27,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mhsa_clppo.envs import hand_cube
 
@@ -48,7 +49,7 @@ def flip_action(t, env: hand_cube.HandCubeFlip, rate: Optional[float] = DEFAULT_
   release_at: from this step on, open the fingers again at full speed (the flipped cube then lies
     on the palm, clear of the fingers, face E up); None never releases.
   """
-  idx = jnp.array(FLIP_FINGERS)
+  idx = np.array(FLIP_FINGERS)
   curl = jnp.asarray(env.jnt_hi[idx], jnp.float32)
   lo = jnp.asarray(env.jnt_lo[idx], jnp.float32)
   vmax = jnp.asarray(env.vel_limit[idx], jnp.float32)

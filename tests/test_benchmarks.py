@@ -1,6 +1,8 @@
 """benchmarks/steps_per_second.py and plot_scaling.py on the toy env: every measurement path
 (env only, our trainer, Brax's PPO with the device_put_replicated shim, SGD alone), the plan,
-the summary's ratios and targets, the markdown and the plot, without compiling MJX."""
+the summary's ratios and targets, the markdown and the plot, without compiling MJX; the --impl
+(jax / warp) plan and cross-impl summary on fabricated rows, and one tiny MuJoCo Warp env-only
+measurement on the CPU."""
 
 import importlib.util
 import json
@@ -67,6 +69,135 @@ def test_summary_ratios_and_targets():
   assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 4, "oom": 1}
   md = sps.markdown(res, [], s)
   assert "| mhsa-cl-ppo | 64 | 0.70 | met | 1.40 | NOT met |" in md
+
+
+def test_impl_plan_measures_each_backend_side_by_side():
+  args = sps.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+                                        "--train-num-envs", "4096", "16384", "--skip-ppo"])
+  assert args.impl == ["jax", "warp"]
+  plan = sps.build_plan(args, gpu=True, impls=["jax", "warp"])
+  first = [(p["kind"], p.get("algo"), p["physics"]) for p in plan[:6]]
+  assert first == [("env", None, "jax"), ("train", "mhsa-cl-ppo", "jax"), ("env", None, "warp"),
+                   ("train", "mhsa-cl-ppo", "warp"), ("train", "brax-ppo", "jax"),
+                   ("train", "brax-ppo", "warp")]
+  sgd = [p for p in plan if p["kind"] == "sgd"]
+  assert len(sgd) == 1 and sgd[0]["num_envs"] == 4096   # no physics in it: once
+  for kind, algo in (("env", None), ("train", "mhsa-cl-ppo"), ("train", "brax-ppo")):
+    for n in (4096, 16384):
+      got = sorted(p["env_impl"] for p in plan if (p["kind"], p.get("algo"), p["num_envs"]) == (kind, algo, n))
+      assert got == ["jax", "warp"], (kind, algo, n)
+  assert len({sps.spec_key(p) for p in plan}) == len(plan)   # precompile keys tell them apart
+  assert sps.build_parser().parse_args([]).impl == ["auto"]
+
+
+def test_impl_degrades_for_an_env_without_impl_setting():
+  assert not sps.env_has_impl("ToyReach") and sps.env_has_impl(sps.ENV_NAME)
+  assert sps.resolve_impls(["jax", "warp"], "ToyReach") == [None]
+  assert sps.resolve_impls(["jax", "warp", "jax"], sps.ENV_NAME) == ["jax", "warp"]
+  args = sps.build_parser().parse_args(["--env", "ToyReach", "--impl", "jax", "warp", "--quick"])
+  plan = sps.build_plan(args, gpu=False)
+  assert {p["physics"] for p in plan} == {"n/a"} and {p["env_impl"] for p in plan} == {None}
+  r = sps.run_in_process({"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4,
+                          "steps": 5, "repeats": 1, "env_impl": "warp"})
+  assert r["status"] == "ok" and r["physics"] == "n/a"
+
+
+def _cross_impl_rows():
+  rows = []
+  for phys, env_sps, train_sps, brax_sps in (("jax", 1e6, 2.5e5, 1.5e5), ("warp", 4e6, 3e6, 1e6)):
+    rows += [{"kind": "env", "impl": "ours", "num_envs": 4096, "physics": phys,
+              "steps_per_s": env_sps, "status": "ok"},
+             {"kind": "train", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 4096,
+              "physics": phys, "steps_per_s": train_sps, "status": "ok"},
+             {"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": 4096,
+              "physics": phys, "steps_per_s": brax_sps, "status": "ok"},
+             {"kind": "env", "impl": "ours", "num_envs": 16384, "physics": phys,
+              "steps_per_s": 2 * env_sps, "status": "ok"}]
+  rows.append({"kind": "train", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 16384,
+               "physics": "warp", "steps_per_s": 5e6, "status": "ok"})
+  rows.append({"kind": "train", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 32768,
+               "physics": "warp", "env_impl": "warp", "status": "skipped"})
+  return rows
+
+
+def test_cross_impl_summary_and_issue13_targets():
+  rows = _cross_impl_rows()
+  s = sps.summarize(rows, [], {"backend": "gpu", "device": "H100"})
+  assert s["physics"] == ["jax", "warp"]
+  by = {(r["physics"], r["algo"], r["num_envs"]): r for r in s["ratios"]}
+  assert by[("jax", "mhsa-cl-ppo", 4096)]["ours_train_over_ours_env"] == pytest.approx(0.25)
+  assert by[("warp", "mhsa-cl-ppo", 4096)]["ours_train_over_ours_env"] == pytest.approx(0.75)
+  assert by[("warp", "mhsa-cl-ppo", 4096)]["ours_train_over_brax_train"] == pytest.approx(3.0)
+  assert by[("jax", "mhsa-cl-ppo", 4096)]["ours_train_over_brax_train"] == pytest.approx(2.5 / 1.5)
+  x = s["cross_impl"]
+  assert [(r["num_envs"], r["warp_over_jax"]) for r in x["env"]] == [(4096, 4.0), (16384, 4.0)]
+  train = {(r["algo"], r["num_envs"]): r["warp_over_jax"] for r in x["train"]}
+  assert train == {("brax-ppo", 4096): pytest.approx(1e6 / 1.5e5), ("mhsa-cl-ppo", 4096): 12.0}
+  t = {(r["target"], r["num_envs"]): r for r in x["targets"]}
+  assert t[("warp_train_over_warp_env", 4096)]["value"] == pytest.approx(0.75)
+  assert t[("warp_train_over_warp_env", 4096)]["met"]
+  assert t[("warp_train_over_warp_env", 16384)]["value"] == pytest.approx(5e6 / 8e6)
+  assert t[("warp_train_over_warp_env", 16384)]["met"] is False
+  assert t[("warp_train_over_jax_train", 4096)]["value"] == pytest.approx(12.0)
+  ref = t[("warp_train_over_reference_jax_train", 4096)]
+  assert ref["value"] == pytest.approx(3e6 / 255_000) and ref["met"]
+  assert x["targets_met"] is False   # 16384: 0.625 < 0.7
+  md = sps.markdown(rows, [], s)
+  assert "| env | warp | 4096 | 4,000,000 |" in md
+  assert "| train ours mhsa-cl-ppo | warp | 32768 | - |" in md and "skipped |" in md
+  assert "| warp | mhsa-cl-ppo | 4096 | 0.75 | met | 3.00 | met |" in md
+  assert "| env only | 4096 | 4,000,000 | 1,000,000 | 4.00 |" in md
+  assert "| train mhsa-cl-ppo | 4096 | 3,000,000 | 250,000 | 12.00 |" in md
+  assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.7 | NOT met |" in md
+  assert "| warp training / jax training (this run) | mhsa-cl-ppo | 4096 | 12.00 | >= 2 | met |" in md
+  assert "255,000" in md
+  # One backend only (or old rows without "physics", read as jax): no cross-impl block.
+  jax_only = [r for r in rows if r["physics"] == "jax"]
+  assert sps.summarize(jax_only, [], {"backend": "gpu"})["cross_impl"] is None
+  old = [{k: v for k, v in r.items() if k != "physics"} for r in jax_only]
+  assert sps.summarize(old, [], {"backend": "gpu"})["ratios"][0]["physics"] == "jax"
+
+
+def test_plot_tells_backends_apart_and_reads_old_files(tmp_path):
+  new = tmp_path / "gpu_impl.json"
+  new.write_text(json.dumps({"meta": {"device": "H100", "backend": "gpu"}, "results": _cross_impl_rows()}))
+  old_rows = [{k: v for k, v in r.items() if k != "physics"} for r in _cross_impl_rows()
+              if r.get("physics") == "jax"]
+  old = tmp_path / "gpu_old.json"
+  old.write_text(json.dumps({"meta": {"device": "H200", "backend": "gpu"}, "results": old_rows}))
+  seen = {}
+  real_plot = plot_scaling.plt.Axes.plot
+
+  def spy(self, *a, **kw):
+    if "label" in kw and a and a[-1] != "x":
+      seen[kw["label"]] = (a[-1], kw.get("fillstyle"))
+    return real_plot(self, *a, **kw)
+
+  plot_scaling.plt.Axes.plot = spy
+  try:
+    png = plot_scaling.plot([str(new), str(old)], str(tmp_path / "s.png"))
+  finally:
+    plot_scaling.plt.Axes.plot = real_plot
+  assert png.stat().st_size > 1000
+  assert seen["H100: env only [warp]"] == ("--", "none")
+  assert seen["H100: env only [jax]"] == ("-", "full")
+  assert seen["H200: train: ours MHSA-CL-PPO [jax]"] == ("-", "full")   # no physics: jax
+  assert not any("[warp]" in k for k in seen if k.startswith("H200"))
+  only_old = plot_scaling.plot([str(old)], str(tmp_path / "o.png"))   # one backend: as before
+  assert only_old.stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_warp_env_only_on_cpu_two_envs():
+  """One real MuJoCo Warp env-only measurement (Warp's CPU device, 2 envs): about 25 s here with
+  Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""
+  pytest.importorskip("warp")
+  r = sps.run_in_process({"kind": "env", "impl": "ours", "env": sps.ENV_NAME, "num_envs": 2,
+                          "steps": 5, "repeats": 1, "env_impl": "warp", "physics": "warp"})
+  assert r["status"] == "ok", r.get("error")
+  assert r["physics"] == "warp" and r["env_impl"] == "warp"
+  assert r["steps_per_s"] > 0 and r["steps_per_call"] == 10
+  assert r["overflow_frac"] == 0.0
 
 
 @pytest.mark.slow

@@ -161,7 +161,8 @@
       <geom name="palm_rear" class="palm" pos="-0.0012 -0.0366 0" size="0.01955 0.020 0.0407"/>
       <geom name="wrist_v" class="visual" type="cylinder" pos="0.002 -0.0030 0"
             euler="1.5708 0 0" size="0.028 0.014" material="shell"/>
-      <site name="palm_center" pos="-0.0141 -0.0765 0" size="0.002" rgba="1 0 0 0"/>
+      <!-- Axes cancel the body's rotation: the palm frame is the world frame. -->
+      <site name="palm_center" pos="-0.0141 -0.0765 0" xyaxes="0 -1 0 0 0 1" size="0.002" rgba="1 0 0 0"/>
 
       <!-- Thumb ([M] bodies r_thumb_proximal_1 .. r_thumb_distal; inertials [U]). -->
       <body name="thumb_base" pos="-0.0150 -0.0375 -0.0205" quat="0.5 0.5 -0.5 0.5">

@@ -69,11 +69,16 @@ ACTION_SIZE = 12
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
 # Start regions of the RH56DFX variants (palm frame, m / rad): docs/task.md says how they were
 # chosen and what a constant action, the open-loop script and trained policies get on them.
-HARD_START = {"cube_pos": (0.0, 0.0, 0.0103), "cube_xy_noise": (0.01, 0.02),
+# Hard: the cube overhangs the palm's front edge by 2.5-7.5 mm (centre x 12.5-17.5 mm), its front
+# face 11-16 mm behind the knuckle axes (x = 28.5 mm), across 2-3 fingers, yaw +-0.5 rad: curling
+# alone slides it back onto the thenar step; a flip needs one finger holding the cube's top while
+# another lifts the overhang. (A cube wholly on the palm could not be flipped by any plan found.)
+HARD_START = {"cube_pos": (0.015, 0.0, 0.0100), "cube_xy_noise": (0.0025, 0.015),
               "cube_yaw_noise": 0.5, "finger_noise": 0.05}
-EASY_START = {"cube_pos": (0.0285, 0.0, 0.0103), "cube_xy_noise": (0.003, 0.01),
+# Easy: the largest stable overhang, nearly centred, small yaw.
+EASY_START = {"cube_pos": (0.0165, 0.0, 0.0100), "cube_xy_noise": (0.001, 0.003),
               "cube_yaw_noise": 0.25, "finger_noise": 0.05}
-RH56_DROP_DIST = 0.09      # m from the palm centre: past the fingertips' reach
+RH56_DROP_DIST = 0.10      # m from the palm centre in xy: the extended fingertips reach 0.106
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
 IMPLS = ("auto", "jax", "warp")
 # MuJoCo Warp's per-world overflow bits (mujoco_warp OverflowType) that mean lost contacts or
@@ -133,7 +138,7 @@ def legacy_config() -> ml_collections.ConfigDict:
   c.impl = "auto"
   # MuJoCo Warp's buffers: contacts per env (all worlds share naconmax * batch) and constraint
   # rows per env. Measured maxima: docs/task_design_notes.md; these leave headroom.
-  c.naconmax = 32
+  c.naconmax = 32     # this hand: 12 cube-hand pairs, up to 30 contacts
   c.njmax = 160
   c.reward_config = ml_collections.ConfigDict()
   c.reward_config.scales = ml_collections.ConfigDict()
@@ -157,6 +162,8 @@ def _rh56_config() -> ml_collections.ConfigDict:
   c.vel_limit = RH56_SPEED
   c.slew = True
   c.latency_steps = RH56_LATENCY_STEPS
+  c.naconmax = 16     # measured max 10 contacts per env (docs/task_design_notes.md)
+  c.njmax = 80        # measured max 58 constraint rows per env
   return c
 
 
