@@ -4,6 +4,10 @@
 One colour per result file (device), one line style per measurement: env only, our training
 (MHSA-CL-PPO, PPO) and Brax's PPO training. Measurements that did not finish (OOM, skipped) are
 left out; an OOM is marked with an x at its num_envs on the env-only line's level.
+When the rows carry more than one physics backend ("physics": jax / warp, steps_per_second.py
+--impl), the line style tells the backend (jax solid, warp dashed; hollow markers for warp), the
+marker the measurement, and the legend names both. Rows without "physics" (files from before
+--impl) are JAX (MJX).
 
   python benchmarks/plot_scaling.py benchmarks/results/cpu_quick.json results_gpu.json -o docs/scaling.png
 """
@@ -30,6 +34,14 @@ SERIES = (  # (label, predicate, line style, marker)
 )
 
 
+PHYSICS_STYLE = {"jax": ("-", "full"), "warp": ("--", "none")}   # line style, marker fill
+OTHER_PHYSICS_STYLE = (":", "full")
+
+
+def physics(r) -> str:
+  return r.get("physics") or "jax"
+
+
 def load(path: str):
   data = json.loads(pathlib.Path(path).read_text())
   meta = data.get("meta", {})
@@ -44,21 +56,28 @@ def plot(paths, out: str, title: str = "") -> pathlib.Path:
   drawn = 0
   loaded = [load(p) for p in paths]
   labels = [lab for lab, _ in loaded]
+  backends = sorted({physics(r) for _, results in loaded for r in results})
+  by_physics = len(backends) > 1   # else today's styles, one per measurement
   for i, (path, (label, results)) in enumerate(zip(paths, loaded)):
     if labels.count(label) > 1:  # two files from the same kind of device: name the files
       label = f"{label} [{pathlib.Path(path).stem}]"
     color = colors[i % len(colors)]
-    for name, pred, ls, marker in SERIES:
-      pts = sorted((r["num_envs"], r["steps_per_s"]) for r in results
-                   if pred(r) and r.get("status") == "ok")
-      if pts:
-        xs, ys = zip(*pts)
-        ax.plot(xs, ys, ls, marker=marker, color=color, label=f"{label}: {name}")
-        drawn += 1
-      ooms = [r["num_envs"] for r in results if pred(r) and r.get("status") == "oom"]
-      if ooms and pts:
-        ax.plot(ooms, [pts[-1][1]] * len(ooms), "x", color=color, markersize=10,
-                label=f"{label}: {name} OOM")
+    for phys in backends:
+      for name, pred, ls, marker in SERIES:
+        sel = [r for r in results if pred(r) and physics(r) == phys]
+        fill = "full"
+        if by_physics:
+          ls, fill = PHYSICS_STYLE.get(phys, OTHER_PHYSICS_STYLE)
+          name = f"{name} [{phys}]"
+        pts = sorted((r["num_envs"], r["steps_per_s"]) for r in sel if r.get("status") == "ok")
+        if pts:
+          xs, ys = zip(*pts)
+          ax.plot(xs, ys, ls, marker=marker, fillstyle=fill, color=color, label=f"{label}: {name}")
+          drawn += 1
+        ooms = [r["num_envs"] for r in sel if r.get("status") == "oom"]
+        if ooms and pts:
+          ax.plot(ooms, [pts[-1][1]] * len(ooms), "x", color=color, markersize=10,
+                  label=f"{label}: {name} OOM")
   if not drawn:
     raise SystemExit("no finished measurements in " + ", ".join(paths))
   ax.set_xscale("log", base=2)

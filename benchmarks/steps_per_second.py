@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Steps per second: the env alone, our trainer (MHSA-CL-PPO, PPO) and Brax's PPO (issue 6).
+"""Steps per second: the env alone, our trainer (MHSA-CL-PPO, PPO) and Brax's PPO (issues 6, 13).
 
 Measurements (each prints one JSON line; a summary JSON line and markdown tables come last):
   env    env steps/s of the vmapped, episode-wrapped env under lax.scan, uniform random
@@ -10,6 +10,19 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
          the same size): its time over the whole update's time is the "SGD share"
   startup  `python train.py` (default args, fresh --out) from launch to its first log line,
          cold (empty compile cache) and warm (the cache the cold run wrote)
+
+Physics (--impl jax warp auto, default auto): the env config's `impl`; every env and training
+row is measured once per backend, one after the other at each size, in the same run on the same
+card, and records "physics" (the resolved env.impl; "n/a" for an env without that setting).
+The env is built with envs.load(name, config_overrides={"impl": ...}) and batched for its
+num_envs (MuJoCo Warp allocates the contacts of all worlds at once: naconmax * num_envs); our
+trainer gets cfg.env.impl; Brax's PPO on Warp gets a wrap_env_fn whose auto-reset leaves alone
+the leaves shared by all worlds (brax_batch_axis_wrap_fn). Warp env rows also record
+overflow_frac (env steps in episodes that overflowed Warp's contact/constraint buffers). The
+summary adds, with both backends, warp/jax ratios (env only, training) at each num_envs and
+issue 13's targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only, and >= 2 x JAX
+MHSA-CL-PPO training at 4,096 envs (this run's, and beside it a fixed reference of 255,000 env
+steps/s from an earlier session on an H200).
 
 Per-update settings are train.py's GPU_DEFAULTS: unroll 32, 16 minibatches, 8 epochs; with fewer
 than 16 envs the minibatch count is gcd(16, num_envs) so that Brax's batch_size stays whole.
@@ -39,6 +52,8 @@ Examples:
   python benchmarks/steps_per_second.py --out benchmarks/results/gpu.json          # GPU sweep
   python benchmarks/steps_per_second.py --num-envs 8 16 --train-num-envs 8 --updates 2
   python benchmarks/steps_per_second.py --skip-brax --no-env --train-num-envs 4096 16384
+  python benchmarks/steps_per_second.py --impl jax warp --num-envs 4096 16384 32768 \
+      --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_impl.json  # issue 13, GPU
 """
 
 from __future__ import annotations
@@ -68,8 +83,17 @@ CPU_TRAIN_SWEEP = (64,)
 GPU_TRAIN_SWEEP = (4096, 16384)
 UNROLL, MINIBATCHES, EPOCHS = 32, 16, 8      # train.py GPU_DEFAULTS per-update settings
 OURS_ALGOS = ("mhsa-cl-ppo", "ppo")
+IMPLS = ("jax", "warp", "auto")   # the env config's physics backend (--impl)
 TARGET_TRAIN_OVER_ENV = 0.6    # ours_train / ours_env, one GPU
 TARGET_OURS_OVER_BRAX = 1.5    # ours_train / brax_train, one GPU
+# Issue 13 (MuJoCo Warp), one GPU: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s,
+# and >= 2 x the JAX (MJX) MHSA-CL-PPO training rate at 4,096 envs.
+TARGET_WARP_TRAIN_OVER_WARP_ENV = 0.7
+TARGET_WARP_OVER_JAX_TRAIN = 2.0
+ISSUE13_NUM_ENVS = 4096
+REFERENCE_JAX_TRAIN_SPS = 255_000.0   # env steps/s
+REFERENCE_JAX_TRAIN_NOTE = ("MHSA-CL-PPO training on JAX (MJX) physics at 4,096 envs on one H200, "
+                            "measured in an earlier session (a fixed reference, not this run)")
 TARGET_STARTUP_S = 60.0        # python train.py -> first finished update, CPU
 RESULT_TAG = "@@RESULT@@ "
 OOM_PATTERNS = ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory", "OOM when allocating")
@@ -86,7 +110,7 @@ def is_oom(text: str) -> bool:
 # ---------------------------------------------------------------------------------------------
 # Measurements (run in this process or in a worker process). JAX is imported lazily.
 # ---------------------------------------------------------------------------------------------
-_ENVS: Dict[str, Any] = {}
+_ENVS: Dict[tuple, Any] = {}
 
 
 def _jax():
@@ -94,11 +118,41 @@ def _jax():
   return jax
 
 
-def _env(name: str = ENV_NAME):
-  if name not in _ENVS:
+def env_has_impl(name: str = ENV_NAME) -> bool:
+  """Whether the env's config has a physics backend setting (`impl`); test envs have none."""
+  from mhsa_clppo import envs
+  return "impl" in envs.get_default_config(name)
+
+
+def resolve_impls(requested, name: str = ENV_NAME) -> List[Optional[str]]:
+  """The distinct backends ("jax" / "warp") that the requested impls give here, in order;
+  [None] for an env without an `impl` setting (every --impl is then the same env)."""
+  if not env_has_impl(name):
+    return [None]
+  from mhsa_clppo.envs import hand_cube
+  out: List[Optional[str]] = []
+  for impl in requested or ("auto",):
+    r = hand_cube.resolve_impl(impl)
+    if r not in out:
+      out.append(r)
+  return out
+
+
+def _env(name: str = ENV_NAME, impl: Optional[str] = None):
+  """The env `name` with physics `impl` (None: its default config), built once per pair."""
+  key = (name, impl)
+  if key not in _ENVS:
     from mhsa_clppo import envs
-    _ENVS[name] = envs.load(name)
-  return _ENVS[name]
+    if impl is None or not env_has_impl(name):
+      _ENVS[key] = envs.load(name)
+    else:
+      _ENVS[key] = envs.load(name, config_overrides={"impl": impl})
+  return _ENVS[key]
+
+
+def physics_of(env) -> str:
+  """The env's resolved physics backend (env.impl), "n/a" for an env without one."""
+  return getattr(env, "impl", None) or "n/a"
 
 
 def device_info() -> Dict[str, Any]:
@@ -152,18 +206,25 @@ def _finish(row: Dict[str, Any], t_start: float, t_first: float, times: List[flo
 
 
 def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform",
-                env_name: str = ENV_NAME, compile_only: bool = False) -> Dict[str, Any]:
+                env_name: str = ENV_NAME, compile_only: bool = False,
+                impl: Optional[str] = None) -> Dict[str, Any]:
   """(a) Env-only: `steps` env steps of `num_envs` envs per call, random actions, auto-reset.
 
   actions: "uniform" in [-1, 1] (the default), or "gaussian": N(0, 0.6) like our untrained
   policy (MJX's Newton solver stops early when it converges, so the step cost depends on the
   state that the actions lead to).
+  impl: the env's physics backend ("jax" / "warp"; None: the env config's default). With Warp
+  the call also counts env steps that overflowed its contact / constraint buffers
+  (overflow_frac: a rate measured with dropped contacts is not the real one).
   """
   jax = _jax()
   import jax.numpy as jnp
   from mhsa_clppo.training import acting
-  env = _env(env_name)
-  wrapped = acting.wrap_env(env, env.config.episode_length)
+  env = _env(env_name, impl)
+  physics = physics_of(env)
+  # The batch size matters to Warp: its contact buffers are shared by the batch's worlds.
+  wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
+  count_overflow = physics == "warp"   # the JAX program stays as it was
 
   def run(state, reset_state, key):
     def body(s, k):
@@ -172,12 +233,13 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
       else:
         a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
       nxt = wrapped.step(s, a)
-      return acting.swap_in_resets(nxt, reset_state, nxt.done), nxt.done.sum()
-    s, dones = jax.lax.scan(body, state, jax.random.split(key, steps))
-    return s, dones.sum()
+      out = (nxt.done.sum(), nxt.metrics["overflow"].sum()) if count_overflow else nxt.done.sum()
+      return acting.swap_in_resets(nxt, reset_state, nxt.done), out
+    s, out = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return s, jax.tree.map(jnp.sum, out)
 
   row = {"kind": "env", "impl": "ours", "algo": None, "num_envs": num_envs, "steps": steps,
-         "actions": actions}
+         "actions": actions, "physics": physics, "env_impl": impl}
   keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
   if compile_only:
     t0 = time.perf_counter()
@@ -195,18 +257,22 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   box = {"s": state, "k": 2, "dones": 0.0}
 
   def call():
-    box["s"], d = compiled(box["s"], reset_state, jax.random.PRNGKey(box["k"]))
+    box["s"], box["out"] = compiled(box["s"], reset_state, jax.random.PRNGKey(box["k"]))
     box["k"] += 1
-    return d
+    return box["out"]
 
   times = _timed_calls(call, repeats)
   row.update(xla_compile_s=xla_compile_s, xla_bytes=xla_bytes(compiled))
+  if count_overflow:  # env steps of the last call in episodes whose Warp buffers overflowed
+    row["overflow_frac"] = float(box["out"][1]) / (num_envs * steps)
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
-def _ours_cfg(algo: str, num_envs: int, env_name: str):
+def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = None):
   from mhsa_clppo.training import ppo
   cfg = ppo.default_config(algo, env_name)
+  if impl is not None and "impl" in cfg.env:  # the trainer config holds the env's whole config
+    cfg.env.impl = impl
   cfg.num_envs = num_envs
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)
@@ -215,17 +281,21 @@ def _ours_cfg(algo: str, num_envs: int, env_name: str):
 
 
 def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
-                       env_name: str = ENV_NAME, compile_only: bool = False) -> Dict[str, Any]:
+                       env_name: str = ENV_NAME, compile_only: bool = False,
+                       impl: Optional[str] = None) -> Dict[str, Any]:
   """(b) Our trainer: `updates` whole updates per ppo.train_chunk call."""
   jax = _jax()
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name)
-  agent = ppo.make_agent(cfg, env=_env(env_name))
+  cfg = _ours_cfg(algo, num_envs, env_name, impl)
+  env = _env(env_name, impl)
+  agent = ppo.make_agent(cfg, env=env)   # wraps the env for cfg.num_envs (Warp's batch size)
+  physics = physics_of(env)
   if compile_only:
     t0 = time.perf_counter()
     state = jax.eval_shape(lambda k: ppo.init_state(agent, k), jax.random.PRNGKey(0))
     ppo.train_chunk.lower(agent, state, updates).compile()
     return {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
+            "physics": physics, "env_impl": impl,
             "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
   t_start = time.perf_counter()
   state = _block(ppo.init_state(agent, jax.random.PRNGKey(0)))
@@ -242,18 +312,24 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
   times = _timed_calls(call, repeats)
   row = {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
+         "physics": physics, "env_impl": impl,
          "unroll_length": UNROLL, "num_minibatches": cfg.num_minibatches, "num_epochs": EPOCHS,
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
 
 
-def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME) -> Dict[str, Any]:
-  """The SGD phase of one update (as in ppo.update) on a random batch of the same size."""
+def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
+                impl: Optional[str] = None) -> Dict[str, Any]:
+  """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
+
+  No physics runs here: one measurement serves every impl of the same (algo, num_envs).
+  """
   jax = _jax()
   import jax.numpy as jnp
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name)
-  agent = ppo.make_agent(cfg, env=_env(env_name))
+  cfg = _ours_cfg(algo, num_envs, env_name, impl)
+  env = _env(env_name, impl)
+  agent = ppo.make_agent(cfg, env=env)
   n, m = agent.steps_per_update, cfg.num_minibatches
   obs_size, act_size = agent.env.observation_size, agent.env.action_size
   t_start = time.perf_counter()
@@ -283,7 +359,8 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
 
   times = _timed_calls(call, repeats)
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
-         "num_minibatches": m, "num_epochs": cfg.num_epochs, "minibatch_size": n // m,
+         "physics": physics_of(env), "env_impl": impl, "num_minibatches": m,
+         "num_epochs": cfg.num_epochs, "minibatch_size": n // m,
          "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
@@ -316,14 +393,66 @@ def install_brax_shims() -> List[str]:
   return ["jax.device_put_replicated"]
 
 
+def brax_batch_axis_wrap_fn(batch_size: int):
+  """A `wrap_env_fn` for Brax's ppo.train on an env with per-batch buffers (MuJoCo Warp).
+
+  As brax.envs.wrappers.training.wrap (VmapWrapper, EpisodeWrapper, AutoResetWrapper), but the
+  env gets its batch size first (on a copy, as acting.wrap_env does: Warp allocates the contacts
+  of all worlds at once), and the auto-reset swaps in only the leaves whose leading axis is the
+  batch, as acting.swap_in_resets does: Warp's Data also holds buffers shared by all worlds.
+  """
+  import copy
+  from brax.envs.wrappers import training as brax_training
+  import jax.numpy as jnp
+
+  class BatchAxisAutoReset(brax_training.AutoResetWrapper):
+    def step(self, state, action):
+      if "steps" in state.info:
+        steps = state.info["steps"]
+        state.info.update(steps=jnp.where(state.done, jnp.zeros_like(steps), steps))
+      state = state.replace(done=jnp.zeros_like(state.done))
+      state = self.env.step(state, action)
+      done = state.done
+      batch = done.shape[0]
+
+      def where_done(first, cur):
+        if cur.ndim == 0 or cur.shape[0] != batch:   # shared by all worlds: leave it
+          return cur
+        return jnp.where(done.reshape((batch,) + (1,) * (cur.ndim - 1)), first, cur)
+
+      pipeline_state = _jax().tree.map(where_done, state.info["first_pipeline_state"],
+                                       state.pipeline_state)
+      obs = _jax().tree.map(where_done, state.info["first_obs"], state.obs)
+      return state.replace(pipeline_state=pipeline_state, obs=obs)
+
+  def wrap(env, episode_length: int = 1000, action_repeat: int = 1, randomization_fn=None):
+    if randomization_fn is not None:
+      raise ValueError("brax_batch_axis_wrap_fn: no domain-randomisation vmap")
+    if hasattr(env, "set_batch_size"):
+      env = copy.copy(env)  # the cached env keeps its own batch size
+      env.set_batch_size(batch_size)
+    env = brax_training.EpisodeWrapper(brax_training.VmapWrapper(env), episode_length,
+                                       action_repeat)
+    return BatchAxisAutoReset(env)
+
+  return wrap
+
+
 def measure_train_brax(num_envs: int, updates: int, repeats: int,
-                       env_name: str = ENV_NAME, compile_only: bool = False) -> Dict[str, Any]:
-  """(c) Brax's PPO trainer on our env; one epoch = `updates` training steps = our updates."""
+                       env_name: str = ENV_NAME, compile_only: bool = False,
+                       impl: Optional[str] = None) -> Dict[str, Any]:
+  """(c) Brax's PPO trainer on our env; one epoch = `updates` training steps = our updates.
+
+  On MuJoCo Warp physics Brax gets brax_batch_axis_wrap_fn as its wrap_env_fn; on JAX physics
+  its own wrappers, as before.
+  """
   import functools
   shims = install_brax_shims()
   from brax.training.agents.ppo import networks as brax_networks
   from brax.training.agents.ppo import train as brax_ppo_train
-  env = _env(env_name)
+  env = _env(env_name, impl)
+  physics = physics_of(env)
+  extra = {"wrap_env_fn": brax_batch_axis_wrap_fn(num_envs)} if physics == "warp" else {}
   m = num_minibatches(num_envs)
   per_step = num_envs * UNROLL
   # 1 warm-up (compile) + timed epochs. The epoch program depends on updates per epoch only, so
@@ -347,7 +476,7 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
                 learning_rate=1e-4, entropy_cost=0.0, discounting=0.99, gae_lambda=0.95,
                 clipping_epsilon=0.15, normalize_observations=True, max_grad_norm=0.5,
                 reward_scaling=1.0, network_factory=network_factory, max_devices_per_host=1,
-                progress_fn=progress, seed=0)
+                progress_fn=progress, seed=0, **extra)
   t_start = time.perf_counter()
   brax_ppo_train.train(env, **kwargs)
   t_end = time.perf_counter()
@@ -355,17 +484,36 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
     raise RuntimeError(f"Brax PPO called progress_fn {len(marks)} times; expected {epochs}")
   if compile_only:
     return {"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": num_envs,
-            "updates": updates, "status": "compiled", "cold_compile_s": marks[0]["t"] - t_start}
+            "updates": updates, "physics": physics, "env_impl": impl, "status": "compiled",
+            "cold_compile_s": marks[0]["t"] - t_start}
   epoch_s = [marks[0]["walltime"]] + [b["walltime"] - a["walltime"] for a, b in zip(marks, marks[1:])]
   times = epoch_s[1:]
   row = {"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": num_envs,
-         "updates": updates, "unroll_length": UNROLL, "num_minibatches": m,
+         "updates": updates, "physics": physics, "env_impl": impl,
+         "brax_wrap_env_fn": "brax_batch_axis_wrap_fn" if extra else None,
+         "unroll_length": UNROLL, "num_minibatches": m,
          "batch_size": num_envs // m, "num_updates_per_batch": EPOCHS,
          "brax_sps_reported": [round(x["sps"], 1) for x in marks], "shims": shims,
          "train_call_s": t_end - t_start}
   out = _finish(row, t_start, marks[0]["t"], times, updates * per_step)
   out["first_epoch_s"] = epoch_s[0]
   return out
+
+
+def warm_warp_kernels(env_name: str = ENV_NAME, num_envs: int = 2) -> Dict[str, Any]:
+  """Runs one reset and one step on Warp physics (2 envs), so that Warp builds its kernels into
+  its disk cache (~/.cache/warp): an XLA compile alone does not build them, and they do not
+  depend on the batch size. In the precompile phase, beside the XLA compiles."""
+  jax = _jax()
+  import jax.numpy as jnp
+  from mhsa_clppo.training import acting
+  t0 = time.perf_counter()
+  env = _env(env_name, "warp")
+  wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
+  state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), num_envs))
+  _block(jax.jit(wrapped.step)(state, jnp.zeros((num_envs, env.action_size))))
+  return {"kind": "warp_kernels", "num_envs": num_envs, "physics": physics_of(env),
+          "env_impl": "warp", "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
 
 
 def set_compile_cache(path: str) -> None:
@@ -389,22 +537,25 @@ def measure(spec: Dict[str, Any]) -> Dict[str, Any]:
   if spec.get("cache_dir"):
     set_compile_cache(spec["cache_dir"])
   only = bool(spec.get("compile_only"))
+  impl = spec.get("env_impl")
   if kind == "env":
     r = measure_env(spec["num_envs"], spec["steps"], spec["repeats"], spec.get("actions", "uniform"),
-                    name, compile_only=only)
+                    name, compile_only=only, impl=impl)
   elif kind == "train" and spec["impl"] == "ours":
     r = measure_train_ours(spec["algo"], spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only)
+                           compile_only=only, impl=impl)
   elif kind == "train" and spec["impl"] == "brax":
     r = measure_train_brax(spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only)
+                           compile_only=only, impl=impl)
   elif kind == "sgd":
-    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name)
+    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, impl=impl)
+  elif kind == "warp_kernels":
+    r = warm_warp_kernels(name, spec.get("num_envs", 2))
   elif kind == "probe":
     r = {"kind": "probe", "status": "ok"}
   else:
     raise ValueError(f"unknown measurement {spec}")
-  r.update(device_info(), env=name)
+  r.update(device_info(), env=name, env_impl=impl)
   return r
 
 
@@ -552,7 +703,7 @@ def run_isolated(spec: Dict[str, Any], timeout_s: float, env: Dict[str, str]) ->
 
 def spec_key(spec: Dict[str, Any]) -> tuple:
   return (spec["kind"], spec.get("impl"), spec.get("algo"), spec["num_envs"], spec.get("steps"),
-          spec.get("updates"))
+          spec.get("updates"), spec.get("env_impl"))
 
 
 def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: Dict[str, str],
@@ -565,10 +716,14 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
   (perf_counter): those programs compile in their own measurement.
   """
   env = dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false")  # several processes share the device
-  order = {"brax": 0, "ours": 1}
-  todo = sorted((s for s in plan if s["kind"] in ("env", "train")),
-                key=lambda s: (s["kind"] != "train", order.get(s["impl"], 2), -s["num_envs"]))
+  # In the plan's order (what the targets need first): past the deadline, what is left to
+  # compile in line is what the time budget would skip first anyway.
+  todo = [s for s in plan if s["kind"] in ("env", "train")]
   todo = [dict(s, compile_only=True, cache_dir=cache_dir) for s in todo]
+  warp = [s for s in plan if s.get("env_impl") == "warp"]
+  if warp:  # Warp's own kernels, first: beside the XLA compiles, not in the first measurement
+    todo.insert(0, {"kind": "warp_kernels", "impl": "ours", "num_envs": 2, "env": warp[0]["env"],
+                    "env_impl": "warp", "physics": "warp", "cache_dir": cache_dir})
   running: List[Worker] = []
   out: Dict[tuple, Dict[str, Any]] = {}
   while todo or running:
@@ -582,7 +737,7 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
       r = w.result()
       out[spec_key(w.spec)] = r
       emit({"precompile": r.get("status"), **{k: r.get(k) for k in
-            ("kind", "impl", "algo", "num_envs", "cold_compile_s", "error")}})
+            ("kind", "impl", "algo", "physics", "num_envs", "cold_compile_s", "error")}})
   return out
 
 
@@ -593,7 +748,7 @@ def run_plan(plan: List[Dict[str, Any]], runner, budget: float, t0: float,
   results: List[Dict[str, Any]] = []
   stopped: Dict[tuple, tuple] = {}   # (kind, impl, algo) -> (num_envs, why)
   for spec in plan:
-    series = (spec["kind"], spec["impl"], spec.get("algo"))
+    series = (spec["kind"], spec["impl"], spec.get("algo"), spec.get("env_impl"))
     p = pre.get(spec_key(spec))
     if p is not None and p.get("status") != "compiled":
       p = None  # the precompile failed (perhaps only beside the others): compile alone
@@ -632,8 +787,15 @@ def updates_for(num_envs: int, target: int) -> int:
   return max(1, round(target / (num_envs * UNROLL)))
 
 
-def build_plan(args, gpu: bool) -> List[Dict[str, Any]]:
-  """Ordered by what the targets need first, then the env sweep, then more train sizes."""
+def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> List[Dict[str, Any]]:
+  """Ordered by what the targets need first, then the env sweep, then more train sizes.
+
+  impls: the physics backends to measure (default: resolve_impls(args.impl, args.env)); each
+  env and training row is measured once per backend, one after the other at each size, so that
+  a time budget leaves whole comparisons. The SGD phase runs no physics: measured once.
+  """
+  if impls is None:
+    impls = resolve_impls(getattr(args, "impl", None), args.env)
   env_sweep = list(args.num_envs or (GPU_ENV_SWEEP if gpu else
                                      (QUICK_ENV_SWEEP if args.quick else CPU_ENV_SWEEP)))
   train_sweep = list(args.train_num_envs or (GPU_TRAIN_SWEEP if gpu else CPU_TRAIN_SWEEP))
@@ -645,38 +807,43 @@ def build_plan(args, gpu: bool) -> List[Dict[str, Any]]:
   train_target = 250_000 if gpu else 2_048
   rep = args.repeats
 
-  def env_spec(n):
-    return {"kind": "env", "impl": "ours", "num_envs": n,
-            "steps": args.steps or env_steps_for(n, env_target), "repeats": rep,
-            "actions": args.env_actions}
+  def tag(spec, impl):
+    return dict(spec, env_impl=impl, physics=impl or "n/a")
 
-  def train_specs(n):
-    u = args.updates or updates_for(n, train_target)
-    specs = [{"kind": "train", "impl": "ours", "algo": OURS_ALGOS[0], "num_envs": n, "updates": u,
-              "repeats": rep}]
+  def env_spec(n, impl):
+    return tag({"kind": "env", "impl": "ours", "num_envs": n,
+                "steps": args.steps or env_steps_for(n, env_target), "repeats": rep,
+                "actions": args.env_actions}, impl)
+
+  def train_spec(n, trainer, algo, impl):
+    return tag({"kind": "train", "impl": trainer, "algo": algo, "num_envs": n,
+                "updates": args.updates or updates_for(n, train_target), "repeats": rep}, impl)
+
+  def train_specs(n, with_env):
+    """At size n: per backend env-only (with_env) and MHSA-CL-PPO, then Brax's, then our PPO."""
+    specs = []
+    for impl in impls:
+      if with_env:
+        specs.append(env_spec(n, impl))
+      specs.append(train_spec(n, "ours", OURS_ALGOS[0], impl))
     if not args.skip_brax:
-      specs.append({"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": n,
-                    "updates": u, "repeats": rep})
+      specs += [train_spec(n, "brax", "brax-ppo", impl) for impl in impls]
     if not args.skip_ppo:
-      specs.append({"kind": "train", "impl": "ours", "algo": OURS_ALGOS[1], "num_envs": n,
-                    "updates": u, "repeats": rep})
+      specs += [train_spec(n, "ours", OURS_ALGOS[1], impl) for impl in impls]
     return specs
 
   plan: List[Dict[str, Any]] = []
   primary = train_sweep[0] if train_sweep else None
   if primary is not None:
-    if primary in env_sweep:
-      plan.append(env_spec(primary))
-    plan += train_specs(primary)
+    plan += train_specs(primary, primary in env_sweep)
     if not args.no_split:
       algos = OURS_ALGOS if not args.skip_ppo else OURS_ALGOS[:1]
-      plan += [{"kind": "sgd", "impl": "ours", "algo": a, "num_envs": primary, "repeats": rep}
-               for a in algos]
-  plan += [env_spec(n) for n in sorted(env_sweep) if n != primary]
+      plan += [tag({"kind": "sgd", "impl": "ours", "algo": a, "num_envs": primary, "repeats": rep},
+                   impls[0]) for a in algos]
+  plan += [env_spec(n, impl) for n in sorted(env_sweep) if n != primary for impl in impls]
   for n in train_sweep[1:]:
-    if n in env_sweep and all(p["num_envs"] != n or p["kind"] != "env" for p in plan):
-      plan.append(env_spec(n))
-    plan += train_specs(n)
+    with_env = n in env_sweep and all(p["num_envs"] != n or p["kind"] != "env" for p in plan)
+    plan += train_specs(n, with_env)
   for spec in plan:
     spec["env"] = args.env
   return plan
@@ -685,7 +852,7 @@ def build_plan(args, gpu: bool) -> List[Dict[str, Any]]:
 def estimate_s(spec: Dict[str, Any], done: List[Dict[str, Any]], precompiled: bool = False) -> float:
   """Rough seconds for a measurement from what similar ones took."""
   same = [r for r in done if r.get("status") == "ok" and r["kind"] == spec["kind"]
-          and r.get("impl") == spec.get("impl")]
+          and r.get("impl") == spec.get("impl") and r.get("env_impl") == spec.get("env_impl")]
   if not same:
     if precompiled:
       return {"env": 25.0, "train": 35.0}.get(spec["kind"], 20.0)
@@ -702,24 +869,81 @@ def estimate_s(spec: Dict[str, Any], done: List[Dict[str, Any]], precompiled: bo
   return compile_s + calls * steps / max(last["steps_per_s"], 1e-9) + 8.0
 
 
+def row_physics(r: Dict[str, Any]) -> str:
+  """A result row's physics backend; rows from before --impl existed were JAX (MJX)."""
+  return r.get("physics") or r.get("env_impl") or "jax"
+
+
+def _met(value: Optional[float], target: float) -> Optional[bool]:
+  return None if value is None else value >= target
+
+
+def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+  """Warp against JAX physics from rows of the same run (None unless both were measured), and
+  issue 13's targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s (at each size),
+  and >= 2 x the JAX MHSA-CL-PPO training rate at 4,096 envs (this run's, and the fixed
+  reference from an earlier session)."""
+  phys = {row_physics(r) for r in ok}
+  if not {"jax", "warp"} <= phys:
+    return None
+  env = {(row_physics(r), r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
+  train = {(row_physics(r), r["algo"], r["num_envs"]): r["steps_per_s"]
+           for r in ok if r["kind"] == "train"}
+  env_rows = [{"num_envs": n, "warp_env_sps": env[("warp", n)], "jax_env_sps": env[("jax", n)],
+               "warp_over_jax": env[("warp", n)] / env[("jax", n)]}
+              for n in sorted({n for (_, n) in env}) if ("warp", n) in env and ("jax", n) in env]
+  train_rows = []
+  for algo, n in sorted({(a, n) for (_, a, n) in train}, key=lambda k: (k[1], k[0])):
+    w, j = train.get(("warp", algo, n)), train.get(("jax", algo, n))
+    if w is not None and j is not None:
+      train_rows.append({"algo": algo, "num_envs": n, "warp_train_sps": w, "jax_train_sps": j,
+                         "warp_over_jax": w / j})
+  algo = OURS_ALGOS[0]
+  targets = []
+  for n in sorted({n for (p, a, n) in train if p == "warp" and a == algo}):
+    w, e = train[("warp", algo, n)], env.get(("warp", n))
+    v = None if e is None else w / e
+    targets.append({"target": "warp_train_over_warp_env", "algo": algo, "num_envs": n,
+                    "value": v, "threshold": TARGET_WARP_TRAIN_OVER_WARP_ENV,
+                    "met": _met(v, TARGET_WARP_TRAIN_OVER_WARP_ENV)})
+  n = ISSUE13_NUM_ENVS
+  w, j = train.get(("warp", algo, n)), train.get(("jax", algo, n))
+  v = None if w is None or j is None else w / j
+  targets.append({"target": "warp_train_over_jax_train", "algo": algo, "num_envs": n, "value": v,
+                  "threshold": TARGET_WARP_OVER_JAX_TRAIN, "met": _met(v, TARGET_WARP_OVER_JAX_TRAIN)})
+  v = None if w is None else w / REFERENCE_JAX_TRAIN_SPS
+  targets.append({"target": "warp_train_over_reference_jax_train", "algo": algo, "num_envs": n,
+                  "value": v, "threshold": TARGET_WARP_OVER_JAX_TRAIN,
+                  "met": _met(v, TARGET_WARP_OVER_JAX_TRAIN),
+                  "reference_sps": REFERENCE_JAX_TRAIN_SPS, "reference": REFERENCE_JAX_TRAIN_NOTE})
+  # The measured comparisons decide; the fixed reference (another card, another session) is
+  # shown beside them only.
+  decided = [t["met"] for t in targets
+             if t["target"] != "warp_train_over_reference_jax_train" and t["met"] is not None]
+  return {"env": env_rows, "train": train_rows, "targets": targets,
+          "targets_met": all(decided) if decided else None}
+
+
 def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
               info: Dict[str, Any]) -> Dict[str, Any]:
   ok = [r for r in results if r.get("status") == "ok"]
-  env = {r["num_envs"]: r["steps_per_s"] for r in ok if r["kind"] == "env"}
-  train = {(r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "train"}
-  sgd = {(r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "sgd"}
+  env = {(row_physics(r), r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
+  train = {(row_physics(r), r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "train"}
+  sgd = {(r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "sgd"}  # no physics in it
   gpu = info.get("backend") not in (None, "cpu")
   ratios = []
-  for (algo, n), r in sorted(train.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+  for (phys, algo, n), r in sorted(train.items(), key=lambda kv: (kv[0][2], kv[0][1], kv[0][0])):
     if r["impl"] != "ours":
       continue
-    row: Dict[str, Any] = {"algo": algo, "num_envs": n, "ours_train_sps": r["steps_per_s"]}
-    if n in env:
-      row["ours_env_sps"] = env[n]
-      row["ours_train_over_ours_env"] = r["steps_per_s"] / env[n]
+    row: Dict[str, Any] = {"physics": phys, "algo": algo, "num_envs": n,
+                           "ours_train_sps": r["steps_per_s"]}
+    e = env.get((phys, n))
+    if e is not None:
+      row["ours_env_sps"] = e
+      row["ours_train_over_ours_env"] = r["steps_per_s"] / e
       row["target_train_over_env"] = TARGET_TRAIN_OVER_ENV
       row["train_over_env_met"] = row["ours_train_over_ours_env"] >= TARGET_TRAIN_OVER_ENV
-    b = train.get(("brax-ppo", n))
+    b = train.get((phys, "brax-ppo", n))
     if b is not None:
       row["brax_train_sps"] = b["steps_per_s"]
       row["ours_train_over_brax_train"] = r["steps_per_s"] / b["steps_per_s"]
@@ -732,13 +956,15 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
       row["sgd_s"] = s["sgd_s_per_update"]
       row["sgd_share"] = min(s["sgd_s_per_update"] / update_s, 1.0)
       row["rollout_share"] = 1.0 - row["sgd_share"]
-      if n in env:  # env alone would take this long for the update's env steps
-        row["env_only_share"] = min(n * UNROLL / env[n] / update_s, 1.0)
+      if e is not None:  # env alone would take this long for the update's env steps
+        row["env_only_share"] = min(n * UNROLL / e / update_s, 1.0)
     ratios.append(row)
   checks = [v for r in ratios for k, v in r.items() if k.endswith("_met")]
   st = {r["label"]: r.get("first_log_s") for r in startup}
   summary = {"summary": True, **info, "targets_are_for": "one GPU", "gpu_run": gpu,
-             "ratios": ratios, "startup_first_update_s": st or None,
+             "physics": sorted({row_physics(r) for r in results}),
+             "ratios": ratios, "cross_impl": cross_impl(ok),
+             "startup_first_update_s": st or None,
              "startup_target_s": TARGET_STARTUP_S if startup else None,
              "startup_cold_met": (st.get("cold") or math.inf) <= TARGET_STARTUP_S if startup else None,
              "throughput_targets_met": all(checks) if checks else None,
@@ -760,24 +986,47 @@ def mib(x):
 def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
              summary: Dict[str, Any]) -> str:
   order = {"env": 0, "train": 1, "sgd": 2}
-  rows = sorted(results, key=lambda r: (order.get(r["kind"], 9), r.get("algo") or "", r["num_envs"]))
+  rows = sorted(results, key=lambda r: (order.get(r["kind"], 9), r.get("algo") or "", r["num_envs"],
+                                        row_physics(r)))
+  yn = lambda v: "-" if v is None else ("met" if v else "NOT met")
   lines = [f"Device: {summary.get('device')} ({summary.get('backend')}), jax {summary.get('jax')}", "",
-           "| measurement | num_envs | env steps/s | compile s | peak MiB | XLA MiB | status |",
-           "|---|---:|---:|---:|---:|---:|---|"]
+           "| measurement | physics | num_envs | env steps/s | compile s | peak MiB | XLA MiB | status |",
+           "|---|---|---:|---:|---:|---:|---:|---|"]
   for r in rows:
     name = r["kind"] if r["kind"] == "env" else f"{r['kind']} {r['impl']} {r.get('algo')}"
-    lines.append(f"| {name} | {r['num_envs']} | {fmt_num(r.get('steps_per_s'))} | "
+    physics = row_physics(r) if r["kind"] != "sgd" else "-"
+    lines.append(f"| {name} | {physics} | {r['num_envs']} | {fmt_num(r.get('steps_per_s'))} | "
                  f"{fmt_num(r.get('cold_compile_s', r.get('compile_s')), 1)} | {mib(r.get('peak_bytes'))} | "
                  f"{mib(r.get('xla_bytes'))} | {r.get('status')} |")
   if summary["ratios"]:
-    lines += ["", "| algo | num_envs | train/env | target >= 0.6 | ours/brax | target >= 1.5 | "
-              "SGD share | env-only share |", "|---|---:|---:|---|---:|---|---:|---:|"]
-    yn = lambda v: "-" if v is None else ("met" if v else "NOT met")
+    lines += ["", "| physics | algo | num_envs | train/env | target >= 0.6 | ours/brax | target >= 1.5 | "
+              "SGD share | env-only share |", "|---|---|---:|---:|---|---:|---|---:|---:|"]
     for r in summary["ratios"]:
-      lines.append(f"| {r['algo']} | {r['num_envs']} | {fmt_num(r.get('ours_train_over_ours_env'), 2)} | "
+      lines.append(f"| {r.get('physics', 'jax')} | {r['algo']} | {r['num_envs']} | "
+                   f"{fmt_num(r.get('ours_train_over_ours_env'), 2)} | "
                    f"{yn(r.get('train_over_env_met'))} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
                    f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
                    f"{fmt_num(r.get('env_only_share'), 2)} |")
+  x = summary.get("cross_impl")
+  if x:
+    lines += ["", "| warp / jax, same run | num_envs | warp steps/s | jax steps/s | warp/jax |",
+              "|---|---:|---:|---:|---:|"]
+    for r in x["env"]:
+      lines.append(f"| env only | {r['num_envs']} | {fmt_num(r['warp_env_sps'])} | "
+                   f"{fmt_num(r['jax_env_sps'])} | {fmt_num(r['warp_over_jax'], 2)} |")
+    for r in x["train"]:
+      lines.append(f"| train {r['algo']} | {r['num_envs']} | {fmt_num(r['warp_train_sps'])} | "
+                   f"{fmt_num(r['jax_train_sps'])} | {fmt_num(r['warp_over_jax'], 2)} |")
+    names = {"warp_train_over_warp_env": "warp training / warp env-only",
+             "warp_train_over_jax_train": "warp training / jax training (this run)",
+             "warp_train_over_reference_jax_train":
+                 f"warp training / reference {REFERENCE_JAX_TRAIN_SPS:,.0f} (jax, H200, earlier session)"}
+    lines += ["", "| issue 13 target | algo | num_envs | value | target | status |",
+              "|---|---|---:|---:|---|---|"]
+    for t in x["targets"]:
+      lines.append(f"| {names.get(t['target'], t['target'])} | {t['algo']} | {t['num_envs']} | "
+                   f"{fmt_num(t['value'], 2)} | >= {t['threshold']:g} | {yn(t['met'])} |")
+  if summary["ratios"] or x:
     if summary.get("backend") == "cpu":
       lines.append("\n(The issue sets the throughput targets for one GPU; on CPU they are shown for reference.)")
   if startup:
@@ -809,6 +1058,10 @@ def build_parser() -> argparse.ArgumentParser:
                  help="env-only actions: uniform in [-1, 1] (default) or N(0, 0.6) like the untrained policy")
   p.add_argument("--repeats", type=int, help="timed calls after the warm-up (default 3; 2 --quick)")
   p.add_argument("--env", default=ENV_NAME, help=f"registered env name (default {ENV_NAME})")
+  p.add_argument("--impl", nargs="+", choices=IMPLS, default=["auto"],
+                 help="physics backend(s) of the env config: every env and training row is measured "
+                      "once per backend in this run (default: auto = MuJoCo Warp on a CUDA GPU when "
+                      "warp-lang imports, else JAX); impls that resolve to the same backend run once")
   p.add_argument("--skip-brax", action="store_true", help="leave out Brax's PPO trainer")
   p.add_argument("--skip-ppo", action="store_true", help="leave out our plain PPO")
   p.add_argument("--no-env", action="store_true", help="no env-only sweep")
@@ -869,8 +1122,15 @@ def main(argv=None) -> int:
   info = device_info()
   gpu = info["backend"] != "cpu"
   budget = args.time_budget if args.time_budget is not None else (420.0 if gpu else 0.0)
-  plan = build_plan(args, gpu)
-  print(json.dumps({"plan": [{k: v for k, v in s.items() if k != "repeats"} for s in plan],
+  impls = resolve_impls(args.impl, args.env)
+  resolved = {req: (impls[0] if impls == [None] else resolve_impls([req], args.env)[0]) or "n/a"
+              for req in args.impl}
+  print(f"physics: {', '.join(f'{k} -> {v}' for k, v in resolved.items())} on {info['device']} "
+        f"({info['backend']})" + ("" if env_has_impl(args.env) else f"; {args.env} has no impl setting"),
+        file=sys.stderr, flush=True)
+  plan = build_plan(args, gpu, impls)
+  print(json.dumps({"physics": resolved,
+                    "plan": [{k: v for k, v in s.items() if k != "repeats"} for s in plan],
                     "isolate": args.isolate, "time_budget_s": budget or None, **info}), flush=True)
 
   parallel = args.precompile if args.precompile is not None else (
@@ -903,7 +1163,9 @@ def main(argv=None) -> int:
   if args.out:
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {**info, "argv": [portable(a) for a in sys.argv[1:]], "isolate": args.isolate, "compile_cache": args.compile_cache,
+    meta = {**info, "argv": [portable(a) for a in sys.argv[1:]], "isolate": args.isolate,
+            "compile_cache": args.compile_cache,
+            "physics": [i or "n/a" for i in impls], "physics_requested": resolved,
             "unroll_length": UNROLL, "num_minibatches": MINIBATCHES, "num_epochs": EPOCHS,
             "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     out.write_text(json.dumps({"meta": meta, "results": results, "startup": startup,
