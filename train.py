@@ -3,6 +3,7 @@
 
 Examples:
   python train.py                                   # small CPU default, a few minutes
+  python train.py --env UnderactuatedHandCubeFlip   # the benchmark (RH56DFX hand; a GPU job)
   python train.py --algo ppo --num-envs 4096 --total-steps 50_000_000 --out runs/ppo
   python train.py --out runs/x --resume             # continue the latest checkpoint in runs/x
   python train.py --set lr_actor=1e-4 --env-set init.cube_yaw_noise=0.1
@@ -24,6 +25,10 @@ CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_mini
                     updates_per_call=1, checkpoint_every=50)
 GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
                     updates_per_call=20, checkpoint_every=100)
+# The env a plain `python train.py` trains on a CPU: the benchmark needs tens of millions of env
+# steps before anything shows (docs/task.md), the first hand's easy flip visibly learns in a few
+# minutes of a laptop CPU. On a GPU the default is the benchmark.
+CPU_ENV = "UnderactuatedHandCubeFlipLegacy"
 # Flags that set a trainer config key of the same meaning.
 FLAG_KEYS = dict(num_envs="num_envs", total_steps="total_steps", seed="seed",
                  unroll_length="unroll_length", num_minibatches="num_minibatches",
@@ -47,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--algo", default=None,
                  help=f"one of {', '.join(ALGOS)} (default mhsa-cl-ppo; with --resume the run's)")
   p.add_argument("--env", default=None,
-                 help="registered env name (default UnderactuatedHandCubeFlip; with --resume the run's)")
+                 help="registered env name (default: the benchmark UnderactuatedHandCubeFlip on a "
+                      f"GPU, {CPU_ENV} on a CPU, where it learns in minutes; with --resume the run's)")
   p.add_argument("--num-envs", type=int, help="parallel envs (default: 64 on CPU, 4096 on GPU)")
   p.add_argument("--total-steps", type=int, help="env steps to train (default: 200k CPU, 50M GPU)")
   p.add_argument("--seed", type=int, default=None, help="seed (default 0; with --resume the run's)")
@@ -100,7 +106,8 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
     if checkpoint.latest(out) is not None:
       raise ValueError(f"{out} already holds checkpoints: pass --resume to continue that run, "
                        f"or choose another --out")
-    cfg = training.default_config(args.algo or "mhsa-cl-ppo", args.env)
+    env_name = args.env or (CPU_ENV if backend == "cpu" else None)
+    cfg = training.default_config(args.algo or "mhsa-cl-ppo", env_name)
     defaults = GPU_DEFAULTS if backend != "cpu" else CPU_DEFAULTS
     cfg = config_lib.apply_overrides(cfg, {k: v for k, v in defaults.items() if k in cfg})
   overrides.update(config_lib.parse_sets(args.set, "--set"))

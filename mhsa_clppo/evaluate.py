@@ -126,7 +126,7 @@ def format_table(res: Dict[str, Any]) -> str:
   lines = [
       f"{res['algo']} checkpoint {res['checkpoint']} (step {res['checkpoint_step']}, "
       f"{trained} env steps trained)",
-      f"{res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
+      f"env {res['env']}: {res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
       f"delta_align > {res['align_target']} and not dropped, time limit {res['episode_length']} steps",
       f"backend {res['backend']} on {res['device']}",
       "",

@@ -296,3 +296,27 @@ def test_ddpg_runs_on_device_and_fills_its_replay_buffer(tmp_path):
   assert int(st.replay.size) == 256 and int(st.replay.pos) == (16 * 8 * 3) % 256
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(st.actor_params))
   assert res["critic_loss"] > 0 and checkpoint.latest(tmp_path)[0] == 3
+
+
+def test_resume_compiles_the_update_once(tmp_path):
+  cfg = lambda n: toy_cfg(total_steps=32 * 8 * n, updates_per_call=5, checkpoint_every=10)
+  run.train(cfg(10), tmp_path, log=lambda _: None, plot=False)
+  before = ppo.train_chunk._cache_size()
+  run.train(cfg(20), tmp_path, resume=True, log=lambda _: None, plot=False)
+  assert ppo.train_chunk._cache_size() - before == 1     # restored state: same signature
+
+
+def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
+  import train  # pylint: disable=import-outside-toplevel
+  out = tmp_path / "run"
+  common = ["--env", "ToyReach", "--out", str(out), "--no-plot"]
+  assert train.main(common + ["--num-envs", "32", "--unroll-length", "8", "--num-minibatches", "4",
+                              "--epochs", "1", "--updates-per-call", "2", "--checkpoint-every", "2",
+                              "--total-steps", str(32 * 8 * 4)]) == 0
+  assert train.main(["--out", str(out), "--resume", "--no-plot", "--total-steps", str(32 * 8 * 8)]) == 0
+  saved = json.loads((out / "config.json").read_text())
+  assert saved["checkpoint_every"] == 2 and saved["updates_per_call"] == 2 and saved["num_envs"] == 32
+  steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
+  assert steps[-3:] == [4, 6, 8]            # every 2 updates after the resume too (3 kept)
+  log = capsys.readouterr().out
+  assert "resumed from" in log and log.count("update ") >= 4
