@@ -38,6 +38,14 @@ class RunnerError(Exception):
   """An episode runner that cannot run this checkpoint (one-line message)."""
 
 
+def progress_bar(n: int, enabled: bool):
+  """A tqdm bar of finished episodes on stderr (the CLI's long runs); disabled: a no-op."""
+  import sys  # pylint: disable=import-outside-toplevel
+  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+  return tqdm(total=n, unit="episode", file=sys.stderr, disable=not enabled, leave=False,
+              dynamic_ncols=True)
+
+
 def outcome_code(success, dropped, unstable, xp=jnp):
   """Per-episode outcome code from the step's flags (success first, then drop, blow-up)."""
   return xp.where(success > 0, SUCCESS, xp.where(dropped > 0, DROPPED,
@@ -169,6 +177,7 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
   per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
   records, attn_sum, attn_n, steps = [], None, 0.0, 0
   t0 = time.time()
+  bar = progress_bar(n, log is not None and chunks > 1)
   for c in range(chunks):
     e0 = c * C
     o = jax.device_get(compiled(loaded.params, root, jnp.int32(e0), jnp.int32(n)))
@@ -187,8 +196,8 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
       attn_sum = o["attn_sum"] if attn_sum is None else attn_sum + o["attn_sum"]
       attn_n += float(o["attn_n"])
     steps += int(o["steps_run"])
-    if chunks > 1:
-      log(f"  chunk {c + 1}/{chunks}: {e0 + m:,}/{n:,} episodes, {time.time() - t0:.1f} s")
+    bar.update(m)
+  bar.close()
   per_ep = {k: np.concatenate(v) for k, v in per.items()}
   return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
               compile_s=compile_s, run_s=time.time() - t0, rounds=chunks, loop_steps=steps)
@@ -215,6 +224,7 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
   records, attn_sum, attn_n = [], None, 0.0
   t0 = time.time()
   rounds = math.ceil(n / B)
+  bar = progress_bar(n, log is not None and rounds > 1)
   for r in range(rounds):
     idx = r * B + np.arange(B, dtype=np.int32)
     reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
@@ -270,8 +280,8 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
       per["max_align"].append(max_align[i])
       records.append(dict(index=int(idx[i]), qpos=np.array(traj[i]), align=np.array(aligns[i]),
                           length=int(steps[i]), outcome=int(outcome[i])))
-    if rounds > 1:
-      log(f"  batch {r + 1}/{rounds}: {min((r + 1) * B, n):,}/{n:,} episodes, {time.time() - t0:.1f} s")
+    bar.update(int(np.sum(idx < n)))
+  bar.close()
   per_ep = {k: np.asarray(v) for k, v in per.items()}
   return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
               compile_s=0.0, run_s=time.time() - t0, rounds=rounds)

@@ -171,7 +171,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              deterministic: bool = True, num_envs: Optional[int] = None, backend: str = "mjx",
              video=None, video_episodes: int = 2, video_size=(480, 360), thumbnail=None,
              attention=None, matmul_precision: str = "highest", return_episodes: bool = False,
-             log: Callable[[str], None] = lambda _: None) -> Dict[str, Any]:
+             log: Optional[Callable[[str], None]] = None) -> Dict[str, Any]:
   """Evaluates a checkpoint (a path, or a `Loaded` from `load` to reuse its compiled rollouts).
 
   Returns a JSON-able dict: success_rate, success_ci95 (Wilson), drop/timeout/unstable rates,
@@ -185,6 +185,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   Raises EvaluationError or one of ERRORS with a one-line message.
   """
   t_start = time.time()
+  say = log or (lambda _: None)   # None: a library call, no notes and no progress bar
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
   if matmul_precision not in MATMUL_PRECISIONS:
@@ -221,7 +222,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     device = f"cpu (MuJoCo {mujoco.__version__}; policy on {device})"
   res = summarize(out["per_episode"])
   if jax.default_backend() == "gpu" and "xla_gpu_deterministic_ops=true" not in os.environ.get("XLA_FLAGS", ""):
-    log("note: XLA_FLAGS lacks --xla_gpu_deterministic_ops=true (JAX started before evaluate was "
+    say("note: XLA_FLAGS lacks --xla_gpu_deterministic_ops=true (JAX started before evaluate was "
         "imported?): GPU results may differ slightly between runs of the same seed")
   res.update(algo=loaded.algo, checkpoint=str(loaded.step_dir), checkpoint_step=loaded.step,
              env_steps_trained=loaded.env_steps, env=str(loaded.config.env_name),
@@ -234,7 +235,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   save_video = None
   if video is not None:
     picked = media.pick_episodes(out["records"], int(video_episodes), SUCCESS)
-    video = media.video_path(video, log)
+    video = media.video_path(video, say)
     save_video = media.render_video(loaded.env.mj_model, picked, video, loaded.env.dt,
                                     OUTCOME_NAMES, SUCCESS, size=tuple(video_size))
     res["video"] = str(video)

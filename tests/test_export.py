@@ -56,9 +56,9 @@ def exported(tmp_path_factory):
 @pytest.mark.slow
 def test_checkpoint_policy_matches_jax(exported):
   loaded = evaluate.load(CKPT)
-  obs = _observations(loaded.state.normalizer)
-  policy = jax.jit(loaded.module.make_policy(loaded.agent, loaded.state, True))  # the trainer's own
-  want = np.asarray(policy(obs, jax.random.PRNGKey(0)))
+  obs = _observations(loaded.params.normalizer)
+  policy = jax.jit(loaded.policy(deterministic=True))    # the trainer's own
+  want = np.asarray(policy(obs, jax.random.PRNGKey(0))[0])
   got = _run_onnx(exported, obs)
   assert got.shape == (N_OBS, 12) and got.dtype == np.float32
   assert np.max(np.abs(got - want)) <= ATOL

@@ -45,8 +45,8 @@ report()
 import jax, jax.numpy as jnp
 from mhsa_clppo import evaluate
 loaded = evaluate.load(sys.argv[1])
-policy = loaded.module.make_policy(loaded.agent, loaded.state, True)
-act = policy(jnp.zeros((1, env.observation_size)), jax.random.PRNGKey(0))
+policy = loaded.policy(deterministic=True)
+act, _ = policy(jnp.zeros((1, env.observation_size)), jax.random.PRNGKey(0))
 out["checkpoint"] = [loaded.algo, loaded.env_steps, list(act.shape)]
 report()
 """

@@ -513,11 +513,12 @@ class HandCubeFlip(Env):
 
   def reward_terms(self, align, align_prev, success, dropped, xp=jnp) -> Dict[str, Any]:
     """The paper's reward terms (section 2.2), each times its scale from config; sum = reward."""
+    flt = (lambda x: xp.asarray(x, xp.float32)) if xp is jnp else (lambda x: np.asarray(x, np.float64))
     terms = {
         "align": xp.where(align > self._config.align_min, align, 0.0),
         "potential": align - align_prev,
-        "success": success * 1.0,
-        "drop": dropped * 1.0,
+        "success": flt(success),   # not bool * 1.0: a weak-typed float would retrace the step
+        "drop": flt(dropped),
     }
     return {k: v * self._config.reward_config.scales[k] for k, v in terms.items()}
 

@@ -156,13 +156,32 @@ def restore(step_dir: pathlib.Path, template: Any, partial: bool = False) -> Any
         restored = ckptr.restore(path, abstract)
     state = _unflat(restored, template)
   except Exception as e:  # orbax raises many types for mismatched or damaged files
-    msg = str(e).strip().splitlines()[0] if str(e).strip() else e.__class__.__name__
-    raise CheckpointError(f"cannot restore {step_dir}: {msg[:300]}") from None
+    raise CheckpointError(f"cannot restore {step_dir}: {_short_reason(e, step_dir)}") from None
   # Zero-size leaves are not saved; the template's stand in for them.
   state = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct)
                        else x, state)
   _check_finite(step_dir, state)
   return state
+
+
+def _short_reason(e: Exception, step_dir: pathlib.Path) -> str:
+  """A one-line reason from orbax / TensorStore's nested error text: the array and the file it
+  could not read, and the error code, instead of the whole driver chain."""
+  import re  # pylint: disable=import-outside-toplevel
+  text = " ".join(str(e).split()) or e.__class__.__name__
+  arrays = re.findall(r'Error reading "([^"]+?)/\.zarray"', text)
+  files = re.findall(r'local file "([^"]+)"', text)
+  code = re.match(r"([A-Z_]{4,}):", text)
+  if arrays or files:
+    f = files[-1] if files else ""
+    try:
+      f = str(pathlib.Path(f).resolve().relative_to(step_dir.resolve()))
+    except ValueError:
+      pass
+    what = f"array {arrays[0]}" if arrays else "an array"
+    return (f"{what} could not be read from {f or 'its files'}: damaged or truncated"
+            + (f" ({code.group(1)})" if code else ""))
+  return text[:200]
 
 
 def _quiet_orbax_logs() -> None:

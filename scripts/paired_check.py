@@ -1,0 +1,60 @@
+#!/usr/bin/env python
+"""MJX vs plain MuJoCo on the same episodes: how often does a policy's episode end the same way?
+
+  python scripts/paired_check.py --checkpoint runs/x --episodes 200 [--out results/task/paired.json]
+
+Runs the checkpoint's deterministic policy on episodes 0..N-1 (same start states: the MJX env's
+reset of each episode's key) once with MJX and once with the env's plain-MuJoCo twin, and
+reports both success rates, the share of episodes with the same outcome (success / drop /
+timeout / blow-up) and the agreement among episodes where either succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--checkpoint", required=True)
+  p.add_argument("--episodes", type=int, default=200)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", default=None)
+  args = p.parse_args(argv)
+  if args.episodes <= 0:
+    print("error: --episodes must be positive", file=sys.stderr)
+    return 2
+  sys.path.insert(0, str(ROOT))
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
+  try:
+    loaded = ev.load(args.checkpoint)
+    runs = {b: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed, backend=b,
+                           return_episodes=True) for b in ("mjx", "mujoco")}
+  except ev.ERRORS + (ev.EvaluationError,) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  a = np.array(runs["mjx"]["per_episode"]["outcome"])
+  b = np.array(runs["mujoco"]["per_episode"]["outcome"])
+  either = (a == ev.SUCCESS) | (b == ev.SUCCESS)
+  res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
+         "episodes": args.episodes, "seed": args.seed,
+         "mjx_success_rate": runs["mjx"]["success_rate"],
+         "mujoco_success_rate": runs["mujoco"]["success_rate"],
+         "same_outcome": float(np.mean(a == b)),
+         "episodes_with_a_success": int(either.sum()),
+         "same_outcome_where_either_succeeded": float(np.mean(a[either] == b[either])) if either.any() else None,
+         "mjx_device": runs["mjx"]["device"], "mujoco_device": runs["mujoco"]["device"]}
+  print(json.dumps(res, indent=1))
+  if args.out:
+    pathlib.Path(args.out).write_text(json.dumps(res, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
