@@ -33,7 +33,9 @@ def load_session(path: str):
   except ImportError:
     raise RunnerError("onnxruntime is not installed (pip install -e '.[onnx]')") from None
   try:
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3    # errors only: no graph-optimiser notes on the console
+    sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
   except Exception as e:  # pylint: disable=broad-except  (missing or not an ONNX file)
     msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     raise RunnerError(f"cannot load {path}: {msg[:200]}") from None

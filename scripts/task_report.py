@@ -55,6 +55,16 @@ def main(argv=None) -> int:
                    f"{100 * e['success_ci95'][0]:.2f}-{100 * e['success_ci95'][1]:.2f}% | "
                    f"{100 * e['drop_rate']:.2f}% | {100 * e['timeout_rate']:.2f}% | {steps} | {e['device']} |")
     lines.append("")
+  paired = res / "paired_mjx_mujoco.json"
+  if paired.exists():
+    d = json.loads(paired.read_text())
+    either = d["same_outcome_where_either_succeeded"]
+    lines += ["## MJX vs plain MuJoCo, same episodes (`python scripts/paired_check.py`)", "",
+              f"{d['episodes']} episodes of `{d['env']}` ({d['checkpoint']}): success "
+              f"{100 * d['mjx_success_rate']:.1f}% with MJX, {100 * d['mujoco_success_rate']:.1f}% with "
+              f"plain MuJoCo; **{100 * d['same_outcome']:.0f}% of episodes end the same way**; of the "
+              f"{d['episodes_with_a_success']} episodes where either simulator succeeded, "
+              f"{'n/a' if either is None else f'{100 * either:.0f}%'} succeeded on both.", ""]
   curves = {f.stem[len("metrics_"):]: [json.loads(l) for l in f.read_text().splitlines() if l.strip()]
             for f in sorted(res.glob("metrics_*.jsonl"))}
   if curves:
