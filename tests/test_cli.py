@@ -78,3 +78,13 @@ def test_out_that_is_a_file_and_resume_with_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no checkpoint to resume" in err and "drop --resume" in err
   assert not (tmp_path / "missing").exists() and not any((tmp_path / "empty").iterdir())
+
+
+def test_no_import_noise_without_warp():
+  """mujoco.mjx prints "Failed to import warp" twice when warp-lang is absent; users see nothing."""
+  import subprocess, sys  # pylint: disable=import-outside-toplevel,multiple-imports
+  code = "import sys; sys.modules['warp'] = None; import mhsa_clppo.envs, brax.envs"
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                        env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+  assert proc.returncode == 0, proc.stderr
+  assert "Failed to import" not in proc.stdout + proc.stderr, proc.stdout

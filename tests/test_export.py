@@ -145,3 +145,13 @@ def test_cli_module_entry_point(tmp_path):
   assert res.returncode == 2
   assert res.stderr.strip().count("\n") == 0 and res.stderr.startswith("error: "), res.stderr
   assert "nope" in res.stderr and res.stdout == ""
+
+
+@pytest.mark.slow
+def test_onnx_runner_flips_on_plain_mujoco(exported, capsys):
+  from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
+  res = onnx_runner.run(str(exported), episodes=6, seed=1)
+  assert res["env"] == "UnderactuatedHandCubeFlipLegacy" and res["episodes"] == 6
+  assert res["success_rate"] >= 0.8, res          # this policy flips ~99.5% there
+  assert onnx_runner.main(["--onnx", str(exported), "--episodes", "0"]) == 2
+  assert "must be positive" in capsys.readouterr().err
