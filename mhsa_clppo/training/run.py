@@ -74,7 +74,7 @@ def format_line(row: Dict[str, Any], total_updates: int, final_target: float) ->
   fails = " | ".join(f"{k[:-5]} {v:.3f}" for k, v in row.items()
                      if k.endswith("_rate") and k not in ("success_rate", "final_success_rate",
                                                            "timeout_rate", "cl_success_rate"))
-  curric = ("" if row["align_target"] >= final_target else
+  curric = ("" if row["align_target"] >= final_target - 1e-6 else   # the float32 target
             f" | curriculum {phase}: {row['success_rate']:.3f} at target {row['align_target']:.3f}")
   return (f"update {row['update']:>5}/{total_updates} | steps {row['env_steps']:>11,} | "
           f"{row['steps_per_second']:>9,.0f} sps | ep_reward {row['episode_reward']:7.2f} | "
