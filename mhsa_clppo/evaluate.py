@@ -53,7 +53,7 @@ media.setup_gl()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import episodes as runners  # noqa: E402
+from mhsa_clppo import episodes as runners, utils  # noqa: E402
 from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
 from mhsa_clppo.training import checkpoint, loading  # noqa: E402
 from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)
@@ -267,17 +267,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
 
 
 # --- command line ------------------------------------------------------------------------------
-class _ArgError(Exception):
-  pass
-
-
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):  # one line on stderr (main prints it), like every other error here
-    raise _ArgError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-  p = _Parser(prog="python -m mhsa_clppo.evaluate", description=__doc__,
+  p = utils.OneLineParser(prog="python -m mhsa_clppo.evaluate", description=__doc__,
               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", required=True,
                  help="train.py --out folder (latest step), its checkpoints/ folder or a step folder")
@@ -310,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
   try:
     args = build_parser().parse_args(argv)
-  except _ArgError as e:
+  except utils.ArgError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   try:
@@ -325,8 +316,7 @@ def main(argv=None) -> int:
         raise ValueError(f"--{name.replace('_', '-')} must be positive, got {v}")
     if min(args.video_size) <= 0:
       raise ValueError(f"--video-size must be positive, got {args.video_size}")
-    _quiet_logs()
-    from mhsa_clppo import utils  # pylint: disable=import-outside-toplevel
+    utils.quiet_logs()
     utils.enable_compile_cache()
     if args.backend == "mujoco" and args.episodes is None:
       print(f"note: --backend mujoco steps plain MuJoCo in a Python loop; running "
@@ -360,15 +350,6 @@ def _drop_event_loop_noise() -> None:
   sys.unraisablehook = hook
 
 
-def _quiet_logs() -> None:
-  """absl/orbax warnings would break the one-line error contract on stderr."""
-  try:
-    from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
-    absl_logging.set_verbosity(absl_logging.ERROR)
-  except ImportError:
-    pass
-  import logging  # pylint: disable=import-outside-toplevel
-  logging.getLogger("absl").setLevel(logging.ERROR)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mhsa_clppo import utils
 from mhsa_clppo.training import networks
 
 DEFAULT_OPSET = 17          # onnxruntime >= 1.13 (and most robot/edge runtimes) load it
@@ -198,17 +199,8 @@ def check_out_path(path) -> pathlib.Path:
 
 
 # --- command line -----------------------------------------------------------------------------------
-class _ArgError(Exception):
-  pass
-
-
-class _Parser(argparse.ArgumentParser):
-  def error(self, message):  # one line on stderr (main prints it)
-    raise _ArgError(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-  p = _Parser(prog="python -m mhsa_clppo.export", description=__doc__,
+  p = utils.OneLineParser(prog="python -m mhsa_clppo.export", description=__doc__,
               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--checkpoint", required=True,
                  help="train.py --out folder (latest step), its checkpoints/ folder or a step folder")
@@ -224,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
   try:
     args = build_parser().parse_args(argv)
-  except _ArgError as e:
+  except utils.ArgError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   try:
@@ -233,7 +225,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     check_out_path(args.onnx)
     if not pathlib.Path(args.checkpoint).exists():
       raise ExportError(f"checkpoint {args.checkpoint}: no such file or folder")
-    _quiet_logs()
+    utils.quiet_logs()
     res = export_checkpoint(args.checkpoint, args.onnx, opset=args.opset,
                             check=None if args.no_check else 1000)
   except ExportError as e:
@@ -248,16 +240,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   return 0
 
 
-def _quiet_logs() -> None:
-  """absl/orbax/onnxruntime warnings would break the one-line error contract on stderr."""
-  import logging  # pylint: disable=import-outside-toplevel
-  for name in ("absl", "orbax", "jax2onnx"):
-    logging.getLogger(name).setLevel(logging.ERROR)
-  try:
-    import onnxruntime as ort  # pylint: disable=import-outside-toplevel
-    ort.set_default_logger_severity(3)
-  except ImportError:
-    pass
 
 
 if __name__ == "__main__":

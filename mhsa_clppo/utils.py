@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import logging
 import os
 
 
@@ -17,3 +19,30 @@ def enable_compile_cache() -> None:
   jax.config.update("jax_compilation_cache_dir", path)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+class ArgError(Exception):
+  """A command-line error, raised instead of argparse's usage dump (printed as one line)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+  """argparse that raises ArgError: the module CLIs print every error as one line, exit 2."""
+
+  def error(self, message):
+    raise ArgError(message)
+
+
+def quiet_logs() -> None:
+  """absl / orbax / jax2onnx / onnxruntime warnings would break the one-line error contract."""
+  try:
+    from absl import logging as absl_logging  # pylint: disable=import-outside-toplevel
+    absl_logging.set_verbosity(absl_logging.ERROR)
+  except ImportError:
+    pass
+  for name in ("absl", "orbax", "jax2onnx"):
+    logging.getLogger(name).setLevel(logging.ERROR)
+  try:
+    import onnxruntime as ort  # pylint: disable=import-outside-toplevel
+    ort.set_default_logger_severity(3)
+  except ImportError:
+    pass
