@@ -46,3 +46,34 @@ def test_report_and_export_fail_clearly_without_results(tmp_path, capsys):
   assert grid.main(["export", "--best", "mhsa-cl-ppo", "--results", str(tmp_path),
                     "--out", str(tmp_path / "x")]) == 2
   assert "no mhsa-cl-ppo.json" in capsys.readouterr().err
+
+
+def test_task_report_comes_from_the_result_files(tmp_path):
+  import json as _json  # pylint: disable=import-outside-toplevel
+  res = tmp_path / "task"
+  res.mkdir()
+  b = {"env": "E", "physics": "jax", "device": "D", "searched": 10, "structured": 6, "search_starts": 4,
+       "baselines": [{"name": "best constant action", "success_rate": 0.0123, "ci95": [0.01, 0.02],
+                      "starts": 1000}]}
+  (res / "baselines_hard.json").write_text(_json.dumps(b))
+  e = {"algo": "ppo", "env_steps_trained": 1234, "success_rate": 0.5, "success_ci95": [0.4, 0.6],
+       "drop_rate": 0.1, "timeout_rate": 0.4, "avg_steps": 40.0, "min_steps": 20, "device": "D"}
+  (res / "eval_ppo.json").write_text(_json.dumps(e))
+  rows = [{"env_steps": 10 * k, "final_success_rate": 0.1 * k, "success_rate": 0.1 * k,
+           "episode_reward": k, "align_target": 0.9, "wall_s": k, "steps_per_second": 100.0}
+          for k in range(1, 4)]
+  (res / "metrics_ppo.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
+  doc, png = tmp_path / "t.md", tmp_path / "t.png"
+  mod = _load_script("task_report")
+  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  text = doc.read_text()
+  assert "| E | best constant action | 1.2% | 1.0-2.0% | 1,000 | D (jax) |" in text
+  assert "| ppo | 1,234 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
+  assert mod.main(["--results", str(tmp_path / "nope")]) == 2
+
+
+def _load_script(name):
+  s = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+  m = importlib.util.module_from_spec(s)
+  s.loader.exec_module(m)
+  return m
