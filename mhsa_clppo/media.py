@@ -140,8 +140,9 @@ def video_path(out: pathlib.Path, log: Callable[[str], None] = print) -> pathlib
   """`out`, or its .gif twin when an mp4 is asked for and imageio-ffmpeg is missing (said in log)."""
   if out.suffix.lower() == ".mp4" and not _ffmpeg_available():
     gif = out.with_suffix(".gif")
-    log(f"note: mp4 needs imageio-ffmpeg (pip install imageio-ffmpeg), not installed: writing {gif}")
+    log(f"note: mp4 needs imageio-ffmpeg (pip install -e '.[video]'), not installed: writing {gif} (GIF)")
     return gif
+  log(f"video: writing {out} ({'mp4 with imageio-ffmpeg' if out.suffix.lower() == '.mp4' else 'GIF'})")
   return out
 
 
