@@ -268,10 +268,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
 
 # --- command line ------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-  p = utils.OneLineParser(prog="python -m mhsa_clppo.evaluate", description=__doc__,
-              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--checkpoint", required=True,
-                 help="train.py --out folder (latest step), its checkpoints/ folder or a step folder")
+  p = utils.checkpoint_parser("python -m mhsa_clppo.evaluate", __doc__)
   p.add_argument("--episodes", type=int, default=None,
                  help="episodes to run (default 10,000 with mjx, 200 with mujoco)")
   p.add_argument("--seed", type=int, default=0, help="evaluation seed (start states, action noise)")

@@ -200,10 +200,7 @@ def check_out_path(path) -> pathlib.Path:
 
 # --- command line -----------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-  p = utils.OneLineParser(prog="python -m mhsa_clppo.export", description=__doc__,
-              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--checkpoint", required=True,
-                 help="train.py --out folder (latest step), its checkpoints/ folder or a step folder")
+  p = utils.checkpoint_parser("python -m mhsa_clppo.export", __doc__)
   p.add_argument("--onnx", required=True, metavar="OUT.onnx", help="the ONNX file to write")
   p.add_argument("--opset", type=int, default=DEFAULT_OPSET,
                  help=f"ONNX opset (default {DEFAULT_OPSET})")

@@ -32,6 +32,15 @@ class OneLineParser(argparse.ArgumentParser):
     raise ArgError(message)
 
 
+def checkpoint_parser(prog: str, description: str) -> OneLineParser:
+  """The module CLIs' parser: one-line errors, the docstring as help, and --checkpoint."""
+  p = OneLineParser(prog=prog, description=description,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--checkpoint", required=True,
+                 help="train.py --out folder (latest step), its checkpoints/ folder or a step folder")
+  return p
+
+
 def quiet_logs() -> None:
   """absl / orbax / jax2onnx / onnxruntime warnings would break the one-line error contract."""
   try:
