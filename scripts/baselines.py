@@ -105,6 +105,9 @@ def main(argv=None) -> int:
   p.add_argument("--search-starts", type=int, default=64, help="starts per candidate in the search")
   p.add_argument("--chunk", type=int, default=32768, help="envs per device call")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override an env config key by dotted name, as in train.py, e.g. "
+                      "--env-set init.cube_xy_noise=0.001,0.01 (repeatable)")
   p.add_argument("--out", default=None, help="JSON file to write (default: print only)")
   args = p.parse_args(argv)
   for k in ("starts", "search", "search_starts", "chunk"):
@@ -121,11 +124,12 @@ def main(argv=None) -> int:
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import envs, utils  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.config import ConfigError, parse_sets  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
   utils.enable_compile_cache()
   try:
-    env = envs.load(args.env)
-  except ValueError as e:
+    env = envs.load(args.env, config_overrides=parse_sets(args.env_set, "--env-set"))
+  except (ValueError, ConfigError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   t0 = time.time()
@@ -159,7 +163,8 @@ def main(argv=None) -> int:
     k, n = int(ok.sum()), int(ok.size)
     return dict(name=name, successes=k, starts=n, success_rate=k / n, ci95=wilson_interval(k, n),
                 **(extra or {}))
-  res = {"env": args.env, "physics": env.impl, "device": jax.devices()[0].device_kind,
+  res = {"env": args.env, "env_set": list(args.env_set), "physics": env.impl,
+         "device": jax.devices()[0].device_kind,
          "seed": args.seed, "starts": args.starts, "episode_length": length,
          "searched": int(len(cands)), "structured": int(len(cands) - extra),
          "search_starts": args.search_starts, "wall_s": time.time() - t0,
