@@ -15,7 +15,9 @@ orbax checkpoints (checkpoints/<update>/) of the whole learner state.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
 
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
@@ -122,6 +124,28 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
   return cfg, out
 
 
+@contextlib.contextmanager
+def stop_signals_interrupt():
+  """SIGINT and SIGTERM stop training as Ctrl-C does: run.train saves the last whole update.
+
+  SIGINT gets Python's handler back even where it was inherited ignored (a job started with `&`
+  from a script ignores it, so `timeout -s INT` would not stop it); SIGTERM (`timeout`, SLURM,
+  `kill`) raises KeyboardInterrupt too. The previous handlers come back afterwards."""
+  def stop(signum, frame):  # pylint: disable=unused-argument
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+  try:
+    old = {s: signal.signal(s, h) for s, h in ((signal.SIGINT, signal.default_int_handler),
+                                               (signal.SIGTERM, stop))}
+  except ValueError:  # not the main thread: leave signals alone
+    yield
+    return
+  try:
+    yield
+  finally:
+    for s, h in old.items():
+      signal.signal(s, h)
+
+
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   if args.algo is not None and args.algo not in ALGOS:
@@ -149,15 +173,19 @@ def main(argv=None) -> int:
   utils.enable_compile_cache()
   try:
     cfg, out = make_config(args, jax.default_backend(), jax.device_count())
-    result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
+    with stop_signals_interrupt():
+      result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
   except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
           loading.LoadError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     print(f"error: {msg}", file=sys.stderr)
     return 2
-  print(f"done: {result.get('env_steps', 0):,} env steps in {result['total_wall_s']:.0f} s "
-        f"(first update finished {result['first_update_s']:.0f} s after start); outputs in {out}")
-  return 0
+  first = result["first_update_s"]
+  print(f"{'stopped' if result['interrupted'] else 'done'}: {result.get('env_steps', 0):,} env steps "
+        f"logged in {result['total_wall_s']:.0f} s"
+        + ("" if first is None else f" (first update finished {first:.0f} s after start)")
+        + f"; outputs in {out}")
+  return 130 if result["interrupted"] else 0   # 128 + SIGINT, as shells report Ctrl-C
 
 
 if __name__ == "__main__":

@@ -718,9 +718,9 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
   env = dict(env, XLA_PYTHON_CLIENT_PREALLOCATE="false")  # several processes share the device
   # In the plan's order (what the targets need first): past the deadline, what is left to
   # compile in line is what the time budget would skip first anyway.
-  todo = [s for s in plan if s["kind"] in ("env", "train")]
-  todo = [dict(s, compile_only=True, cache_dir=cache_dir) for s in todo]
-  warp = [s for s in plan if s.get("env_impl") == "warp"]
+  todo = [dict(s, compile_only=True, cache_dir=cache_dir) for s in plan
+          if s["kind"] in ("env", "train")]
+  warp = [s for s in todo if s.get("env_impl") == "warp"]
   if warp:  # Warp's own kernels, first: beside the XLA compiles, not in the first measurement
     todo.insert(0, {"kind": "warp_kernels", "impl": "ours", "num_envs": 2, "env": warp[0]["env"],
                     "env_impl": "warp", "physics": "warp", "cache_dir": cache_dir})
@@ -739,6 +739,23 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
       emit({"precompile": r.get("status"), **{k: r.get(k) for k in
             ("kind", "impl", "algo", "physics", "num_envs", "cold_compile_s", "error")}})
   return out
+
+
+def precompile_share(plan: List[Dict[str, Any]], budget: float) -> List[Dict[str, Any]]:
+  """The specs worth compiling ahead: with a time budget, only the leading env/train ones whose
+  measurements (estimated as precompiled) fit in half of it. Compiling the whole sweep first
+  can eat the budget that its first, most wanted, measurements needed (an H100 run with a 270 s
+  budget spent ~170 s compiling 20 programs and then skipped Warp training)."""
+  todo = [s for s in plan if s["kind"] in ("env", "train")]
+  if not budget:
+    return todo
+  keep, total = [], 0.0
+  for s in todo:
+    total += estimate_s(s, [], precompiled=True)
+    if keep and total > 0.5 * budget:
+      break
+    keep.append(s)
+  return keep
 
 
 def run_plan(plan: List[Dict[str, Any]], runner, budget: float, t0: float,
@@ -1143,7 +1160,8 @@ def main(argv=None) -> int:
     pre: Dict[tuple, Dict[str, Any]] = {}
     if parallel:
       plan = [dict(s, cache_dir=cache_dir) for s in plan]
-      pre = precompile(plan, parallel, cache_dir, worker_env, args.measure_timeout,
+      pre = precompile(precompile_share(plan, budget), parallel, cache_dir, worker_env,
+                       args.measure_timeout,
                        deadline=t_meas + 0.5 * budget if budget else math.inf)
     def timeout_s():  # a hung worker must not eat the budget of the whole sweep
       if not budget:

@@ -78,6 +78,14 @@ def default_num_envs(backend: str = "mjx") -> int:
   return 1000 if jax.default_backend() == "cpu" else 10_000
 
 
+def start_region(env) -> Optional[Dict[str, Any]]:
+  """The env's start distribution (config.init), so that a result says which region it is on."""
+  init = getattr(getattr(env, "config", None), "init", None)
+  if init is None:
+    return None
+  return {k: (list(v) if isinstance(v, (tuple, list)) else v) for k, v in init.to_dict().items()}
+
+
 def wilson_interval(k: int, n: int, z: float = 1.959964) -> List[float]:
   """95% Wilson score interval of a binomial proportion k/n."""
   if n <= 0:
@@ -227,6 +235,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   res.update(algo=loaded.algo, checkpoint=str(loaded.step_dir), checkpoint_step=loaded.step,
              env_steps_trained=loaded.env_steps, env=str(loaded.config.env_name),
              episode_length=loaded.episode_length, align_target=loaded.env.final_target,
+             start=start_region(loaded.env),
              seed=int(seed),
              policy="deterministic" if deterministic else "stochastic", backend=backend,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],

@@ -16,6 +16,38 @@ import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def start_text(e) -> str:
+  """'x 12.5-17.5 mm, y +-15 mm, yaw +-0.5' from an evaluation's start region (or its env name)."""
+  st = e.get("start")
+  if not st:
+    return e.get("env", "n/a")
+  (x, y, _), (dx, dy) = st["cube_pos"], st["cube_xy_noise"]
+  return (f"x {1e3 * (x - dx):g}-{1e3 * (x + dx):g} mm, y {1e3 * (y - dy):+g}..{1e3 * (y + dy):+g} mm, "
+          f"yaw +-{st['cube_yaw_noise']:g}")
+
+
+def start_map_bands(d) -> list:
+  """Success by band of the start region (scripts/start_map.py --json): which part of the region
+  a policy solves, the evidence for where to move the region."""
+  from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
+  ok = [o == 1 for o in d["outcome"]]
+  bands = [("x", "x_mm", (12.5, 15.0)), ("x", "x_mm", (15.0, 17.5)),
+           ("y", "y_mm", (-15.0, -5.0)), ("y", "y_mm", (-5.0, 5.0)), ("y", "y_mm", (5.0, 15.0)),
+           ("yaw", "yaw", (-0.5, 0.0)), ("yaw", "yaw", (0.0, 0.5))]
+  out = ["## Where the trained policy succeeds, by band of the start region (`results/task/start_map.json`)", "",
+         f"{d['algo']} after {d['env_steps_trained']:,} env steps, {len(ok):,} starts of `{d['env']}`.", "",
+         "| band | starts | successes | success | 95% CI |", "|---|---:|---:|---:|---:|"]
+  for name, key, (lo, hi) in bands:
+    sel = [k for k, v in zip(ok, d[key]) if lo <= v < hi]
+    n, k = len(sel), sum(sel)
+    lo_ci, hi_ci = wilson_interval(k, n) if n else (0.0, 0.0)
+    unit = " rad" if name == "yaw" else " mm"
+    out.append(f"| {name} in [{lo:g}, {hi:g}){unit} | {n} | {k} | {100 * k / max(n, 1):.1f}% | "
+               f"{100 * lo_ci:.1f}-{100 * hi_ci:.1f}% |")
+  return out + [""]
 
 
 def main(argv=None) -> int:
@@ -36,22 +68,27 @@ def main(argv=None) -> int:
               "| env | baseline | success | 95% CI | starts | device |", "|---|---|---:|---:|---:|---|"]
     for f in base:
       b = json.loads(f.read_text())
+      env = b["env"] + "".join(f" `{o}`" for o in b.get("env_set", []))
       for r in b["baselines"]:
-        lines.append(f"| {b['env']} | {r['name']} | {100 * r['success_rate']:.1f}% | "
+        lines.append(f"| {env} | {r['name']} | {100 * r['success_rate']:.1f}% | "
                      f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}% | {r['starts']:,} | "
                      f"{b['device']} ({b['physics']}) |")
       lines.append(f"| | (searched {b['searched']} constant actions: {b['structured']} structured, "
                    f"{b['searched'] - b['structured']} random, on {b['search_starts']} starts) | | | | |")
     lines.append("")
-  evals = sorted(res.glob("eval_*.json"))
+  evals = sorted(res.glob("eval_*.json")) + sorted(res.glob("probe_*.json"))
   if evals:
     lines += ["## Trained policies, 10,000 evaluation episodes (`python -m mhsa_clppo.evaluate`)", "",
-              "| algo | env steps trained | success | 95% CI | drop | timeout | avg / min steps | device |",
-              "|---|---:|---:|---:|---:|---:|---:|---|"]
+              "eval_*: single runs; probe_*: `bash scripts/gpu_task_probe.sh` (several start regions "
+              "trained at once on one GPU).", "",
+              "| run | algo | start region | env steps trained | success | 95% CI | drop | timeout | "
+              "avg / min steps | device |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
     for f in evals:
       e = json.loads(f.read_text())
       steps = "n/a" if e["avg_steps"] is None else f"{e['avg_steps']:.1f} / {e['min_steps']}"
-      lines.append(f"| {e['algo']} | {e['env_steps_trained']:,} | {100 * e['success_rate']:.2f}% | "
+      lines.append(f"| {f.stem} | {e['algo']} | {start_text(e)} | {e['env_steps_trained']:,} | "
+                   f"{100 * e['success_rate']:.2f}% | "
                    f"{100 * e['success_ci95'][0]:.2f}-{100 * e['success_ci95'][1]:.2f}% | "
                    f"{100 * e['drop_rate']:.2f}% | {100 * e['timeout_rate']:.2f}% | {steps} | {e['device']} |")
     lines.append("")
@@ -65,6 +102,9 @@ def main(argv=None) -> int:
               f"plain MuJoCo; **{100 * d['same_outcome']:.0f}% of episodes end the same way**; of the "
               f"{d['episodes_with_a_success']} episodes where either simulator succeeded, "
               f"{'n/a' if either is None else f'{100 * either:.0f}%'} succeeded on both.", ""]
+  smap = res / "start_map.json"
+  if smap.exists():
+    lines += start_map_bands(json.loads(smap.read_text()))
   curves = {f.stem[len("metrics_"):]: [json.loads(l) for l in f.read_text().splitlines() if l.strip()]
             for f in sorted(res.glob("metrics_*.jsonl"))}
   if curves:

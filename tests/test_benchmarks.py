@@ -251,3 +251,17 @@ def test_run_plan_stops_a_series_after_oom_and_keeps_the_budget():
   import time
   res = sps.run_plan(plan[:1], fake, budget=10.0, t0=time.perf_counter(), pre={}, info={})
   assert res[0]["status"] == "skipped" and "budget" in res[0]["reason"]
+
+
+def test_precompile_share_keeps_the_leading_measurements_a_budget_can_reach():
+  args = sps.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+                                        "--train-num-envs", "4096", "16384"])
+  plan = sps.build_plan(args, gpu=True, impls=["jax", "warp"])
+  compiled = [s for s in plan if s["kind"] in ("env", "train")]
+  assert sps.precompile_share(plan, 0) == compiled          # no budget: the whole sweep
+  share = sps.precompile_share(plan, 270)
+  assert share == compiled[:len(share)] and 1 <= len(share) < len(compiled)
+  # the 270 s budget that once skipped Warp training now compiles it first
+  assert ("train", "mhsa-cl-ppo", "warp") in [(s["kind"], s.get("algo"), s["env_impl"]) for s in share]
+  assert sum(sps.estimate_s(s, [], precompiled=True) for s in share) <= 0.5 * 270
+  assert len(sps.precompile_share(plan, 1)) == 1            # always the first one

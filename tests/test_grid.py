@@ -59,6 +59,11 @@ def test_task_report_comes_from_the_result_files(tmp_path):
   e = {"algo": "ppo", "env_steps_trained": 1234, "success_rate": 0.5, "success_ci95": [0.4, 0.6],
        "drop_rate": 0.1, "timeout_rate": 0.4, "avg_steps": 40.0, "min_steps": 20, "device": "D"}
   (res / "eval_ppo.json").write_text(_json.dumps(e))
+  start = {"cube_pos": [0.01625, 0.0, 0.01], "cube_xy_noise": [0.00125, 0.01], "cube_yaw_noise": 0.5}
+  (res / "probe_overhang-s0.json").write_text(_json.dumps(dict(e, algo="mhsa-cl-ppo", start=start)))
+  smap = {"env": "E", "algo": "ppo", "env_steps_trained": 99, "x_mm": [13.0, 16.0, 16.5],
+          "y_mm": [-10.0, 0.0, 10.0], "yaw": [-0.1, 0.1, 0.2], "outcome": [0, 1, 1]}
+  (res / "start_map.json").write_text(_json.dumps(smap))
   rows = [{"env_steps": 10 * k, "final_success_rate": 0.1 * k, "success_rate": 0.1 * k,
            "episode_reward": k, "align_target": 0.9, "wall_s": k, "steps_per_second": 100.0}
           for k in range(1, 4)]
@@ -68,7 +73,10 @@ def test_task_report_comes_from_the_result_files(tmp_path):
   assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
   text = doc.read_text()
   assert "| E | best constant action | 1.2% | 1.0-2.0% | 1,000 | D (jax) |" in text
-  assert "| ppo | 1,234 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
+  assert "| eval_ppo | ppo | n/a | 1,234 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
+  assert ("| probe_overhang-s0 | mhsa-cl-ppo | x 15-17.5 mm, y -10..+10 mm, yaw +-0.5 | 1,234 | 50.00% |"
+          in text)
+  assert "| x in [15, 17.5) mm | 2 | 2 | 100.0% |" in text and "| y in [-15, -5) mm | 1 | 0 | 0.0% |" in text
   assert mod.main(["--results", str(tmp_path / "nope")]) == 2
 
 

@@ -146,7 +146,8 @@ def test_twin_applies_the_same_randomised_physics(dr_mjx):
 def test_baseline_script_runs(tmp_path):
   out = tmp_path / "b.json"
   proc = subprocess.run([sys.executable, "scripts/baselines.py", "--env", "UnderactuatedHandCubeFlipEasy",
-                         "--starts", "4", "--search", "3", "--search-starts", "2", "--out", str(out)],
+                         "--starts", "4", "--search", "3", "--search-starts", "2", "--out", str(out),
+                         "--env-set", "init.cube_yaw_noise=0.1"],
                         capture_output=True, text=True, cwd=ROOT, timeout=900,
                         env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
   assert proc.returncode == 0, proc.stderr[-2000:]
@@ -154,3 +155,4 @@ def test_baseline_script_runs(tmp_path):
   assert [b["name"] for b in res["baselines"]] == ["best constant action", "open-loop scripted flip",
                                                    "random actions"]
   assert all(0.0 <= b["success_rate"] <= 1.0 and b["starts"] == 4 for b in res["baselines"])
+  assert res["env_set"] == ["init.cube_yaw_noise=0.1"]

@@ -255,6 +255,27 @@ def test_resume_equals_uninterrupted(tmp_path):
   assert [r["update"] for r in rows] == [10, 20]
 
 
+def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):
+  lines = []
+
+  def log(line):  # Ctrl-C arrives right after the third update's progress line
+    lines.append(line)
+    if sum(l.startswith("update") for l in lines) == 3 and "interrupted" not in line:
+      raise KeyboardInterrupt
+
+  cfg = toy_cfg(total_steps=32 * 8 * 12, updates_per_call=1, checkpoint_every=100)
+  cut = run.train(cfg, tmp_path / "cut", log=log, plot=False)
+  assert cut["interrupted"] and cut["update"] == 3
+  assert any(l.startswith("interrupted: checkpoint at update 3") for l in lines)
+  assert sorted(int(p.name) for p in (tmp_path / "cut" / "checkpoints").iterdir()
+                if p.name.isdigit()) == [3]
+  resumed = run.train(cfg, tmp_path / "cut", resume=True, log=lambda _: None, plot=False)
+  full = run.train(cfg, tmp_path / "full", log=lambda _: None, plot=False)
+  assert not resumed["interrupted"] and resumed["update"] == full["update"] == 12
+  for x, y in zip(jax.tree.leaves(full["final_state"]), jax.tree.leaves(resumed["final_state"])):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
 def test_resume_refuses_other_config(tmp_path):
   run.train(toy_cfg(), tmp_path, log=lambda _: None, plot=False)
   with pytest.raises(run.ConfigMismatch, match="num_envs"):

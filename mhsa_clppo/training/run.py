@@ -16,6 +16,7 @@ from typing import Any, Callable, Dict, List, Optional
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from mhsa_clppo import plotting
 from mhsa_clppo.training import acting, checkpoint, curriculum as cl, trainer_module
@@ -161,31 +162,48 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   first_update_s = None
   last_ckpt = update0
   u = update0
-  while u < total_updates:
-    t0 = time.time()
-    state, metrics = chunk(agent, state, per_call)
-    metrics = jax.device_get(metrics)
-    dt = time.time() - t0
-    if first_update_s is None:
-      first_update_s = time.time() - t_start
-    u += per_call
-    for k in range(num_seeds):
-      m = metrics if num_seeds == 1 else jax.tree.map(lambda x: x[k], metrics)
-      row = {"update": u, "env_steps": u * agent.steps_per_update,
-             "steps_per_second": num_seeds * per_call * agent.steps_per_update / dt,
-             "wall_s": time.time() - t_start, **mod.summarize(m)}
-      rows[k].append(row)
-      loggers[k].write(row)
-    log(format_line(rows[0][-1], total_updates, agent.final_target))
-    if rows[0][-1].get("overflow_steps", 0) > 0:
-      log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
-          f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
-          f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
-    if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
-      for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
-        s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
-        checkpoint.save(mgr, u, s_k, seed_cfgs[k])
-      last_ckpt = u
+  interrupted = False
+  try:
+    while u < total_updates:
+      t0 = time.time()
+      state, metrics = chunk(agent, state, per_call)
+      metrics = jax.device_get(metrics)
+      dt = time.time() - t0
+      if first_update_s is None:
+        first_update_s = time.time() - t_start
+      u += per_call
+      for k in range(num_seeds):
+        m = metrics if num_seeds == 1 else jax.tree.map(lambda x: x[k], metrics)
+        row = {"update": u, "env_steps": u * agent.steps_per_update,
+               "steps_per_second": num_seeds * per_call * agent.steps_per_update / dt,
+               "wall_s": time.time() - t_start, **mod.summarize(m)}
+        rows[k].append(row)
+        loggers[k].write(row)
+      log(format_line(rows[0][-1], total_updates, agent.final_target))
+      if rows[0][-1].get("overflow_steps", 0) > 0:
+        log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
+            f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
+            f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
+      if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
+        for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
+          s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
+          checkpoint.save(mgr, u, s_k, seed_cfgs[k])
+        last_ckpt = u
+  except KeyboardInterrupt:
+    # Ctrl-C (or `timeout -s INT`): keep what was learned. `state` is always a whole update (an
+    # interrupted chunk never assigns it); its own counter says which, even if `u` lags it.
+    interrupted = True
+    try:
+      done = int(np.max(jax.device_get(state.update)))
+      if done > last_ckpt:
+        for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
+          s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
+          checkpoint.save(mgr, done, s_k, seed_cfgs[k])
+        last_ckpt = done
+      log(f"interrupted: checkpoint at update {last_ckpt} in {out}; continue with --resume")
+    except Exception as e:  # pylint: disable=broad-except  (donated buffers, a half-written step)
+      log(f"interrupted during an update ({type(e).__name__}); the latest checkpoint is update "
+          f"{last_ckpt}; continue with --resume")
   if plot:
     for k, d in enumerate(dirs):
       if rows[k]:
@@ -195,5 +213,5 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     mgr.close()
   result = dict(rows[0][-1]) if rows[0] else {}
   result.update(first_update_s=first_update_s, total_wall_s=time.time() - t_start,
-                final_state=state)
+                final_state=state, interrupted=interrupted)
   return result

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# Which start region can MHSA-CL-PPO learn? Trains it on several start regions of the RH56DFX
+# benchmark at once, as processes sharing one GPU (paper hyperparameters, 2,048 envs each, the
+# physics backend of --env-set impl, default auto = MuJoCo Warp on a CUDA GPU), for a fixed wall
+# time, then evaluates each latest checkpoint on 10,000 episodes (MJX-JAX, deterministic) and
+# writes results/task/probe_<run>.json + metrics_probe-<run>.jsonl (read by scripts/task_report.py).
+#
+# Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
+#   runs: bench-s0 bench-s1 (the benchmark, two seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm),
+#         easy-s0 (UnderactuatedHandCubeFlipEasy); default: all four.
+# Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume), so a
+# machine taken back mid-call loses at most one checkpoint interval (20 updates, 1.3M env steps).
+set -u
+secs=${1:-540}
+shift || true
+runs=("$@")
+[ ${#runs[@]} -gt 0 ] || runs=(bench-s0 bench-s1 overhang-s0 easy-s0)
+export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
+export XLA_PYTHON_CLIENT_PREALLOCATE=false   # several processes share the GPU
+impl=${IMPL:-auto}
+mkdir -p runs/probe results/task
+
+args_of() {
+  case "$1" in
+    bench-s0) echo "--seed 0" ;;
+    bench-s1) echo "--seed 1" ;;
+    overhang-s0) echo "--seed 0 --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
+    easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
+    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 easy-s0)" >&2; return 2 ;;
+  esac
+}
+
+for r in "${runs[@]}"; do args_of "$r" > /dev/null || exit 2; done
+pids=()
+for r in "${runs[@]}"; do
+  out=runs/probe/$r
+  if ls "$out"/checkpoints/[0-9]* > /dev/null 2>&1; then
+    cmd=(python3 train.py --resume --out "$out" --no-plot)
+  else
+    # shellcheck disable=SC2046
+    cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs 2048 --total-steps 200000000 --updates-per-call 5
+         --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out" $(args_of "$r"))
+  fi
+  # SIGTERM at the deadline: train.py saves the last whole update and exits (-k: kill if stuck).
+  ( timeout -k 60 "$secs" "${cmd[@]}" > "runs/probe/$r.log" 2>&1 ) &
+  pids+=($!)
+done
+for p in "${pids[@]}"; do wait "$p"; done
+for r in "${runs[@]}"; do
+  grep -v "^W0\|^I0" "runs/probe/$r.log" | tail -n 1
+  cp "runs/probe/$r/metrics.jsonl" "results/task/metrics_probe-$r.jsonl" 2>/dev/null
+done
+pids=()
+for r in "${runs[@]}"; do
+  ( python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/$r" --episodes 10000 --json 2>/dev/null \
+      | tail -n 1 > "results/task/probe_$r.json" ) &
+  pids+=($!)
+done
+for p in "${pids[@]}"; do wait "$p"; done
+for r in "${runs[@]}"; do
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(sys.argv[2], d['env_steps_trained'], 'steps:', d['success_rate'], d['success_ci95'])" \
+      "results/task/probe_$r.json" "$r" || echo "$r: no evaluation"
+done
