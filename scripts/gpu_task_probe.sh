@@ -6,18 +6,27 @@
 # writes results/task/probe_<run>.json + metrics_probe-<run>.jsonl (read by scripts/task_report.py).
 #
 # Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
+#   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000); a CPU
+#   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 easy-s0
 #   runs: bench-s0 bench-s1 (the benchmark, two seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm),
-#         easy-s0 (UnderactuatedHandCubeFlipEasy); default: all four.
-# Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume), so a
-# machine taken back mid-call loses at most one checkpoint interval (20 updates, 1.3M env steps).
+#         littleside-s0 (y 0 to +15 mm, where the 67M-step policy's flips were), easy-s0
+#         (UnderactuatedHandCubeFlipEasy); default: all five. All keep yaw +-0.5 rad except easy.
+# Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
+# deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
+# on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
+# mid-call takes runs/probe/ with it.
 set -u
 secs=${1:-540}
 shift || true
 runs=("$@")
-[ ${#runs[@]} -gt 0 ] || runs=(bench-s0 bench-s1 overhang-s0 easy-s0)
+[ ${#runs[@]} -gt 0 ] || runs=(bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0)
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false   # several processes share the GPU
 impl=${IMPL:-auto}
+num_envs=${NUM_ENVS:-2048}
+episodes=${EPISODES:-10000}
+minibatches=16
+[ "$num_envs" -lt 16 ] && minibatches=$num_envs
 mkdir -p runs/probe results/task
 
 args_of() {
@@ -25,8 +34,9 @@ args_of() {
     bench-s0) echo "--seed 0" ;;
     bench-s1) echo "--seed 1" ;;
     overhang-s0) echo "--seed 0 --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
+    littleside-s0) echo "--seed 0 --env-set init.cube_pos=0.015,0.0075,0.01 --env-set init.cube_xy_noise=0.0025,0.0075" ;;
     easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
-    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 easy-s0)" >&2; return 2 ;;
+    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0)" >&2; return 2 ;;
   esac
 }
 
@@ -38,7 +48,8 @@ for r in "${runs[@]}"; do
     cmd=(python3 train.py --resume --out "$out" --no-plot)
   else
     # shellcheck disable=SC2046
-    cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs 2048 --total-steps 200000000 --updates-per-call 5
+    cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs "$num_envs" --num-minibatches "$minibatches"
+         --total-steps 200000000 --updates-per-call 5
          --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out" $(args_of "$r"))
   fi
   # SIGTERM at the deadline: train.py saves the last whole update and exits (-k: kill if stuck).
@@ -52,12 +63,17 @@ for r in "${runs[@]}"; do
 done
 pids=()
 for r in "${runs[@]}"; do
-  ( python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/$r" --episodes 10000 --json 2>/dev/null \
-      | tail -n 1 > "results/task/probe_$r.json" ) &
+  ( python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/$r" --episodes "$episodes" --json \
+      2> "runs/probe/$r.eval.log" | tail -n 1 > "runs/probe/$r.eval.json"
+    if python3 -c "import json,sys; json.load(open(sys.argv[1]))" "runs/probe/$r.eval.json" 2>/dev/null; then
+      mv "runs/probe/$r.eval.json" "results/task/probe_$r.json"
+    else
+      echo "$r: evaluation failed (runs/probe/$r.eval.log)"
+    fi ) &
   pids+=($!)
 done
 for p in "${pids[@]}"; do wait "$p"; done
 for r in "${runs[@]}"; do
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(sys.argv[2], d['env_steps_trained'], 'steps:', d['success_rate'], d['success_ci95'])" \
-      "results/task/probe_$r.json" "$r" || echo "$r: no evaluation"
+      "results/task/probe_$r.json" "$r" 2>/dev/null || echo "$r: no evaluation"
 done
