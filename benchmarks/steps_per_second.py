@@ -404,6 +404,7 @@ def brax_batch_axis_wrap_fn(batch_size: int):
   import copy
   from brax.envs.wrappers import training as brax_training
   import jax.numpy as jnp
+  from mhsa_clppo.training import acting
 
   class BatchAxisAutoReset(brax_training.AutoResetWrapper):
     def step(self, state, action):
@@ -412,18 +413,10 @@ def brax_batch_axis_wrap_fn(batch_size: int):
         state.info.update(steps=jnp.where(state.done, jnp.zeros_like(steps), steps))
       state = state.replace(done=jnp.zeros_like(state.done))
       state = self.env.step(state, action)
-      done = state.done
-      batch = done.shape[0]
-
-      def where_done(first, cur):
-        if cur.ndim == 0 or cur.shape[0] != batch:   # shared by all worlds: leave it
-          return cur
-        return jnp.where(done.reshape((batch,) + (1,) * (cur.ndim - 1)), first, cur)
-
-      pipeline_state = _jax().tree.map(where_done, state.info["first_pipeline_state"],
-                                       state.pipeline_state)
-      obs = _jax().tree.map(where_done, state.info["first_obs"], state.obs)
-      return state.replace(pipeline_state=pipeline_state, obs=obs)
+      return state.replace(
+          pipeline_state=acting.where_batch(state.done, state.info["first_pipeline_state"],
+                                            state.pipeline_state),
+          obs=acting.where_batch(state.done, state.info["first_obs"], state.obs))
 
   def wrap(env, episode_length: int = 1000, action_repeat: int = 1, randomization_fn=None):
     if randomization_fn is not None:

@@ -16,6 +16,7 @@ episodes at a time in a Python loop: a cross-check of the MJX physics that does 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from typing import Any, Callable, Dict
 
@@ -40,7 +41,6 @@ class RunnerError(Exception):
 
 def progress_bar(n: int, enabled: bool):
   """A tqdm bar of finished episodes on stderr (the CLI's long runs); disabled: a no-op."""
-  import sys  # pylint: disable=import-outside-toplevel
   from tqdm import tqdm  # pylint: disable=import-outside-toplevel
   return tqdm(total=n, unit="episode", file=sys.stderr, disable=not enabled, leave=False,
               dynamic_ncols=True)

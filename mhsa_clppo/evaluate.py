@@ -356,8 +356,6 @@ def _drop_event_loop_noise() -> None:
   sys.unraisablehook = hook
 
 
-
-
 if __name__ == "__main__":
   _drop_event_loop_noise()
   sys.exit(main())

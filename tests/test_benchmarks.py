@@ -265,3 +265,24 @@ def test_precompile_share_keeps_the_leading_measurements_a_budget_can_reach():
   assert ("train", "mhsa-cl-ppo", "warp") in [(s["kind"], s.get("algo"), s["env_impl"]) for s in share]
   assert sum(sps.estimate_s(s, [], precompiled=True) for s in share) <= 0.5 * 270
   assert len(sps.precompile_share(plan, 1)) == 1            # always the first one
+
+
+def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
+  # On an env whose every leaf is per-world, the Warp-safe auto-reset must equal Brax's own.
+  import jax
+  from brax.envs.wrappers import training as brax_training
+  env = envs.load("ToyReach")
+  ours = sps.brax_batch_axis_wrap_fn(4)(env, episode_length=3)
+  theirs = brax_training.wrap(env, episode_length=3)
+  keys = jax.random.split(jax.random.PRNGKey(0), 4)
+  s_o, s_t = jax.jit(ours.reset)(keys), jax.jit(theirs.reset)(keys)
+  step_o, step_t = jax.jit(ours.step), jax.jit(theirs.step)
+  resets = 0
+  for t in range(7):   # past two time limits: auto-resets happen
+    a = jax.random.uniform(jax.random.PRNGKey(t), (4, env.action_size), minval=-1.0, maxval=1.0)
+    s_o, s_t = step_o(s_o, a), step_t(s_t, a)
+    resets += int(s_o.done.sum())
+    for x, y in zip(jax.tree.leaves((s_o.obs, s_o.pipeline_state, s_o.done)),
+                    jax.tree.leaves((s_t.obs, s_t.pipeline_state, s_t.done))):
+      assert (x == y).all()
+  assert resets >= 8   # every env ended at least twice, so the swap was exercised

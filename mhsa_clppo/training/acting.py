@@ -127,21 +127,24 @@ def placeholder_env_batch(env: Env, key: jax.Array, num_envs: int, mesh: Any) ->
   return constrain_batch(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), mesh, num_envs)
 
 
-def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
-  """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics.
-
-  Leaves whose leading axis is not the batch are left as they are: MuJoCo Warp's Data holds
-  buffers shared by all worlds (as MuJoCo Playground's auto-reset does).
-  """
+def where_batch(done: jax.Array, fresh: Any, cur: Any) -> Any:
+  """Per leaf: `fresh` where done [B], else `cur`. Leaves whose leading axis is not the batch are
+  left as they are: MuJoCo Warp's Data holds buffers shared by all worlds (as MuJoCo
+  Playground's auto-reset does)."""
   batch = done.shape[0]
 
-  def pick(f, s):
-    if s.ndim == 0 or s.shape[0] != batch:
-      return s
-    return jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), f, s)
-  return stepped.replace(pipeline_state=jax.tree.map(pick, fresh.pipeline_state, stepped.pipeline_state),
-                         obs=pick(fresh.obs, stepped.obs),
-                         info=jax.tree.map(pick, fresh.info, stepped.info))
+  def pick(f, c):
+    if c.ndim == 0 or c.shape[0] != batch:
+      return c
+    return jnp.where(done.reshape(done.shape + (1,) * (c.ndim - 1)), f, c)
+  return jax.tree.map(pick, fresh, cur)
+
+
+def swap_in_resets(stepped: State, fresh: State, done: jax.Array) -> State:
+  """Where done [B], take the fresh reset (physics, obs, info); keep reward/done/metrics."""
+  return stepped.replace(pipeline_state=where_batch(done, fresh.pipeline_state, stepped.pipeline_state),
+                         obs=where_batch(done, fresh.obs, stepped.obs),
+                         info=where_batch(done, fresh.info, stepped.info))
 
 
 def episode_end_stats(env: Env, nxt: State, done: jax.Array, ep: EpisodeAcc) -> Dict[str, jax.Array]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import re
 from typing import Any, Dict, Optional, Tuple
 
 import jax
@@ -167,7 +168,6 @@ def restore(step_dir: pathlib.Path, template: Any, partial: bool = False) -> Any
 def _short_reason(e: Exception, step_dir: pathlib.Path) -> str:
   """A one-line reason from orbax / TensorStore's nested error text: the array and the file it
   could not read, and the error code, instead of the whole driver chain."""
-  import re  # pylint: disable=import-outside-toplevel
   text = " ".join(str(e).split()) or e.__class__.__name__
   arrays = re.findall(r'Error reading "([^"]+?)/\.zarray"', text)
   files = re.findall(r'local file "([^"]+)"', text)

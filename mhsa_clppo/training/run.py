@@ -163,6 +163,14 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   last_ckpt = update0
   u = update0
   interrupted = False
+
+  def save(step: int, st) -> int:
+    """One checkpoint per seed's folder at `step`; returns it."""
+    for k, mgr in enumerate(mgrs):
+      checkpoint.save(mgr, step, st if num_seeds == 1 else jax.tree.map(lambda x: x[k], st),
+                      seed_cfgs[k])
+    return step
+
   try:
     while u < total_updates:
       t0 = time.time()
@@ -185,10 +193,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
             f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
             f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
       if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
-        for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
-          s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
-          checkpoint.save(mgr, u, s_k, seed_cfgs[k])
-        last_ckpt = u
+        last_ckpt = save(u, state)
   except KeyboardInterrupt:
     # Ctrl-C (or `timeout -s INT`): keep what was learned. `state` is always a whole update (an
     # interrupted chunk never assigns it); its own counter says which, even if `u` lags it.
@@ -196,10 +201,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     try:
       done = int(np.max(jax.device_get(state.update)))
       if done > last_ckpt:
-        for k, (d, mgr) in enumerate(zip(dirs, mgrs)):
-          s_k = state if num_seeds == 1 else jax.tree.map(lambda x: x[k], state)
-          checkpoint.save(mgr, done, s_k, seed_cfgs[k])
-        last_ckpt = done
+        last_ckpt = save(done, state)
       log(f"interrupted: checkpoint at update {last_ckpt} in {out}; continue with --resume")
     except Exception as e:  # pylint: disable=broad-except  (donated buffers, a half-written step)
       log(f"interrupted during an update ({type(e).__name__}); the latest checkpoint is update "
