@@ -1179,8 +1179,11 @@ def main(argv=None) -> int:
             "physics": [i or "n/a" for i in impls], "physics_requested": resolved,
             "unroll_length": UNROLL, "num_minibatches": MINIBATCHES, "num_epochs": EPOCHS,
             "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+    # The ahead-of-time compiles too: their cold times (Warp's kernels among them) are a cost a
+    # fresh machine pays once, which the measurements, loading them from the cache, do not show.
+    precompiled = [{k: v for k, v in r.items() if k != "cache_dir"} for r in pre.values()]
     out.write_text(json.dumps({"meta": meta, "results": results, "startup": startup,
-                               "summary": summary}, indent=1) + "\n")
+                               "precompile": precompiled, "summary": summary}, indent=1) + "\n")
   return 0
 
 
