@@ -19,6 +19,7 @@ import contextlib
 import os
 import signal
 import sys
+import threading
 
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
 
@@ -125,22 +126,31 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
 
 
 @contextlib.contextmanager
-def stop_signals_interrupt():
-  """SIGINT and SIGTERM stop training as Ctrl-C does: run.train saves the last whole update.
+def stop_signals():
+  """Yields should_stop(): SIGINT (Ctrl-C) and SIGTERM (`timeout`, SLURM, `kill`) ask training to
+  stop after the update in flight, which run.train then saves; a second signal stops at once
+  (KeyboardInterrupt: the last whole update is saved where it still can be).
 
-  SIGINT gets Python's handler back even where it was inherited ignored (a job started with `&`
-  from a script ignores it, so `timeout -s INT` would not stop it); SIGTERM (`timeout`, SLURM,
-  `kill`) raises KeyboardInterrupt too. The previous handlers come back afterwards."""
-  def stop(signum, frame):  # pylint: disable=unused-argument
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+  The first signal only sets a flag: raised as an exception it can land inside MuJoCo Warp's FFI
+  callback, which then aborts the process (`free(): invalid size`) before anything is saved.
+  SIGINT is caught even where it was inherited ignored (a job started with `&` from a script
+  ignores it, so `timeout -s INT` would not stop it). The previous handlers come back afterwards."""
+  requested = threading.Event()
+
+  def handler(signum, frame):  # pylint: disable=unused-argument
+    name = signal.Signals(signum).name
+    if requested.is_set():
+      raise KeyboardInterrupt(name)
+    requested.set()
+    print(f"{name}: stopping after the current update and saving it (again: stop now)",
+          file=sys.stderr, flush=True)
   try:
-    old = {s: signal.signal(s, h) for s, h in ((signal.SIGINT, signal.default_int_handler),
-                                               (signal.SIGTERM, stop))}
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
   except ValueError:  # not the main thread: leave signals alone
-    yield
+    yield requested.is_set
     return
   try:
-    yield
+    yield requested.is_set
   finally:
     for s, h in old.items():
       signal.signal(s, h)
@@ -173,8 +183,9 @@ def main(argv=None) -> int:
   utils.enable_compile_cache()
   try:
     cfg, out = make_config(args, jax.default_backend(), jax.device_count())
-    with stop_signals_interrupt():
-      result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds, plot=not args.no_plot)
+    with stop_signals() as should_stop:
+      result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds,
+                         plot=not args.no_plot, should_stop=should_stop)
   except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
           loading.LoadError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e

@@ -183,13 +183,19 @@ def cmd_export(args) -> int:
     args.run = str(run.seed_dirs(pathlib.Path(args.runs) / args.best, rec["num_seeds"])[k])
     print(f"best {args.best} seed: {rec['seeds'][k]['seed']} "
           f"({rec['seeds'][k]['eval']['success_rate']:.4f} success) in {args.run}")
-  loaded = loading.load(args.run)    # agent rebuilt from the saved config
-  state = checkpoint.restore(loaded.step_dir, loaded.module.init_state(loaded.agent, jax.random.PRNGKey(0)))
+  loaded = loading.load(args.run)    # agent rebuilt from the saved config, on MJX-JAX physics
+  fresh = loaded.module.init_state(loaded.agent, jax.random.PRNGKey(0))
+  # The learner only: the saved env batch's layout depends on the backend that simulated it
+  # (a MuJoCo Warp run's cannot be read into a JAX template), and evaluation never reads it.
+  learner = checkpoint.restore_learner(loaded.step_dir, fresh)
   cut = lambda t: jax.tree.map(lambda x: x[:1], t)
-  slim = state.replace(env_state=cut(state.env_state), episode=cut(state.episode))
+  slim = fresh.replace(**learner, env_state=cut(fresh.env_state), episode=cut(fresh.episode))
   cfg = loaded.config
+  saved = checkpoint.read_config(loaded.step_dir)
   slim_cfg = dict(cfg.to_dict(), num_envs=1, env_steps_trained=loaded.env_steps,
                   trained_num_envs=cfg.get("trained_num_envs", cfg.num_envs),
+                  physics=getattr(loaded.agent.env, "impl", "jax"),
+                  trained_physics=saved.get("trained_physics", saved.get("physics", "jax")),
                   **({"num_minibatches": 1} if "num_minibatches" in cfg else {}))
   out = pathlib.Path(args.out)
   mgr = checkpoint.manager(out, max_to_keep=1)

@@ -88,3 +88,16 @@ def test_no_import_noise_without_warp():
                         env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
   assert proc.returncode == 0, proc.stderr
   assert "Failed to import" not in proc.stdout + proc.stderr, proc.stdout
+
+
+def test_first_stop_signal_sets_a_flag_and_the_second_raises(capsys):
+  import os, signal  # pylint: disable=import-outside-toplevel,multiple-imports
+  before = signal.getsignal(signal.SIGTERM)
+  with train.stop_signals() as should_stop:
+    assert not should_stop()
+    os.kill(os.getpid(), signal.SIGTERM)      # handled here, between bytecodes: no exception
+    assert should_stop()
+    assert "SIGTERM: stopping after the current update" in capsys.readouterr().err
+    with pytest.raises(KeyboardInterrupt):
+      os.kill(os.getpid(), signal.SIGINT)
+  assert signal.getsignal(signal.SIGTERM) is before

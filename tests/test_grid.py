@@ -4,6 +4,8 @@ import importlib.util
 import json
 import pathlib
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("grid", ROOT / "scripts" / "grid.py")
 grid = importlib.util.module_from_spec(spec)
@@ -56,7 +58,7 @@ def test_task_report_comes_from_the_result_files(tmp_path):
        "baselines": [{"name": "best constant action", "success_rate": 0.0123, "ci95": [0.01, 0.02],
                       "starts": 1000}]}
   (res / "baselines_hard.json").write_text(_json.dumps(b))
-  e = {"algo": "ppo", "env_steps_trained": 1234, "success_rate": 0.5, "success_ci95": [0.4, 0.6],
+  e = {"algo": "ppo", "env_steps_trained": 1234, "episodes": 1000, "success_rate": 0.5, "success_ci95": [0.4, 0.6],
        "drop_rate": 0.1, "timeout_rate": 0.4, "avg_steps": 40.0, "min_steps": 20, "device": "D"}
   (res / "eval_ppo.json").write_text(_json.dumps(e))
   start = {"cube_pos": [0.01625, 0.0, 0.01], "cube_xy_noise": [0.00125, 0.01], "cube_yaw_noise": 0.5}
@@ -73,9 +75,10 @@ def test_task_report_comes_from_the_result_files(tmp_path):
   assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
   text = doc.read_text()
   assert "| E | best constant action | 1.2% | 1.0-2.0% | 1,000 | D (jax) |" in text
-  assert "| eval_ppo | ppo | n/a | 1,234 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
-  assert ("| probe_overhang-s0 | mhsa-cl-ppo | x 15-17.5 mm, y -10..+10 mm, yaw +-0.5 | 1,234 | 50.00% |"
+  assert "| eval_ppo | ppo | n/a | 1,234 | 1,000 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
+  assert ("| probe_overhang-s0 | mhsa-cl-ppo | x 15-17.5 mm, y -10..+10 mm, yaw +-0.5 | 1,234 | 1,000 | 50.00% |"
           in text)
+  assert mod.smooth([0.0, 1.0, 2.0, 3.0], k=2) == [0.0, 0.5, 1.5, 2.5]
   assert "| x in [15, 17.5) mm | 2 | 2 | 100.0% |" in text and "| y in [-15, -5) mm | 1 | 0 | 0.0% |" in text
   assert mod.main(["--results", str(tmp_path / "nope")]) == 2
 
@@ -85,3 +88,30 @@ def _load_script(name):
   m = importlib.util.module_from_spec(s)
   s.loader.exec_module(m)
   return m
+
+
+def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
+  """A MuJoCo Warp run saves its env batch in Warp's Data layout (e.g. a sparse mass matrix
+  M [B, 28] where MJX-JAX has [B, 18, 18]); export must read the learner and leave that alone."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import checkpoint, loading, run  # pylint: disable=import-outside-toplevel
+  from tests.test_training import toy_cfg  # pylint: disable=import-outside-toplevel  (registers ToyReach)
+
+  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1)
+  d = tmp_path / "run"
+  state = run.train(cfg, d, log=lambda _: None, plot=False)["final_state"]
+  foreign = state.replace(env_state={"pipeline_state": {"_impl": {"M": jnp.ones((cfg.num_envs, 28))}}})
+  mgr = checkpoint.manager(d)
+  checkpoint.save(mgr, 7, foreign, dict(json.loads((d / "config.json").read_text()), physics="warp"))
+  mgr.close()
+  with pytest.raises(checkpoint.CheckpointError, match="env_state"):
+    checkpoint.restore(d / "checkpoints" / "7", state)       # the whole state cannot be read back
+  assert grid.main(["export", "--run", str(d), "--out", str(tmp_path / "slim")]) == 0
+  slim = loading.load(tmp_path / "slim")
+  assert slim.step == 7 and slim.config.num_envs == 1
+  saved = json.loads((tmp_path / "slim" / "config.json").read_text())
+  assert saved["trained_physics"] == "warp" and saved["trained_num_envs"] == cfg.num_envs
+  for x, y in zip(jax.tree.leaves(slim.params.actor_params), jax.tree.leaves(state.actor_params)):
+    np.testing.assert_array_equal(x, y)

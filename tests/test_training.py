@@ -219,6 +219,48 @@ def test_trainer_solves_toy_reach(toy_agent):
   assert ppo.train_chunk._cache_size() - compiled_before == 1
 
 
+def _sgd_inputs(agent, n=256):
+  k = jax.random.split(jax.random.PRNGKey(11), 5)
+  state = ppo.init_state(agent, jax.random.PRNGKey(1))
+  obs = jax.random.normal(k[0], (n, 4))
+  action = jax.random.normal(k[1], (n, 2))
+  mean, std = agent.actor.apply(state.actor_params, obs)
+  data = {"obs": obs, "action": action, "adv": jax.random.normal(k[2], (n,)),
+          "ret": jax.random.normal(k[3], (n,)),
+          "logp": networks.gaussian_log_prob(action, mean, std)}
+  return (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt), data, k[4]
+
+
+def test_target_kl_stops_the_remaining_epochs():
+  cfg = toy_cfg(num_epochs=3, lr_actor=1e-2)
+  carry, data, key = _sgd_inputs(ppo.make_agent(cfg))
+  sgd = jax.jit(lambda a, c, d, k: ppo.sgd(a, c, d, k), static_argnums=0)
+  off, m_off = sgd(ppo.make_agent(cfg), carry, data, key)
+  # A threshold no epoch reaches: all K epochs run, the same numbers as with it off.
+  far, m_far = sgd(ppo.make_agent(toy_cfg(num_epochs=3, lr_actor=1e-2, target_kl=1e9)), carry, data, key)
+  np.testing.assert_array_equal(m_far["epochs"], [1, 1, 1])
+  for x, y in zip(jax.tree.leaves(off), jax.tree.leaves(far)):
+    np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+  # One every epoch exceeds: only the first runs, exactly one sgd_epoch with the first key.
+  agent = ppo.make_agent(toy_cfg(num_epochs=3, lr_actor=1e-2, target_kl=1e-12))
+  near, m_near = sgd(agent, carry, data, key)
+  one, _ = ppo.sgd_epoch(agent, carry, data, jax.random.split(key, 3)[0])
+  np.testing.assert_array_equal(m_near["epochs"], [1, 0, 0])
+  assert np.isnan(m_near["approx_kl"][1:]).all() and np.isfinite(m_near["approx_kl"][0]).all()
+  for x, y in zip(jax.tree.leaves(one), jax.tree.leaves(near)):
+    np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+  assert not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(off[0]), jax.tree.leaves(near[0])))
+  with pytest.raises(ValueError, match="target_kl"):
+    ppo.make_agent(toy_cfg(target_kl=-1.0))
+
+
+def test_resume_treats_settings_added_later_as_their_default():
+  saved = {"algo": "ppo", "num_envs": 8}            # saved before target_kl existed
+  run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "target_kl": 0.0}, {"target_kl": 0.0})
+  with pytest.raises(run.ConfigMismatch, match="target_kl"):
+    run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "target_kl": 0.02}, {"target_kl": 0.0})
+
+
 def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
   state = ppo.init_state(toy_agent, jax.random.PRNGKey(3))
   state, _ = ppo.train_chunk(toy_agent, state, 10)
@@ -272,6 +314,25 @@ def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):
   resumed = run.train(cfg, tmp_path / "cut", resume=True, log=lambda _: None, plot=False)
   full = run.train(cfg, tmp_path / "full", log=lambda _: None, plot=False)
   assert not resumed["interrupted"] and resumed["update"] == full["update"] == 12
+  for x, y in zip(jax.tree.leaves(full["final_state"]), jax.tree.leaves(resumed["final_state"])):
+    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_stop_request_saves_that_update_and_resume_continues_it(tmp_path):
+  # train.py's SIGINT/SIGTERM handler only sets a flag (an exception raised from a signal can
+  # land inside MuJoCo Warp's FFI callback and abort the process); run.train polls it per call.
+  lines = []
+  stop = lambda: sum(l.startswith("update") for l in lines) >= 3
+  cfg = toy_cfg(total_steps=32 * 8 * 12, updates_per_call=1, checkpoint_every=100)
+  cut = run.train(cfg, tmp_path / "cut", log=lines.append, plot=False, should_stop=stop)
+  assert cut["interrupted"] and cut["update"] == 3
+  assert sum(l.startswith("update") for l in lines) == 3
+  assert any(l.startswith("interrupted: checkpoint at update 3") for l in lines)
+  assert sorted(int(p.name) for p in (tmp_path / "cut" / "checkpoints").iterdir()
+                if p.name.isdigit()) == [3]
+  resumed = run.train(cfg, tmp_path / "cut", resume=True, log=lambda _: None, plot=False)
+  full = run.train(cfg, tmp_path / "full", log=lambda _: None, plot=False)
+  assert resumed["update"] == full["update"] == 12
   for x, y in zip(jax.tree.leaves(full["final_state"]), jax.tree.leaves(resumed["final_state"])):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 

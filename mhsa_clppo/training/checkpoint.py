@@ -165,6 +165,20 @@ def restore(step_dir: pathlib.Path, template: Any, partial: bool = False) -> Any
   return state
 
 
+# Parts of a learner state whose layout depends on the physics backend (MJX vs MuJoCo Warp
+# Data) and on the env batch size, not on what was learned.
+ENV_BATCH_FIELDS = ("env_state", "episode")
+
+
+def restore_learner(step_dir: pathlib.Path, template: Any) -> Dict[str, Any]:
+  """{field: value} of every field of the saved learner state (a flax.struct dataclass like
+  `template`) except the env batch (ENV_BATCH_FIELDS): params, optimisers, normaliser,
+  curriculum, counters, RNG. Reads the same checkpoint whichever backend simulated its envs."""
+  learner = {f: getattr(template, f) for f in template.__dataclass_fields__
+             if f not in ENV_BATCH_FIELDS}
+  return restore(step_dir, learner, partial=True)
+
+
 def _short_reason(e: Exception, step_dir: pathlib.Path) -> str:
   """A one-line reason from orbax / TensorStore's nested error text: the array and the file it
   could not read, and the error code, instead of the whole driver chain."""

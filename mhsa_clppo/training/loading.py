@@ -18,9 +18,9 @@ from mhsa_clppo import config as config_lib, training
 from mhsa_clppo.training import checkpoint, networks
 
 
-# Written beside the trainer settings: by `scripts/grid.py export`, and the physics backend the
-# run's env batch ran on (run.train).
-METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "physics")
+# Written beside the trainer settings: by `scripts/grid.py export` (what was trained, on which
+# backend), and the physics backend the saved env batch ran on (run.train).
+METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "trained_physics", "physics")
 # Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
 LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
 

@@ -54,6 +54,9 @@ def default_config(algo: str = "mhsa-cl-ppo",
   c.gae_lambda = 0.95
   c.clip_eps = 0.15
   c.entropy_coef = 0.0            # the paper names no entropy bonus
+  # > 0: stop an update's remaining epochs once an epoch's mean approx. KL exceeds it (as
+  # Stable-Baselines3's target_kl, checked per epoch); 0 = off, the paper's K epochs always.
+  c.target_kl = 0.0
   c.max_grad_norm = 0.5           # global-norm clipping (standard PPO practice; not in the paper)
   c.normalize_advantages = True
   c.hidden = 256
@@ -78,6 +81,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
             "updates_per_call"):
     if int(c[k]) <= 0:
       raise ValueError(f"{k} must be positive, got {c[k]}")
+  if float(c.get("target_kl", 0.0)) < 0:
+    raise ValueError(f"target_kl must be >= 0 (0 = off), got {c.target_kl}")
   n = c.num_envs * c.unroll_length
   if n % c.num_minibatches:
     raise ValueError(f"num_envs*unroll_length ({n}) must be divisible by num_minibatches "
@@ -210,20 +215,38 @@ def _minibatch_step(agent: Agent, carry, mb):
   return carry, dict(a_m, value_loss=v_loss)
 
 
+def sgd_epoch(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
+  """One epoch: M shuffled minibatches over data [N, ...]; returns (carry, metrics [M])."""
+  n = data["obs"].shape[0]
+  perm = jax.random.permutation(key, n)
+  mbs = jax.tree.map(lambda x: x[perm].reshape((agent.cfg.num_minibatches, -1) + x.shape[1:]),
+                     data)
+  return jax.lax.scan(functools.partial(_minibatch_step, agent), carry, mbs)
+
+
 def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
   """K epochs x M shuffled minibatches over data [N, ...] (obs normalised).
 
-  carry = (actor_params, critic_params, actor_opt, critic_opt); returns (carry, metrics [K, M]).
+  carry = (actor_params, critic_params, actor_opt, critic_opt); returns (carry, metrics [K, M]),
+  plus metrics["epochs"] [K] (1 for an epoch run). With cfg.target_kl > 0 the epochs after the
+  first whose mean approx_kl exceeds it are skipped (lax.cond: no compute); their metrics are NaN.
   """
-  n = data["obs"].shape[0]
+  target = float(agent.cfg.get("target_kl", 0.0))
+  keys = jax.random.split(key, agent.cfg.num_epochs)
+  if target <= 0:
+    carry, m = jax.lax.scan(lambda c, k: sgd_epoch(agent, c, data, k), carry, keys)
+    return carry, dict(m, epochs=jnp.ones(keys.shape[0]))
+  shapes = jax.eval_shape(lambda c, k: sgd_epoch(agent, c, data, k)[1], carry, keys[0])
+  skipped = jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
 
   def epoch(c, k):
-    perm = jax.random.permutation(k, n)
-    mbs = jax.tree.map(lambda x: x[perm].reshape((agent.cfg.num_minibatches, -1) + x.shape[1:]),
-                       data)
-    return jax.lax.scan(functools.partial(_minibatch_step, agent), c, mbs)
+    params, stopped = c
+    run = lambda p: (*sgd_epoch(agent, p, data, k), jnp.ones(()))
+    params, m, ran = jax.lax.cond(stopped, lambda p: (p, skipped, jnp.zeros(())), run, params)
+    return (params, stopped | (ran > 0) & (jnp.mean(m["approx_kl"]) > target)), dict(m, epochs=ran)
 
-  return jax.lax.scan(epoch, carry, jax.random.split(key, agent.cfg.num_epochs))
+  (carry, _), m = jax.lax.scan(epoch, (carry, jnp.zeros((), bool)), keys)
+  return carry, m
 
 
 def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, jax.Array]]:
@@ -258,7 +281,9 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   new_state = LearnerState(actor_params, critic_params, actor_opt, critic_opt, normalizer, curric,
                            env_state, ep, key, state.update + 1)
   stats["steps"] = jnp.asarray(n, jnp.float32)
-  metrics = {**{f"sum/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.mean, sgd_metrics),
+  epochs = jnp.sum(sgd_metrics.pop("epochs"))
+  metrics = {**{f"sum/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.nanmean, sgd_metrics),
+             "epochs": epochs,
              "phase": curric.phase, "align_target": curric.target,
              "cl_success_rate": cl.success_rate(curric), "value_mean": ret.mean()}
   return new_state, metrics

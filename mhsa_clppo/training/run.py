@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import acting, checkpoint, curriculum as cl, trainer_module
+from mhsa_clppo.training import acting, checkpoint, curriculum as cl, default_config, trainer_module
 
 # Config keys that may differ between a run and its resumption; all others must match.
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics")
@@ -33,9 +33,12 @@ def seed_dirs(out: pathlib.Path, num_seeds: int) -> List[pathlib.Path]:
   return [out] if num_seeds == 1 else [out / f"seed{k}" for k in range(num_seeds)]
 
 
-def check_resumable(saved: Dict[str, Any], cfg: Dict[str, Any]) -> None:
-  """Raises ConfigMismatch naming the first setting in which a resumed run differs."""
+def check_resumable(saved: Dict[str, Any], cfg: Dict[str, Any],
+                    defaults: Optional[Dict[str, Any]] = None) -> None:
+  """Raises ConfigMismatch naming the first setting in which a resumed run differs. A setting
+  added after the run was saved counts as its default (`defaults`), the value it trained with."""
   cfg = json.loads(json.dumps(cfg))  # tuples -> lists, as they were saved
+  saved = {**json.loads(json.dumps(defaults or {})), **saved}
   diff = [k for k in sorted(set(saved) | set(cfg)) if k not in RESUMABLE_KEYS
           and saved.get(k) != cfg.get(k)]
   if diff:
@@ -85,8 +88,12 @@ def format_line(row: Dict[str, Any], total_updates: int, final_target: float) ->
 
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
           num_seeds: int = 1, log: Callable[[str], None] = print,
-          plot: bool = True) -> Dict[str, Any]:
-  """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings)."""
+          plot: bool = True, should_stop: Callable[[], bool] = lambda: False) -> Dict[str, Any]:
+  """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings).
+
+  should_stop: polled after every call of `updates_per_call` updates; True saves that update
+  and returns early (`interrupted`), as train.py's SIGINT/SIGTERM handler asks. A
+  KeyboardInterrupt mid-call saves the last whole update where it still can."""
   mod = trainer_module(cfg.algo)
   out = pathlib.Path(out)
   dirs = seed_dirs(out, num_seeds)
@@ -120,7 +127,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
       saved = checkpoint.read_config(found[1])
-      check_resumable(saved, seed_cfgs[len(states)])
+      check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
       if saved.get("physics", physics) == physics:
         states.append(checkpoint.restore(found[1], template))
         continue
@@ -128,9 +135,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       # Data layouts): restore the learner, start a fresh env batch (as the first update does).
       log(f"resume: {d} ran its envs on {saved['physics']} physics, this run on {physics}: "
           f"keeping the learner, starting a fresh batch of envs")
-      learner = {f: getattr(template, f) for f in template.__dataclass_fields__
-                 if f not in ("env_state", "episode")}
-      got = checkpoint.restore(found[1], learner, partial=True)
+      got = checkpoint.restore_learner(found[1], template)
       keys = jax.random.split(jax.random.fold_in(got["rng"], 1), cfg.num_envs)
       fresh = acting.constrain_batch(jax.jit(agent.env.reset)(keys), mesh, cfg.num_envs)
       states.append(template.replace(**got, env_state=fresh))
@@ -194,6 +199,12 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
             f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
       if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
         last_ckpt = save(u, state)
+      if should_stop() and u < total_updates:
+        interrupted = True
+        if u > last_ckpt:
+          last_ckpt = save(u, state)
+        log(f"interrupted: checkpoint at update {last_ckpt} in {out}; continue with --resume")
+        break
   except KeyboardInterrupt:
     # Ctrl-C (or `timeout -s INT`): keep what was learned. `state` is always a whole update (an
     # interrupted chunk never assigns it); its own counter says which, even if `u` lags it.
