@@ -6,11 +6,16 @@
 # writes results/task/probe_<run>.json + metrics_probe-<run>.jsonl (read by scripts/task_report.py).
 #
 # Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
-#   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000); a CPU
+#   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000; 0 skips
+#   the evaluations, e.g. to train in several short calls and evaluate in the last); a CPU
 #   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 easy-s0
+#   With $OUT set (the device tool's return folder) the results and a slim, backend-independent
+#   copy of each run's latest checkpoint (`scripts/grid.py export`) go into one $OUT/probe.tgz.
 #   runs: bench-s0 bench-s1 (the benchmark, two seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm),
 #         littleside-s0 (y 0 to +15 mm, where the 67M-step policy's flips were), easy-s0
-#         (UnderactuatedHandCubeFlipEasy); default: all five. All keep yaw +-0.5 rad except easy.
+#         (UnderactuatedHandCubeFlipEasy); default: these five. All keep yaw +-0.5 rad except easy.
+#   more: littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set entropy_coef=0.01),
+#         bench-kl02: the update-size levers, named on the command line.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
@@ -36,7 +41,13 @@ args_of() {
     overhang-s0) echo "--seed 0 --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
     littleside-s0) echo "--seed 0 --env-set init.cube_pos=0.015,0.0075,0.01 --env-set init.cube_xy_noise=0.0025,0.0075" ;;
     easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
-    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0)" >&2; return 2 ;;
+    # The update-size levers (session 5's probe: at the paper's settings the policy's entropy
+    # fell 10.8 -> 3.8 and approx. KL rose to 0.2-0.8 by 40M steps): KL early stop, entropy bonus.
+    littleside-kl02) echo "$(args_of littleside-s0) --set target_kl=0.02" ;;
+    littleside-ent01) echo "$(args_of littleside-s0) --set entropy_coef=0.01" ;;
+    bench-kl02) echo "--seed 0 --set target_kl=0.02" ;;
+    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
+            "littleside-ent01 bench-kl02)" >&2; return 2 ;;
   esac
 }
 
@@ -61,6 +72,13 @@ for r in "${runs[@]}"; do
   grep -v "^W0\|^I0" "runs/probe/$r.log" | tail -n 1
   cp "runs/probe/$r/metrics.jsonl" "results/task/metrics_probe-$r.jsonl" 2>/dev/null
 done
+for r in "${runs[@]}"; do
+  python3 scripts/grid.py export --run "runs/probe/$r" --out "runs/probe/slim/$r" 2>&1 | tail -n 1
+done
+if [ -n "${OUT:-}" ]; then   # one file: the device tool returns at most 8
+  tar czf "$OUT/probe.tgz" results/task/metrics_probe-*.jsonl runs/probe/*.log runs/probe/slim
+fi
+[ "$episodes" -gt 0 ] || exit 0
 pids=()
 for r in "${runs[@]}"; do
   ( python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/$r" --episodes "$episodes" --json \
@@ -77,3 +95,6 @@ for r in "${runs[@]}"; do
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(sys.argv[2], d['env_steps_trained'], 'steps:', d['success_rate'], d['success_ci95'])" \
       "results/task/probe_$r.json" "$r" 2>/dev/null || echo "$r: no evaluation"
 done
+[ -n "${OUT:-}" ] && tar czf "$OUT/probe.tgz" results/task/metrics_probe-*.jsonl results/task/probe_*.json \
+    runs/probe/*.log runs/probe/slim 2>/dev/null
+exit 0

@@ -50,6 +50,14 @@ def start_map_bands(d) -> list:
   return out + [""]
 
 
+SMOOTH = 10   # logged points per running mean in the curves: single logs are a few episodes each
+
+
+def smooth(v: list, k: int = SMOOTH) -> list:
+  """Trailing running mean over up to k points (the first points average what there is)."""
+  return [sum(v[max(0, i - k + 1):i + 1]) / (i + 1 - max(0, i - k + 1)) for i in range(len(v))]
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--results", default=str(ROOT / "results" / "task"))
@@ -78,17 +86,17 @@ def main(argv=None) -> int:
     lines.append("")
   evals = sorted(res.glob("eval_*.json")) + sorted(res.glob("probe_*.json"))
   if evals:
-    lines += ["## Trained policies, 10,000 evaluation episodes (`python -m mhsa_clppo.evaluate`)", "",
+    lines += ["## Trained policies (`python -m mhsa_clppo.evaluate`)", "",
               "eval_*: single runs; probe_*: `bash scripts/gpu_task_probe.sh` (several start regions "
               "trained at once on one GPU).", "",
-              "| run | algo | start region | env steps trained | success | 95% CI | drop | timeout | "
-              "avg / min steps | device |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
+              "| run | algo | start region | env steps trained | episodes | success | 95% CI | drop | "
+              "timeout | avg / min steps | device |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for f in evals:
       e = json.loads(f.read_text())
       steps = "n/a" if e["avg_steps"] is None else f"{e['avg_steps']:.1f} / {e['min_steps']}"
       lines.append(f"| {f.stem} | {e['algo']} | {start_text(e)} | {e['env_steps_trained']:,} | "
-                   f"{100 * e['success_rate']:.2f}% | "
+                   f"{e.get('episodes', 'n/a'):,} | {100 * e['success_rate']:.2f}% | "
                    f"{100 * e['success_ci95'][0]:.2f}-{100 * e['success_ci95'][1]:.2f}% | "
                    f"{100 * e['drop_rate']:.2f}% | {100 * e['timeout_rate']:.2f}% | {steps} | {e['device']} |")
     lines.append("")
@@ -114,11 +122,13 @@ def main(argv=None) -> int:
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     for algo, rows in curves.items():
       x = [r["env_steps"] / 1e6 for r in rows]
-      axes[0].plot(x, [r["final_success_rate"] for r in rows], label=algo)
-      axes[1].plot(x, [r["success_rate"] for r in rows], label=f"{algo} (curriculum target)")
-      axes[2].plot(x, [r["episode_reward"] for r in rows], label=algo)
+      axes[0].plot(x, smooth([r["final_success_rate"] for r in rows]), label=algo)
+      axes[1].plot(x, smooth([r["success_rate"] for r in rows]), label=algo)
+      axes[2].plot(x, smooth([r["episode_reward"] for r in rows]), label=algo)
     for ax, t in zip(axes, ("training success, final criterion (delta_align > 0.9)",
-                            "training success at the current target", "mean episode reward")):
+                            "training success at the curriculum's current target",
+                            "mean episode reward")):
+      t += f"\n(running mean of {SMOOTH} logged points)"
       ax.set_title(t, fontsize=10)
       ax.set_xlabel("env steps (millions)")
       ax.grid(alpha=0.3)
