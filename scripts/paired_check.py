@@ -49,7 +49,8 @@ def main(argv=None) -> int:
          "same_outcome": float(np.mean(a == b)),
          "episodes_with_a_success": int(either.sum()),
          "same_outcome_where_either_succeeded": float(np.mean(a[either] == b[either])) if either.any() else None,
-         "mjx_device": runs["mjx"]["device"], "mujoco_device": runs["mujoco"]["device"]}
+         "mjx_device": runs["mjx"]["device"], "mujoco_device": runs["mujoco"]["device"],
+         **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
   print(json.dumps(res, indent=1))
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(res, indent=1))

@@ -50,6 +50,7 @@ def start_map_bands(d) -> list:
   return out + [""]
 
 
+WINDOWS = ((5, 10), (15, 20), (35, 41), (60, 67))   # M env steps: early, mid, the probe's end, 67M
 SMOOTH = 10   # logged points per running mean in the curves: single logs are a few episodes each
 
 
@@ -100,12 +101,14 @@ def main(argv=None) -> int:
                    f"{100 * e['success_ci95'][0]:.2f}-{100 * e['success_ci95'][1]:.2f}% | "
                    f"{100 * e['drop_rate']:.2f}% | {100 * e['timeout_rate']:.2f}% | {steps} | {e['device']} |")
     lines.append("")
-  paired = res / "paired_mjx_mujoco.json"
-  if paired.exists():
-    d = json.loads(paired.read_text())
+  paired = sorted(res.glob("paired_*.json"))
+  if paired:
+    lines += ["## MJX vs plain MuJoCo, same episodes (`python scripts/paired_check.py`)", ""]
+  for f in paired:
+    d = json.loads(f.read_text())
     either = d["same_outcome_where_either_succeeded"]
-    lines += ["## MJX vs plain MuJoCo, same episodes (`python scripts/paired_check.py`)", "",
-              f"{d['episodes']} episodes of `{d['env']}` ({d['checkpoint']}): success "
+    lines += [f"{f.stem}: {d['episodes']} episodes of `{d['env']}`"
+              f"{' (' + start_text(d) + ')' if 'start' in d else ''} ({d['checkpoint']}): success "
               f"{100 * d['mjx_success_rate']:.1f}% with MJX, {100 * d['mujoco_success_rate']:.1f}% with "
               f"plain MuJoCo; **{100 * d['same_outcome']:.0f}% of episodes end the same way**; of the "
               f"{d['episodes_with_a_success']} episodes where either simulator succeeded, "
@@ -143,6 +146,20 @@ def main(argv=None) -> int:
       r = rows[-1]
       lines.append(f"| {algo} | {r['env_steps']:,} | {r['final_success_rate']:.4f} | {r['success_rate']:.4f} | "
                    f"{r['align_target']:.2f} | {r['wall_s']:.0f} | {r['steps_per_second']:,.0f} |")
+    lines.append("")
+  if curves:
+    lines += [f"Means over the logged updates in each window of env steps (comparable across runs and "
+              f"physics backends at the same budget; a run has no row for a window it did not reach):", "",
+              "| run | window (M env steps) | updates | success at target | final criterion | "
+              "entropy | approx. KL |", "|---|---|---:|---:|---:|---:|---:|"]
+    for algo, rows in curves.items():
+      for lo, hi in WINDOWS:
+        w = [r for r in rows if lo * 1e6 <= r["env_steps"] < hi * 1e6]
+        if not w:
+          continue
+        m = lambda k: sum(r.get(k, float("nan")) for r in w) / len(w)
+        lines.append(f"| {algo} | {lo:g}-{hi:g} | {len(w)} | {100 * m('success_rate'):.2f}% | "
+                     f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.2f} | {m('approx_kl'):.4f} |")
     lines.append("")
   pathlib.Path(args.doc).write_text("\n".join(lines))
   print(f"wrote {args.doc}" + (f" and {args.plot}" if curves else ""))

@@ -253,6 +253,22 @@ def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
   assert stoch["per_episode"]["ret"] != res["per_episode"]["ret"]
 
 
+def test_paired_check_compares_the_same_episodes(run_dir, tmp_path, capsys):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  spec = importlib.util.spec_from_file_location("paired_check", ROOT / "scripts" / "paired_check.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  out = tmp_path / "paired.json"
+  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "4", "--out", str(out)]) == 0
+  d = json.loads(out.read_text())
+  assert d["episodes"] == 4 and 0 <= d["same_outcome"] <= 1
+  assert d["start"]["cube_yaw_noise"] >= 0 and "MuJoCo" in d["mujoco_device"]
+  # Rates from the same 4 episodes: they can differ by at most the episodes that differ.
+  assert abs(d["mjx_success_rate"] - d["mujoco_success_rate"]) <= 1 - d["same_outcome"] + 1e-9
+  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "0"]) == 2
+  assert "--episodes must be positive" in capsys.readouterr().err
+
+
 # --- errors: one line on stderr, exit code 2, nothing written --------------------------------
 @pytest.fixture
 def sentinels(tmp_path):

@@ -79,6 +79,12 @@ def test_task_report_comes_from_the_result_files(tmp_path):
   assert ("| probe_overhang-s0 | mhsa-cl-ppo | x 15-17.5 mm, y -10..+10 mm, yaw +-0.5 | 1,234 | 1,000 | 50.00% |"
           in text)
   assert mod.smooth([0.0, 1.0, 2.0, 3.0], k=2) == [0.0, 0.5, 1.5, 2.5]
+  rows = [{"env_steps": 6e6 + k, "final_success_rate": 0.001 * k, "success_rate": 0.01 * k, "entropy": 2.0,
+           "approx_kl": 0.01, "episode_reward": 1.0, "align_target": 0.7, "wall_s": 1.0,
+           "steps_per_second": 1.0} for k in (1, 3)]
+  (res / "metrics_probe-x.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
+  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  assert "| probe-x | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 |" in doc.read_text()
   assert "| x in [15, 17.5) mm | 2 | 2 | 100.0% |" in text and "| y in [-15, -5) mm | 1 | 0 | 0.0% |" in text
   assert mod.main(["--results", str(tmp_path / "nope")]) == 2
 
