@@ -5,7 +5,9 @@ final checkpoint on 10,000 episodes, and regenerate docs/results.md and the lear
   # all five rows, 3 seeds each (vmapped in one process per algo), same env-step budget
   python scripts/grid.py run --algos ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo --seeds 3 \
       --total-steps 30000000 --num-envs 4096 --out runs/grid
-  # the grid may run in parts (one algo per call); each part writes results/grid/<algo>.json
+  # the grid may run in parts (one algo per call); each part writes results/grid/<algo>.json;
+  # --resume continues runs cut short (SIGTERM saves the last update). On MuJoCo Warp physics the
+  # seeds train one after another (Warp trains one seed per run), elsewhere vmapped.
   python scripts/grid.py report                    # docs/results.md + docs/results_curves.png
   python scripts/grid.py export --best mhsa-cl-ppo --out checkpoints/mhsa-cl-ppo  # best seed
 
@@ -32,19 +34,33 @@ LABELS = {"ddpg": "DDPG (Baseline)", "ppo": "PPO (Baseline)", "mhsa-ppo": "MHSA-
 ORDER = ["ddpg", "ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo"]
 
 
+def physics_of(cfg) -> str:
+  """The physics backend a trainer config's env will run on here ("jax" for envs without one)."""
+  from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
+  return hand_cube.resolve_impl(cfg.env.impl) if "impl" in cfg.env else "jax"
+
+
 def cmd_run(args) -> int:
   os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
   import jax
-  from mhsa_clppo import config as config_lib, training, utils
-  from mhsa_clppo import evaluate as ev
-  from mhsa_clppo.plotting import read_jsonl
-  from mhsa_clppo.training import run
+  from mhsa_clppo import utils
   import train as train_cli
 
   utils.enable_compile_cache()
   defaults = train_cli.GPU_DEFAULTS if jax.default_backend() != "cpu" else train_cli.CPU_DEFAULTS
   results = pathlib.Path(args.results)
   results.mkdir(parents=True, exist_ok=True)
+  with train_cli.stop_signals() as should_stop:
+    return _run_algos(args, defaults, results, should_stop)
+
+
+def _run_algos(args, defaults, results, should_stop) -> int:
+  """Trains, evaluates and records each of args.algos in turn (see cmd_run)."""
+  import jax
+  from mhsa_clppo import config as config_lib, training
+  from mhsa_clppo import evaluate as ev
+  from mhsa_clppo.plotting import read_jsonl
+  from mhsa_clppo.training import checkpoint, run
   for algo in args.algos:
     cfg = training.default_config(algo, args.env)
     over = {k: v for k, v in defaults.items() if k in cfg}
@@ -55,9 +71,33 @@ def cmd_run(args) -> int:
     over.update({f"env.{k}": v for k, v in config_lib.parse_sets(args.env_set, "--env-set").items()})
     cfg = config_lib.apply_overrides(cfg, over, what="trainer config")
     out = pathlib.Path(args.out) / algo
-    print(f"=== {algo}: {args.seeds} seeds x {cfg.total_steps:,} env steps ===", flush=True)
+    physics = physics_of(cfg)
+    one_by_one = physics == "warp" and args.seeds > 1
+    print(f"=== {algo}: {args.seeds} seeds x {cfg.total_steps:,} env steps, {physics} physics"
+          f"{', seeds one after another' if one_by_one else ''} ===", flush=True)
     t0 = time.time()
-    res = run.train(cfg, out, num_seeds=args.seeds, plot=True)
+    stopped = False
+    if one_by_one:
+      # MuJoCo Warp trains one seed per run (all worlds of a batch share its contact buffers):
+      # the seeds run in turn, in the folders and with the seeds of the vmapped group (seed k
+      # of a group is the run --seed seed+k), and the update compiles once for all of them.
+      for k, d in enumerate(run.seed_dirs(out, args.seeds)):
+        seed_cfg = config_lib.apply_overrides(cfg, {"seed": cfg.seed + k}, what="trainer config")
+        r = run.train(seed_cfg, d, resume=args.resume and checkpoint.latest(d) is not None,
+                      plot=True, should_stop=should_stop)
+        res = r if k == 0 else res
+        stopped = stopped or r["interrupted"]
+        if stopped:
+          break
+    else:
+      first = run.seed_dirs(out, args.seeds)[0]
+      res = run.train(cfg, out, num_seeds=args.seeds, plot=True, should_stop=should_stop,
+                      resume=args.resume and checkpoint.latest(first) is not None)
+      stopped = res["interrupted"]
+    if stopped:   # SIGINT / SIGTERM: the runs are saved; no evaluation of half-trained policies
+      print(f"interrupted: {algo} saved in {out}; continue with `scripts/grid.py run --resume` "
+            f"and the same arguments", flush=True)
+      return 130
     train_wall = time.time() - t0
     seeds = []
     for k, d in enumerate(run.seed_dirs(out, args.seeds)):
@@ -67,8 +107,8 @@ def cmd_run(args) -> int:
                for r in read_jsonl(d / "metrics.jsonl")]
       seeds.append({"seed": cfg.seed + k, "eval": e, "curve": curve,
                     "final_train": {kk: curve[-1][kk] for kk in ("success_rate", "final_success_rate")}})
-      print(f"  seed {cfg.seed + k}: success {e['success_rate']:.4f} avg_steps {e['avg_steps']:.1f}",
-            flush=True)
+      steps = "n/a (no success)" if e["avg_steps"] is None else f"{e['avg_steps']:.1f}"
+      print(f"  seed {cfg.seed + k}: success {e['success_rate']:.4f} avg_steps {steps}", flush=True)
     record = {"algo": algo, "seeds": seeds, "env_steps": res["env_steps"], "num_envs": cfg.num_envs,
               "num_seeds": args.seeds, "train_wall_s": train_wall,
               "train_steps_per_second": res["env_steps"] * args.seeds / max(train_wall, 1e-9),
@@ -225,6 +265,9 @@ def main(argv=None) -> int:
   r.add_argument("--env-set", action="append", metavar="KEY=VALUE",
                  help="env config override by dotted key (= --set env.KEY=VALUE)")
   r.add_argument("--env", default=None, help="registered env name (default: the benchmark env)")
+  r.add_argument("--resume", action="store_true",
+                 help="continue each algo's runs from their latest checkpoints (where they have "
+                      "one) up to --total-steps, e.g. over several short GPU sessions")
   g = sub.add_parser("report", help="docs/results.md + docs/results_curves.png from results/grid")
   g.add_argument("--results", default=str(ROOT / "results" / "grid"))
   g.add_argument("--doc", default=str(ROOT / "docs" / "results.md"), help="markdown to write")

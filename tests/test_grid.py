@@ -121,3 +121,24 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   assert saved["trained_physics"] == "warp" and saved["trained_num_envs"] == cfg.num_envs
   for x, y in zip(jax.tree.leaves(slim.params.actor_params), jax.tree.leaves(state.actor_params)):
     np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.slow
+def test_grid_run_trains_warp_seeds_one_by_one_and_resumes(tmp_path, monkeypatch):
+  monkeypatch.setattr(grid, "physics_of", lambda cfg: "warp")   # as on a GPU with warp-lang
+  runs, res = tmp_path / "runs", tmp_path / "res"
+  tiny = ["--algos", "ppo", "--seeds", "2", "--num-envs", "8", "--episodes", "4", "--out", str(runs),
+          "--results", str(res)] + [a for kv in ("unroll_length=8", "num_minibatches=2", "num_epochs=1",
+                                                 "hidden=32", "updates_per_call=1", "checkpoint_every=1")
+                                    for a in ("--set", kv)]
+  assert grid.main(["run", "--total-steps", "64"] + tiny) == 0
+  rec = json.loads((res / "ppo.json").read_text())
+  assert [s["seed"] for s in rec["seeds"]] == [0, 1] and rec["num_seeds"] == 2
+  for k in (0, 1):   # the vmapped group's folders, each a single-seed run with its own seed
+    d = runs / "ppo" / f"seed{k}"
+    assert json.loads((d / "config.json").read_text())["seed"] == k
+    assert (d / "checkpoints" / "1").is_dir()
+  assert grid.main(["run", "--total-steps", "128", "--resume"] + tiny) == 0
+  for k in (0, 1):
+    rows = [json.loads(l) for l in (runs / "ppo" / f"seed{k}" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows] == [1, 2]
