@@ -156,3 +156,37 @@ def test_baseline_script_runs(tmp_path):
                                                    "random actions"]
   assert all(0.0 <= b["success_rate"] <= 1.0 and b["starts"] == 4 for b in res["baselines"])
   assert res["env_set"] == ["init.cube_yaw_noise=0.1"]
+
+
+def _script(name):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+@pytest.mark.parametrize("name", ["UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR"])
+def test_robustness_rows_pin_every_range_and_move_one_factor(name):
+  from mhsa_clppo import config as config_lib  # pylint: disable=import-outside-toplevel
+  rob = _script("robustness")
+  cfg = envs.get_default_config(name)
+  rows = rob.one_factor(cfg)
+  assert len(rows) == 12 and "nominal" in rows
+  u = np.random.default_rng(0).random((6, len(hand_cube.DR_NAMES)))
+  want = {"friction": 1.0, "cube_mass": 1.0, "cube_edge": 0.02, "actuator_gain": 1.0, "damping": 1.0,
+          "latency": int(cfg.latency_steps)}
+  moved = {"friction x0.5": ("friction", 0.5), "friction x1.5": ("friction", 1.5),
+           "cube mass x2": ("cube_mass", 2.0), "cube edge 1.8 cm": ("cube_edge", 0.018),
+           "latency +1 step": ("latency", int(cfg.latency_steps) + 1),
+           "actuator gain x0.7": ("actuator_gain", 0.7)}
+  for row in ["nominal", "observation noise", "start ranges x2", *moved]:
+    env = envs.load(name, config_lib.apply_overrides(cfg, rows[row]))
+    here = dict(want, **dict([moved[row]])) if row in moved else want
+    for uu in u:   # whatever the uniforms: every factor at its pinned value
+      dr = env.sample_dr(uu, xp=np)
+      assert {k: float(v) for k, v in dr.items()} == pytest.approx(here), row
+    assert env.has_obs_noise == (row == "observation noise"), row   # the DR variant's noise is off
+  wide = rows["start ranges x2"]
+  assert wide["init.cube_xy_noise"] == pytest.approx(tuple(2 * v for v in cfg.init.cube_xy_noise))
+  assert wide["init.cube_yaw_noise"] == pytest.approx(2 * cfg.init.cube_yaw_noise)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Mapping, Optional
 
 import jax
 import ml_collections
@@ -123,3 +123,16 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
   # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
   env_steps = saved.get("env_steps_trained", update * int(agent.steps_per_update))
   return Loaded(step_dir, cfg, module, agent, params, step, env_steps)
+
+
+def with_env(loaded: Loaded, overrides: Mapping[str, Any]) -> Loaded:
+  """The same policy acting in an env whose config differs by dotted `overrides` (e.g. a
+  robustness perturbation {"randomize.friction": (0.5, 0.5)}): agent rebuilt, params kept."""
+  try:
+    cfg = config_lib.apply_overrides(loaded.config, {f"env.{k}": v for k, v in overrides.items()},
+                                     what="env config")
+    agent = loaded.module.make_agent(cfg)
+  except (ValueError, KeyError, TypeError) as e:
+    msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+    raise LoadError(f"{loaded.step_dir}: {msg}") from None
+  return dataclasses.replace(loaded, config=cfg, agent=agent, cache={})

@@ -1,0 +1,151 @@
+#!/usr/bin/env python
+"""Robustness of a trained policy to one physics factor at a time, in MJX and plain MuJoCo.
+
+  python scripts/robustness.py --checkpoint runs/x --episodes 1000 \
+      --out results/robustness/x.json --plot docs/robustness_x.png
+  python scripts/robustness.py --checkpoint runs/x --rows nominal "friction x0.5" --backends mjx
+
+Every row evaluates the checkpoint's deterministic policy on the same episode seeds in the env
+it was trained on, with every domain-randomisation range pinned at its nominal value (so that a
+policy trained on `UnderactuatedHandCubeFlipDR` meets one factor at a time) and observation noise
+off, and then one factor moved (issue 14's table): contact friction x 0.5 / 0.7 / 1.5, cube mass
+x 0.5 / 2, cube edge 1.8 / 2.2 cm, the start position and yaw ranges x 2, the DR variant's
+observation noise, one extra control step of latency, servo gain x 0.7. The factors act through
+the env's own rules (`sample_dr`, `model_fields`, `observation`, the latency queue), which MJX and
+the plain-MuJoCo twin share. Writes JSON (and a bar chart with 95% intervals) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from typing import Any, Dict
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
+  """{row name: env-config overrides (dotted keys)} for an env config of the hand-cube env."""
+  from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
+  lat = int(env_cfg.latency_steps)
+  edge = hand_cube.NOMINAL_EDGE
+  pin = lambda v: (v, v)
+  base = {"randomize.enabled": True, "randomize.friction": pin(1.0), "randomize.cube_mass": pin(1.0),
+          "randomize.cube_edge": pin(edge), "randomize.actuator_gain": pin(1.0),
+          "randomize.damping": pin(1.0), "randomize.latency": pin(lat),
+          **{f"obs_noise.{k}": 0.0 for k in hand_cube.NOISE_SLICES}}
+  (dx, dy), dyaw = env_cfg.init.cube_xy_noise, float(env_cfg.init.cube_yaw_noise)
+  noise = hand_cube.dr_config().obs_noise
+  rows = {
+      "nominal": {},
+      "friction x0.5": {"randomize.friction": pin(0.5)},
+      "friction x0.7": {"randomize.friction": pin(0.7)},
+      "friction x1.5": {"randomize.friction": pin(1.5)},
+      "cube mass x0.5": {"randomize.cube_mass": pin(0.5)},
+      "cube mass x2": {"randomize.cube_mass": pin(2.0)},
+      "cube edge 1.8 cm": {"randomize.cube_edge": pin(0.018)},
+      "cube edge 2.2 cm": {"randomize.cube_edge": pin(0.022)},
+      "start ranges x2": {"init.cube_xy_noise": (2 * dx, 2 * dy), "init.cube_yaw_noise": 2 * dyaw},
+      "observation noise": {f"obs_noise.{k}": float(noise[k]) for k in hand_cube.NOISE_SLICES},
+      "latency +1 step": {"randomize.latency": pin(lat + 1)},
+      "actuator gain x0.7": {"randomize.actuator_gain": pin(0.7)},
+  }
+  return {name: {**base, **over} for name, over in rows.items()}
+
+
+def plot(result: Dict[str, Any], path: pathlib.Path) -> None:
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  rows, backends = result["rows"], result["backends"]
+  x = np.arange(len(rows))
+  width = 0.8 / len(backends)
+  fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(rows)), 4))
+  for i, b in enumerate(backends):
+    rate = np.array([100 * r[b]["success_rate"] for r in rows])
+    lo = np.array([100 * r[b]["success_ci95"][0] for r in rows])
+    hi = np.array([100 * r[b]["success_ci95"][1] for r in rows])
+    ax.bar(x + (i - (len(backends) - 1) / 2) * width, rate, width, yerr=[rate - lo, hi - rate],
+           capsize=2, label={"mjx": "MJX", "mujoco": "plain MuJoCo"}.get(b, b))
+  ax.set_xticks(x, [r["name"] for r in rows], rotation=35, ha="right", fontsize=8)
+  ax.set_ylabel("success (%), 95% interval")
+  ax.set_title(f"{result['algo']} on {result['env']}, {result['episodes']} episodes per bar", fontsize=10)
+  ax.grid(axis="y", alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+  p.add_argument("--checkpoint", required=True, help="a train.py --out folder or a step folder")
+  p.add_argument("--episodes", type=int, default=1000, help="episodes per row and backend")
+  p.add_argument("--backends", nargs="+", default=["mjx", "mujoco"], choices=["mjx", "mujoco"])
+  p.add_argument("--rows", nargs="+", default=None, metavar="NAME",
+                 help="only these rows (default: all; names as printed, e.g. \"friction x0.5\")")
+  p.add_argument("--seed", type=int, default=0, help="evaluation seed (the same for every row)")
+  p.add_argument("--out", default=None, help="write the result JSON here")
+  p.add_argument("--plot", default=None, help="write a bar chart (PNG) here")
+  args = p.parse_args(argv)
+  if args.episodes <= 0:
+    print("error: --episodes must be positive", file=sys.stderr)
+    return 2
+  sys.path.insert(0, str(ROOT))
+  from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
+  try:
+    loaded = ev.load(args.checkpoint)
+  except ev.ERRORS as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if "randomize" not in loaded.env.config:
+    print(f"error: {loaded.config.env_name} has no physics randomisation to perturb", file=sys.stderr)
+    return 2
+  table = one_factor(loaded.env.config)
+  unknown = [r for r in args.rows or [] if r not in table]
+  if unknown:
+    print(f"error: unknown row {unknown[0]!r}; rows: {', '.join(table)}", file=sys.stderr)
+    return 2
+  names = args.rows or list(table)
+  result = {"checkpoint": str(loaded.step_dir), "algo": loaded.algo, "env": str(loaded.config.env_name),
+            "env_steps_trained": loaded.env_steps, "episodes": args.episodes, "seed": args.seed,
+            "backends": args.backends, "rows": []}
+  t0 = time.time()
+  for i, name in enumerate(names):
+    row = {"name": name, "overrides": table[name]}
+    try:
+      here = loading.with_env(loaded, table[name])
+      for b in args.backends:
+        e = ev.evaluate(here, episodes=args.episodes, seed=args.seed, backend=b)
+        row[b] = {k: e[k] for k in ("success_rate", "success_ci95", "drop_rate", "timeout_rate",
+                                    "avg_steps", "device")}
+    except ev.ERRORS + (ev.EvaluationError,) as e:
+      print(f"error: {name}: {e}", file=sys.stderr)
+      return 2
+    result["rows"].append(row)
+    print(f"[{i + 1}/{len(names)}, {time.time() - t0:.0f} s] {name}: " + ", ".join(
+        f"{b} {100 * row[b]['success_rate']:.1f}%" for b in args.backends), file=sys.stderr, flush=True)
+  result["wall_s"] = time.time() - t0
+  head = "| perturbation | " + " | ".join(f"{b} success (95% CI) | {b} drop" for b in args.backends) + " |"
+  print(head)
+  print("|---|" + "---:|---:|" * len(args.backends))
+  for r in result["rows"]:
+    print(f"| {r['name']} | " + " | ".join(
+        f"{100 * r[b]['success_rate']:.1f}% ({100 * r[b]['success_ci95'][0]:.1f}-"
+        f"{100 * r[b]['success_ci95'][1]:.1f}) | {100 * r[b]['drop_rate']:.1f}%" for b in args.backends) + " |")
+  if args.out:
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(args.out).write_text(json.dumps(result, indent=1))
+  if args.plot:
+    plot(result, pathlib.Path(args.plot))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
