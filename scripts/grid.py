@@ -133,6 +133,40 @@ def _load(results: pathlib.Path):
   return recs
 
 
+def _seed_text(e) -> str:
+  """'99.00' or, where the evaluation has one, '99.00 (98.78-99.19)': its 95% interval."""
+  ci = e.get("success_ci95")
+  return f"{100 * e['success_rate']:.2f}" + ("" if ci is None else
+                                             f" ({100 * ci[0]:.2f}-{100 * ci[1]:.2f})")
+
+
+# The paper's ordering (Table 4), as adjacent pairs: DDPG << PPO < CL-PPO ~ MHSA-PPO < MHSA-CL-PPO.
+PAPER_PAIRS = (("ddpg", "ppo"), ("ppo", "cl-ppo"), ("ppo", "mhsa-ppo"), ("cl-ppo", "mhsa-cl-ppo"),
+               ("mhsa-ppo", "mhsa-cl-ppo"))
+
+
+def ordering_lines(recs) -> list:
+  """For each pair the paper orders (lower, higher): is the difference larger than the seed
+  spread and the evaluation intervals? 'separated' only when every seed of the higher row has its
+  95% interval above every seed's interval of the lower row (a conservative test for 3 seeds)."""
+  rows = []
+  for lo, hi in PAPER_PAIRS:
+    if lo not in recs or hi not in recs:
+      continue
+    ev = lambda algo: [x["eval"] for x in recs[algo]["seeds"]]
+    mean = lambda algo: 100 * sum(e["success_rate"] for e in ev(algo)) / len(ev(algo))
+    bounds = lambda algo, i, f: f(e.get("success_ci95", [e["success_rate"]] * 2)[i] for e in ev(algo))
+    up, down = bounds(hi, 0, min) > bounds(lo, 1, max), bounds(lo, 0, min) > bounds(hi, 1, max)
+    verdict = ("separated, as the paper orders them" if up else
+               "separated, in the opposite order" if down else "not separated (intervals overlap)")
+    rows.append(f"| {LABELS[lo]} < {LABELS[hi]} | {mean(hi) - mean(lo):+.2f} | {verdict} |")
+  if not rows:
+    return []
+  return ["", "Ordering (the paper's pairs; difference of the seed means in points; separated = "
+          "every seed's 95% interval of one row lies above every seed's of the other):", "",
+          "| paper's claim | ours: higher minus lower | ours |", "|---|---:|---|", *rows]
+
+
 def cmd_report(args) -> int:
   import numpy as np
   import matplotlib
@@ -161,7 +195,8 @@ def cmd_report(args) -> int:
   for algo, r in recs.items():
     s = np.array([x["eval"]["success_rate"] for x in r["seeds"]]) * 100
     lines.append(f"| {LABELS[algo]} | {s.mean():.2f} ± {s.std():.2f} | "
-                 f"{', '.join(f'{v:.2f}' for v in s)} | {PAPER_TABLE4[algo]:.2f} |")
+                 f"{', '.join(_seed_text(x['eval']) for x in r['seeds'])} | {PAPER_TABLE4[algo]:.2f} |")
+  lines += ordering_lines(recs)
   lines += ["", "## Table 5: steps to complete the task (successful episodes)", "",
             "| Algorithm | ours: average steps | ours: minimum steps | paper: average | paper: minimum |",
             "|---|---:|---:|---:|---:|"]

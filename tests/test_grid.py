@@ -38,6 +38,25 @@ def test_report_tables_come_from_the_json(tmp_path):
   assert "| MHSA-CL-PPO (Proposed) | 60.00 ± 10.00 | 50.00, 70.00 | 82.31 |" in md
   assert "| MHSA-CL-PPO (Proposed) | 25.0 ± 5.0 | 17 | 40.8 | 20 |" in md
   assert "DDPG" not in md.split("## Training budget")[0]       # rows only for algos that ran
+  assert "| PPO (Baseline) < MHSA-CL-PPO (Proposed) |" not in md  # not one of the paper's pairs
+  # With intervals: per-seed CIs in Table 4 and the ordering verdicts.
+  cl = _record("cl-ppo", [0.40, 0.42], [30.0, 20.0])
+  ppo = _record("ppo", [0.20, 0.41], [30.0, 20.0])
+  for rec, cis in ((cl, ([0.39, 0.41], [0.41, 0.43])), (ppo, ([0.19, 0.21], [0.40, 0.42]))):
+    for seed, ci in zip(rec["seeds"], cis):
+      seed["eval"]["success_ci95"] = ci
+  (res / "cl-ppo.json").write_text(json.dumps(cl))
+  (res / "ppo.json").write_text(json.dumps(ppo))
+  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  md = doc.read_text()
+  assert "| CL-PPO | 41.00 ± 1.00 | 40.00 (39.00-41.00), 42.00 (41.00-43.00) | 45.01 |" in md
+  assert "| PPO (Baseline) < CL-PPO | +10.50 | not separated (intervals overlap) |" in md
+  # MHSA-CL-PPO's record has no intervals: its point estimates (50, 70) stand in for them.
+  assert "| CL-PPO < MHSA-CL-PPO (Proposed) | +19.00 | separated, as the paper orders them |" in md
+  ppo["seeds"][1]["eval"].update(success_rate=0.30, success_ci95=[0.29, 0.31])
+  (res / "ppo.json").write_text(json.dumps(ppo))
+  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  assert "| PPO (Baseline) < CL-PPO | +16.00 | separated, as the paper orders them |" in doc.read_text()
   assert f"--doc {doc}" in md and "## analysis here" in md
   assert (tmp_path / "r_curves.png").stat().st_size > 1000
 
