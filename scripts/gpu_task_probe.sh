@@ -79,18 +79,18 @@ if [ -n "${OUT:-}" ]; then   # one file: the device tool returns at most 8
   tar czf "$OUT/probe.tgz" results/task/metrics_probe-*.jsonl runs/probe/*.log runs/probe/slim
 fi
 [ "$episodes" -gt 0 ] || exit 0
-pids=()
+# One evaluation at a time, each with its own time limit (EVAL_S, default 150 s: ~50 s on an H100
+# for 10,000 episodes): five at once after training printed nothing within ~150 s on the H100 in
+# session 5 and were cut off by the call limit. Slim checkpoints: the physics batch is not read.
 for r in "${runs[@]}"; do
-  ( python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/$r" --episodes "$episodes" --json \
-      2> "runs/probe/$r.eval.log" | tail -n 1 > "runs/probe/$r.eval.json"
-    if python3 -c "import json,sys; json.load(open(sys.argv[1]))" "runs/probe/$r.eval.json" 2>/dev/null; then
-      mv "runs/probe/$r.eval.json" "results/task/probe_$r.json"
-    else
-      echo "$r: evaluation failed (runs/probe/$r.eval.log)"
-    fi ) &
-  pids+=($!)
+  timeout -k 10 "${EVAL_S:-150}" python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/slim/$r" \
+      --episodes "$episodes" --json 2> "runs/probe/$r.eval.log" | tail -n 1 > "runs/probe/$r.eval.json"
+  if python3 -c "import json,sys; json.load(open(sys.argv[1]))" "runs/probe/$r.eval.json" 2>/dev/null; then
+    mv "runs/probe/$r.eval.json" "results/task/probe_$r.json"
+  else
+    echo "$r: evaluation failed or timed out (runs/probe/$r.eval.log)"
+  fi
 done
-for p in "${pids[@]}"; do wait "$p"; done
 for r in "${runs[@]}"; do
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print(sys.argv[2], d['env_steps_trained'], 'steps:', d['success_rate'], d['success_ci95'])" \
       "results/task/probe_$r.json" "$r" 2>/dev/null || echo "$r: no evaluation"
