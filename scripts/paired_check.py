@@ -7,6 +7,12 @@ Runs the checkpoint's deterministic policy on episodes 0..N-1 (same start states
 reset of each episode's key) once with MJX and once with the env's plain-MuJoCo twin, and
 reports both success rates, the share of episodes with the same outcome (success / drop /
 timeout / blow-up) and the agreement among episodes where either succeeded.
+
+  python scripts/paired_check.py --checkpoint runs/x --episodes 1000 --against mjx-batch
+
+instead runs MJX twice, the second time with another batch size (--other-num-envs): the same
+physics with floating-point sums in another order. How often those agree is the ceiling that
+chaos alone puts on the MJX vs MuJoCo agreement.
 """
 
 from __future__ import annotations
@@ -25,31 +31,42 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, default=200)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=None)
+  p.add_argument("--against", choices=["mujoco", "mjx-batch"], default="mujoco",
+                 help="the second run: plain MuJoCo (default) or MJX with --other-num-envs")
+  p.add_argument("--other-num-envs", type=int, default=250,
+                 help="with --against mjx-batch: episodes at once in the second MJX run")
   args = p.parse_args(argv)
-  if args.episodes <= 0:
-    print("error: --episodes must be positive", file=sys.stderr)
+  if args.episodes <= 0 or args.other_num_envs <= 0:
+    print("error: --episodes and --other-num-envs must be positive", file=sys.stderr)
     return 2
   sys.path.insert(0, str(ROOT))
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
     loaded = ev.load(args.checkpoint)
-    runs = {b: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed, backend=b,
-                           return_episodes=True) for b in ("mjx", "mujoco")}
+    run = lambda **kw: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed,
+                                   return_episodes=True, **kw)
+    runs = {"mjx": run(backend="mjx")}
+    runs["other"] = (run(backend="mujoco") if args.against == "mujoco" else
+                     run(backend="mjx", num_envs=args.other_num_envs))
   except ev.ERRORS + (ev.EvaluationError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   a = np.array(runs["mjx"]["per_episode"]["outcome"])
-  b = np.array(runs["mujoco"]["per_episode"]["outcome"])
+  b = np.array(runs["other"]["per_episode"]["outcome"])
   either = (a == ev.SUCCESS) | (b == ev.SUCCESS)
   res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
          "episodes": args.episodes, "seed": args.seed,
          "mjx_success_rate": runs["mjx"]["success_rate"],
-         "mujoco_success_rate": runs["mujoco"]["success_rate"],
+         "against": ("plain MuJoCo" if args.against == "mujoco" else
+                     f"MJX with {args.other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),
+         "mujoco_success_rate" if args.against == "mujoco" else "other_success_rate":
+             runs["other"]["success_rate"],
          "same_outcome": float(np.mean(a == b)),
          "episodes_with_a_success": int(either.sum()),
          "same_outcome_where_either_succeeded": float(np.mean(a[either] == b[either])) if either.any() else None,
-         "mjx_device": runs["mjx"]["device"], "mujoco_device": runs["mujoco"]["device"],
+         "mjx_device": runs["mjx"]["device"],
+         "mujoco_device" if args.against == "mujoco" else "other_device": runs["other"]["device"],
          **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
   print(json.dumps(res, indent=1))
   if args.out:

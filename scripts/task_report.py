@@ -103,14 +103,16 @@ def main(argv=None) -> int:
     lines.append("")
   paired = sorted(res.glob("paired_*.json"))
   if paired:
-    lines += ["## MJX vs plain MuJoCo, same episodes (`python scripts/paired_check.py`)", ""]
+    lines += ["## MJX vs plain MuJoCo (and vs itself), same episodes (`python scripts/paired_check.py`)", ""]
   for f in paired:
     d = json.loads(f.read_text())
     either = d["same_outcome_where_either_succeeded"]
     lines += [f"{f.stem}: {d['episodes']} episodes of `{d['env']}`"
               f"{' (' + start_text(d) + ')' if 'start' in d else ''} ({d['checkpoint']}): success "
-              f"{100 * d['mjx_success_rate']:.1f}% with MJX, {100 * d['mujoco_success_rate']:.1f}% with "
-              f"plain MuJoCo; **{100 * d['same_outcome']:.0f}% of episodes end the same way**; of the "
+              f"{100 * d['mjx_success_rate']:.1f}% with MJX, "
+              f"{100 * d.get('mujoco_success_rate', d.get('other_success_rate')):.1f}% with "
+              f"{d.get('against', 'plain MuJoCo')}; **{100 * d['same_outcome']:.0f}% of episodes end "
+              f"the same way**; of the "
               f"{d['episodes_with_a_success']} episodes where either simulator succeeded, "
               f"{'n/a' if either is None else f'{100 * either:.0f}%'} succeeded on both.", ""]
   smap = res / "start_map.json"

@@ -266,7 +266,12 @@ def test_paired_check_compares_the_same_episodes(run_dir, tmp_path, capsys):
   # Rates from the same 4 episodes: they can differ by at most the episodes that differ.
   assert abs(d["mjx_success_rate"] - d["mujoco_success_rate"]) <= 1 - d["same_outcome"] + 1e-9
   assert mod.main(["--checkpoint", str(run_dir), "--episodes", "0"]) == 2
-  assert "--episodes must be positive" in capsys.readouterr().err
+  assert "--episodes and --other-num-envs must be positive" in capsys.readouterr().err
+  # MJX against itself with another batch size: the chaos ceiling of the agreement.
+  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "4", "--against", "mjx-batch",
+                   "--other-num-envs", "2", "--out", str(out)]) == 0
+  d = json.loads(out.read_text())
+  assert d["against"].startswith("MJX with 2 episodes at once") and "other_success_rate" in d
 
 
 @pytest.mark.slow
