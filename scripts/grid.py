@@ -76,19 +76,18 @@ def _run_algos(args, defaults, results, should_stop) -> int:
     print(f"=== {algo}: {args.seeds} seeds x {cfg.total_steps:,} env steps, {physics} physics"
           f"{', seeds one after another' if one_by_one else ''} ===", flush=True)
     t0 = time.time()
-    stopped = False
     if one_by_one:
       # MuJoCo Warp trains one seed per run (all worlds of a batch share its contact buffers):
       # the seeds run in turn, in the folders and with the seeds of the vmapped group (seed k
       # of a group is the run --seed seed+k), and the update compiles once for all of them.
+      done = []
       for k, d in enumerate(run.seed_dirs(out, args.seeds)):
         seed_cfg = config_lib.apply_overrides(cfg, {"seed": cfg.seed + k}, what="trainer config")
-        r = run.train(seed_cfg, d, resume=args.resume and checkpoint.latest(d) is not None,
-                      plot=True, should_stop=should_stop)
-        res = r if k == 0 else res
-        stopped = stopped or r["interrupted"]
-        if stopped:
+        done.append(run.train(seed_cfg, d, resume=args.resume and checkpoint.latest(d) is not None,
+                              plot=True, should_stop=should_stop))
+        if done[-1]["interrupted"]:
           break
+      res, stopped = done[0], done[-1]["interrupted"]
     else:
       first = run.seed_dirs(out, args.seeds)[0]
       res = run.train(cfg, out, num_seeds=args.seeds, plot=True, should_stop=should_stop,
@@ -149,13 +148,14 @@ def ordering_lines(recs) -> list:
   """For each pair the paper orders (lower, higher): is the difference larger than the seed
   spread and the evaluation intervals? 'separated' only when every seed of the higher row has its
   95% interval above every seed's interval of the lower row (a conservative test for 3 seeds)."""
+  ev = lambda algo: [x["eval"] for x in recs[algo]["seeds"]]
+  mean = lambda algo: 100 * sum(e["success_rate"] for e in ev(algo)) / len(ev(algo))
+  # A record without intervals: its point estimates stand in for them.
+  bounds = lambda algo, i, f: f(e.get("success_ci95", [e["success_rate"]] * 2)[i] for e in ev(algo))
   rows = []
   for lo, hi in PAPER_PAIRS:
     if lo not in recs or hi not in recs:
       continue
-    ev = lambda algo: [x["eval"] for x in recs[algo]["seeds"]]
-    mean = lambda algo: 100 * sum(e["success_rate"] for e in ev(algo)) / len(ev(algo))
-    bounds = lambda algo, i, f: f(e.get("success_ci95", [e["success_rate"]] * 2)[i] for e in ev(algo))
     up, down = bounds(hi, 0, min) > bounds(lo, 1, max), bounds(lo, 0, min) > bounds(hi, 1, max)
     verdict = ("separated, as the paper orders them" if up else
                "separated, in the opposite order" if down else "not separated (intervals overlap)")

@@ -55,18 +55,18 @@ def main(argv=None) -> int:
   a = np.array(runs["mjx"]["per_episode"]["outcome"])
   b = np.array(runs["other"]["per_episode"]["outcome"])
   either = (a == ev.SUCCESS) | (b == ev.SUCCESS)
+  other = "mujoco" if args.against == "mujoco" else "other"   # the JSON keys of the second run
   res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
          "episodes": args.episodes, "seed": args.seed,
          "mjx_success_rate": runs["mjx"]["success_rate"],
          "against": ("plain MuJoCo" if args.against == "mujoco" else
                      f"MJX with {args.other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),
-         "mujoco_success_rate" if args.against == "mujoco" else "other_success_rate":
-             runs["other"]["success_rate"],
+         f"{other}_success_rate": runs["other"]["success_rate"],
          "same_outcome": float(np.mean(a == b)),
          "episodes_with_a_success": int(either.sum()),
          "same_outcome_where_either_succeeded": float(np.mean(a[either] == b[either])) if either.any() else None,
          "mjx_device": runs["mjx"]["device"],
-         "mujoco_device" if args.against == "mujoco" else "other_device": runs["other"]["device"],
+         f"{other}_device": runs["other"]["device"],
          **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
   print(json.dumps(res, indent=1))
   if args.out:

@@ -149,7 +149,6 @@ def main(argv=None) -> int:
       lines.append(f"| {algo} | {r['env_steps']:,} | {r['final_success_rate']:.4f} | {r['success_rate']:.4f} | "
                    f"{r['align_target']:.2f} | {r['wall_s']:.0f} | {r['steps_per_second']:,.0f} |")
     lines.append("")
-  if curves:
     lines += [f"Means over the logged updates in each window of env steps (comparable across runs and "
               f"physics backends at the same budget; a run has no row for a window it did not reach):", "",
               "| run | window (M env steps) | updates | success at target | final criterion | "

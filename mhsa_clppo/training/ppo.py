@@ -243,7 +243,8 @@ def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
     params, stopped = c
     run = lambda p: (*sgd_epoch(agent, p, data, k), jnp.ones(()))
     params, m, ran = jax.lax.cond(stopped, lambda p: (p, skipped, jnp.zeros(())), run, params)
-    return (params, stopped | (ran > 0) & (jnp.mean(m["approx_kl"]) > target)), dict(m, epochs=ran)
+    # A skipped epoch's KL is NaN (compares False): once stopped, it stays stopped.
+    return (params, stopped | (jnp.mean(m["approx_kl"]) > target)), dict(m, epochs=ran)
 
   (carry, _), m = jax.lax.scan(epoch, (carry, jnp.zeros((), bool)), keys)
   return carry, m

@@ -197,12 +197,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
         log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
             f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
             f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
-      if u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
+      interrupted = should_stop() and u < total_updates
+      if interrupted or u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
         last_ckpt = save(u, state)
-      if should_stop() and u < total_updates:
-        interrupted = True
-        if u > last_ckpt:
-          last_ckpt = save(u, state)
+      if interrupted:
         log(f"interrupted: checkpoint at update {last_ckpt} in {out}; continue with --resume")
         break
   except KeyboardInterrupt:
