@@ -15,7 +15,8 @@
 #         littleside-s0 (y 0 to +15 mm, where the 67M-step policy's flips were), easy-s0
 #         (UnderactuatedHandCubeFlipEasy); default: these five. All keep yaw +-0.5 rad except easy.
 #   more: littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set entropy_coef=0.01),
-#         bench-kl02: the update-size levers, named on the command line.
+#         littleside-kl02ent01 (both), bench-kl02, bench-ent01: the update-size levers, named on
+#         the command line.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
@@ -45,9 +46,11 @@ args_of() {
     # fell 10.8 -> 3.8 and approx. KL rose to 0.2-0.8 by 40M steps): KL early stop, entropy bonus.
     littleside-kl02) echo "$(args_of littleside-s0) --set target_kl=0.02" ;;
     littleside-ent01) echo "$(args_of littleside-s0) --set entropy_coef=0.01" ;;
+    littleside-kl02ent01) echo "$(args_of littleside-s0) --set target_kl=0.02 --set entropy_coef=0.01" ;;
     bench-kl02) echo "--seed 0 --set target_kl=0.02" ;;
+    bench-ent01) echo "--seed 0 --set entropy_coef=0.01" ;;
     *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
-            "littleside-ent01 bench-kl02)" >&2; return 2 ;;
+            "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01)" >&2; return 2 ;;
   esac
 }
 
@@ -61,7 +64,8 @@ for r in "${runs[@]}"; do
     # shellcheck disable=SC2046
     cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs "$num_envs" --num-minibatches "$minibatches"
          --total-steps 200000000 --updates-per-call 5
-         --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out" $(args_of "$r"))
+         --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out"
+         --env UnderactuatedHandCubeFlip $(args_of "$r"))   # named: on a CPU train.py's default differs
   fi
   # SIGTERM at the deadline: train.py saves the last whole update and exits (-k: kill if stuck).
   ( timeout -k 60 "$secs" "${cmd[@]}" > "runs/probe/$r.log" 2>&1 ) &
