@@ -7,7 +7,10 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
   train  training env steps/s of ppo.train_chunk (impl "ours", algo mhsa-cl-ppo and ppo) and of
          brax.training.agents.ppo.train (impl "brax") on the same env and batch
   sgd    the SGD phase of one of our updates alone (K epochs x M minibatches on a random batch of
-         the same size): its time over the whole update's time is the "SGD share"
+         the same size): its time over the whole update's time is the "SGD share". With
+         --sgd-autodiff MHSA-CL-PPO's is timed twice, its MHSA layer's gradients from the
+         hand-written VJP (mhsa_fused_grad true, the default) and from plain autodiff (false);
+         every sgd row records mhsa_fused_grad, and the share uses the default's
   startup  `python train.py` (default args, fresh --out) from launch to its first log line,
          cold (empty compile cache) and warm (the cache the cold run wrote)
 
@@ -52,6 +55,8 @@ Examples:
   python benchmarks/steps_per_second.py --out benchmarks/results/gpu.json          # GPU sweep
   python benchmarks/steps_per_second.py --num-envs 8 16 --train-num-envs 8 --updates 2
   python benchmarks/steps_per_second.py --skip-brax --no-env --train-num-envs 4096 16384
+  python benchmarks/steps_per_second.py --skip-brax --num-envs 4096 --train-num-envs 4096 \
+      --sgd-autodiff --out benchmarks/results/gpu_mhsa_vjp.json    # MHSA VJP vs autodiff, GPU
   python benchmarks/steps_per_second.py --impl jax warp --num-envs 4096 16384 32768 \
       --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_impl.json  # issue 13, GPU
 """
@@ -319,15 +324,17 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
 
 def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
-                impl: Optional[str] = None) -> Dict[str, Any]:
+                impl: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
   """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
 
   No physics runs here: one measurement serves every impl of the same (algo, num_envs).
+  fused_grad: the config's mhsa_fused_grad (False: the MHSA layer under plain autodiff).
   """
   jax = _jax()
   import jax.numpy as jnp
   from mhsa_clppo.training import ppo
   cfg = _ours_cfg(algo, num_envs, env_name, impl)
+  cfg.mhsa_fused_grad = fused_grad
   env = _env(env_name, impl)
   agent = ppo.make_agent(cfg, env=env)
   n, m = agent.steps_per_update, cfg.num_minibatches
@@ -360,7 +367,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   times = _timed_calls(call, repeats)
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
          "physics": physics_of(env), "env_impl": impl, "num_minibatches": m,
-         "num_epochs": cfg.num_epochs, "minibatch_size": n // m,
+         "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
          "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
@@ -541,7 +548,8 @@ def measure(spec: Dict[str, Any]) -> Dict[str, Any]:
     r = measure_train_brax(spec["num_envs"], spec["updates"], spec["repeats"], name,
                            compile_only=only, impl=impl)
   elif kind == "sgd":
-    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, impl=impl)
+    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, impl=impl,
+                    fused_grad=spec.get("mhsa_fused_grad", True))
   elif kind == "warp_kernels":
     r = warm_warp_kernels(name, spec.get("num_envs", 2))
   elif kind == "probe":
@@ -696,7 +704,7 @@ def run_isolated(spec: Dict[str, Any], timeout_s: float, env: Dict[str, str]) ->
 
 def spec_key(spec: Dict[str, Any]) -> tuple:
   return (spec["kind"], spec.get("impl"), spec.get("algo"), spec["num_envs"], spec.get("steps"),
-          spec.get("updates"), spec.get("env_impl"))
+          spec.get("updates"), spec.get("env_impl"), spec.get("mhsa_fused_grad"))
 
 
 def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: Dict[str, str],
@@ -848,8 +856,11 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
     plan += train_specs(primary, primary in env_sweep)
     if not args.no_split:
       algos = OURS_ALGOS if not args.skip_ppo else OURS_ALGOS[:1]
-      plan += [tag({"kind": "sgd", "impl": "ours", "algo": a, "num_envs": primary, "repeats": rep},
-                   impls[0]) for a in algos]
+      for a in algos:
+        plan.append(tag({"kind": "sgd", "impl": "ours", "algo": a, "num_envs": primary,
+                         "repeats": rep}, impls[0]))
+        if a == OURS_ALGOS[0] and args.sgd_autodiff:   # beside it, so a time budget keeps both
+          plan.append(dict(plan[-1], mhsa_fused_grad=False))
   plan += [env_spec(n, impl) for n in sorted(env_sweep) if n != primary for impl in impls]
   for n in train_sweep[1:]:
     with_env = n in env_sweep and all(p["num_envs"] != n or p["kind"] != "env" for p in plan)
@@ -939,7 +950,8 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
   ok = [r for r in results if r.get("status") == "ok"]
   env = {(row_physics(r), r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
   train = {(row_physics(r), r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "train"}
-  sgd = {(r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "sgd"}  # no physics in it
+  sgd = {(r["algo"], r["num_envs"]): r for r in ok   # no physics in it; the default gradients
+         if r["kind"] == "sgd" and r.get("mhsa_fused_grad", True)}
   gpu = info.get("backend") not in (None, "cpu")
   ratios = []
   for (phys, algo, n), r in sorted(train.items(), key=lambda kv: (kv[0][2], kv[0][1], kv[0][0])):
@@ -1004,6 +1016,8 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
            "|---|---|---:|---:|---:|---:|---:|---|"]
   for r in rows:
     name = r["kind"] if r["kind"] == "env" else f"{r['kind']} {r['impl']} {r.get('algo')}"
+    if r.get("mhsa_fused_grad") is False:
+      name += " (MHSA autodiff)"
     physics = row_physics(r) if r["kind"] != "sgd" else "-"
     lines.append(f"| {name} | {physics} | {r['num_envs']} | {fmt_num(r.get('steps_per_s'))} | "
                  f"{fmt_num(r.get('cold_compile_s', r.get('compile_s')), 1)} | {mib(r.get('peak_bytes'))} | "
@@ -1077,6 +1091,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--no-env", action="store_true", help="no env-only sweep")
   p.add_argument("--no-train", action="store_true", help="no training measurements")
   p.add_argument("--no-split", action="store_true", help="no SGD-only timing (rollout vs SGD share)")
+  p.add_argument("--sgd-autodiff", action="store_true",
+                 help="time MHSA-CL-PPO's SGD phase a second time with the MHSA layer under plain "
+                      "autodiff (mhsa_fused_grad=False) beside its hand-written VJP (the default)")
   p.add_argument("--train-py-startup", action="store_true",
                  help="time `python train.py` to its first update, cold and warm cache (on with --quick)")
   p.add_argument("--no-startup", action="store_true", help="no train.py startup timing, even with --quick")

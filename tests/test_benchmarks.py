@@ -59,16 +59,30 @@ def test_summary_ratios_and_targets():
        "status": "ok"},
       {"kind": "sgd", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 64, "steps_per_s": 1.0,
        "sgd_s_per_update": 64 * 32 / 700.0 / 4, "status": "ok"},
+      {"kind": "sgd", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 64, "steps_per_s": 0.5,
+       "sgd_s_per_update": 64 * 32 / 700.0 / 2, "mhsa_fused_grad": False, "status": "ok"},
       {"kind": "env", "impl": "ours", "num_envs": 256, "status": "oom"},
   ]
   s = sps.summarize(res, [], {"backend": "gpu", "device": "x"})
   (r,) = s["ratios"]
   assert r["ours_train_over_ours_env"] == pytest.approx(0.7) and r["train_over_env_met"]
   assert r["ours_train_over_brax_train"] == pytest.approx(1.4) and not r["ours_over_brax_met"]
-  assert r["sgd_share"] == pytest.approx(0.25)
-  assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 4, "oom": 1}
+  assert r["sgd_share"] == pytest.approx(0.25)    # the default gradients' row, not autodiff's
+  assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 5, "oom": 1}
   md = sps.markdown(res, [], s)
   assert "| mhsa-cl-ppo | 64 | 0.70 | met | 1.40 | NOT met |" in md
+  assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
+
+
+def test_sgd_autodiff_times_mhsa_cl_ppo_twice_side_by_side():
+  args = sps.build_parser().parse_args(["--train-num-envs", "4096", "--sgd-autodiff"])
+  plan = sps.build_plan(args, gpu=True, impls=["jax"])
+  sgd = [(p["algo"], p.get("mhsa_fused_grad", True)) for p in plan if p["kind"] == "sgd"]
+  assert sgd == [("mhsa-cl-ppo", True), ("mhsa-cl-ppo", False), ("ppo", True)]
+  assert len({sps.spec_key(p) for p in plan}) == len(plan)
+  plan = sps.build_plan(sps.build_parser().parse_args(["--train-num-envs", "4096"]), gpu=True,
+                        impls=["jax"])
+  assert all("mhsa_fused_grad" not in p for p in plan)
 
 
 def test_impl_plan_measures_each_backend_side_by_side():
@@ -206,11 +220,13 @@ def test_every_measurement_runs_on_the_toy_env(tmp_path):
   specs = [dict(common, kind="env", impl="ours", steps=10),
            dict(common, kind="train", impl="ours", algo="ppo", updates=2),
            dict(common, kind="train", impl="brax", algo="brax-ppo", updates=2),
-           dict(common, kind="sgd", impl="ours", algo="mhsa-cl-ppo")]
+           dict(common, kind="sgd", impl="ours", algo="mhsa-cl-ppo"),
+           dict(common, kind="sgd", impl="ours", algo="mhsa-cl-ppo", mhsa_fused_grad=False)]
   results = [sps.run_in_process(s) for s in specs]
   for r in results:
     assert r["status"] == "ok", r
     assert r["steps_per_s"] > 0 and r["compile_s"] >= 0
+  assert [r["mhsa_fused_grad"] for r in results[3:]] == [True, False]
   brax = results[2]
   assert brax["steps_per_call"] == 2 * 8 * sps.UNROLL and brax["num_minibatches"] == 8
   assert brax["batch_size"] == 1

@@ -1,6 +1,7 @@
 """Trainer tests: GAE vs a Python loop, the PPO loss by hand, the curriculum, a known-answer
 problem, checkpoint round trips, resume == uninterrupted, and no recompiles across updates."""
 
+import functools
 import json
 import math
 
@@ -127,22 +128,109 @@ def _textbook_mhsa(p, s, h=3, d=16):
   return s + y, alpha
 
 
-def test_factored_mhsa_equals_the_textbook_layer():
-  layer = networks.MHSA(num_heads=3, head_dim=16)
-  s = jax.random.normal(jax.random.PRNGKey(0), (6, 27)) * 2.0
-  params = layer.init(jax.random.PRNGKey(1), s)
-  # Every parameter random (the zero-initialised to_state would hide the whole value path).
+@jax.jit
+def _randomise(params):
+  """Every parameter random (the zero-initialised to_state would hide the whole value path)."""
   leaves, tree = jax.tree.flatten(params)
   keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
-  params = jax.tree.unflatten(tree, [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
-  got, inter = layer.apply(params, s, mutable=["intermediates"])
+  return jax.tree.unflatten(tree, [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+
+
+# Jitted once per shape: op by op, Flax's init and apply take seconds on a 2-core CPU.
+_mhsa = networks.MHSA(num_heads=3, head_dim=16)
+_mhsa_init = jax.jit(_mhsa.init)
+_mhsa_apply = jax.jit(functools.partial(_mhsa.apply, mutable=["intermediates"]))
+
+
+def _random_mhsa(b=6):
+  """Random MHSA parameters (_randomise) and states s [b, 27], float32."""
+  s = jax.random.normal(jax.random.PRNGKey(0), (b, 27)) * 2.0
+  return _randomise(_mhsa_init(jax.random.PRNGKey(1), s)), s
+
+
+def test_factored_mhsa_equals_the_textbook_layer():
+  params, s = _random_mhsa()
+  got, inter = _mhsa_apply(params, s)
   want, alpha = _textbook_mhsa(params["params"], s)
   assert float(np.abs(want - np.asarray(s)).max()) > 0.1     # the layer is not the identity
   np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4)
   np.testing.assert_allclose(inter["intermediates"]["attention"][0], alpha, rtol=1e-4, atol=1e-5)
   # Gradients flow to every parameter (none is cut off by the factoring).
-  g = jax.grad(lambda pr: layer.apply(pr, s).sum())(params)
+  g = _mhsa_grads(True, params, s)[0]
   assert all(float(jnp.abs(x).max()) > 0 for x in jax.tree.leaves(g))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _mhsa_grads(fused, params, s):
+  """Gradients (params, s) of a non-linear loss of the layer with fused_grad=fused."""
+  layer = networks.MHSA(num_heads=3, head_dim=16, fused_grad=fused)
+  w = jnp.cos(jnp.arange(s.shape[-1], dtype=s.dtype))   # a fixed, uneven weighting of outputs
+  return jax.grad(lambda p, x: jnp.sum(jnp.sin(layer.apply(p, x)) * w), argnums=(0, 1))(params, s)
+
+
+def _assert_trees_close(got, want, rtol, scale_atol):
+  """Leaf by leaf: |got - want| <= rtol |want| + scale_atol * (the largest |want| of the tree).
+  The scale is the whole tree's: key/bias's true gradient is 0 (it shifts a query's logits by
+  one constant), so both sides hold only rounding there."""
+  atol = scale_atol * max(float(np.abs(np.asarray(b)).max()) for b in jax.tree.leaves(want))
+  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(got)[0], jax.tree.leaves(want)):
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path))
+
+
+def test_mhsa_fused_vjp_equals_autodiff_of_the_factored_form():
+  # float32, what training runs: the two differ by rounding only (each is as far from the
+  # float64 gradients as the other).
+  params, s = _random_mhsa()
+  fused, plain = _mhsa_grads(True, params, s), _mhsa_grads(False, params, s)
+  assert float(jnp.abs(plain[1]).min()) > 0
+  _assert_trees_close(fused, plain, rtol=1e-5, scale_atol=1e-5)
+  # float64: the same gradients to the last digits, so any wrong term would show.
+  with jax.enable_x64(True):
+    params64, s64 = jax.tree.map(lambda x: jnp.asarray(np.asarray(x, np.float64)), (params, s))
+    fused64, plain64 = _mhsa_grads(True, params64, s64), _mhsa_grads(False, params64, s64)
+    assert jax.tree.leaves(fused64)[0].dtype == jnp.float64
+    _assert_trees_close(fused64, plain64, rtol=1e-10, scale_atol=1e-12)
+    _assert_trees_close(fused, plain64, rtol=1e-4, scale_atol=1e-5)   # float32 near the truth
+
+
+def test_mhsa_fused_vjp_with_a_leading_time_and_batch_shape():
+  params, s = _random_mhsa(b=6)
+  st = s.reshape(2, 3, 27)                                          # [T, B, n]
+  y, inter = _mhsa_apply(params, st)
+  np.testing.assert_allclose(y, _mhsa_apply(params, s)[0].reshape(2, 3, 27), rtol=1e-6, atol=1e-6)
+  assert inter["intermediates"]["attention"][0].shape == (2, 3, 3, 27, 27)
+  got, want = _mhsa_grads(True, params, st), _mhsa_grads(False, params, st)
+  assert got[1].shape == (2, 3, 27)
+  _assert_trees_close(got, want, rtol=1e-5, scale_atol=1e-5)
+  flat = _mhsa_grads(True, params, s)                               # the same samples, flat
+  _assert_trees_close(got, (flat[0], flat[1].reshape(2, 3, 27)), rtol=1e-5, scale_atol=1e-5)
+
+
+def test_mhsa_fused_vjp_numerically():
+  # The hand-written VJP of the per-sample core against finite differences, float64, small sizes.
+  from jax.test_util import check_grads
+  with jax.enable_x64(True):
+    k = jax.random.split(jax.random.PRNGKey(4), 7)
+    b, h, n = 4, 2, 5
+    shapes = [(b, n)] + [(h, n, n)] * 4 + [(h, n)] * 2        # s, p1..p4, a_v, b_v
+    args = tuple(jax.random.normal(ki, shape, jnp.float64) for ki, shape in zip(k, shapes))
+    fused = jax.jit(networks.fused_attention)
+    np.testing.assert_allclose(fused(*args), networks.factored_attention(*args)[0], rtol=1e-12)
+    check_grads(fused, args, order=1, modes=["rev"], atol=1e-6, rtol=1e-6)
+
+
+def test_mhsa_fused_vjp_keeps_no_attention_sized_tensor():
+  # What the backward pass keeps (the leaves of jax.vjp's function): with the fused VJP nothing
+  # of [B, h, n, n]; plain autodiff keeps at least one (so this test can tell them apart).
+  params, s = _random_mhsa(b=5)
+  kept = {}
+  for fused in (True, False):
+    layer = networks.MHSA(num_heads=3, head_dim=16, fused_grad=fused)
+    vjp = jax.jit(lambda p, x: jax.vjp(layer.apply, p, x)[1])(params, s)
+    kept[fused] = {x.shape for x in jax.tree.leaves(vjp)}
+  assert (5, 3, 27, 27) not in kept[True] and (5, 3, 27, 27) in kept[False]
+  assert ppo.default_config().mhsa_fused_grad and ppo.make_agent(toy_cfg()).actor.mhsa_fused_grad
+  assert not ppo.make_agent(toy_cfg(mhsa_fused_grad=False)).actor.mhsa_fused_grad
 
 
 def test_normalizer_matches_numpy():
@@ -259,6 +347,9 @@ def test_resume_treats_settings_added_later_as_their_default():
   run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "target_kl": 0.0}, {"target_kl": 0.0})
   with pytest.raises(run.ConfigMismatch, match="target_kl"):
     run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "target_kl": 0.02}, {"target_kl": 0.0})
+  # How the MHSA gradients are computed (not what they are) may change on resume.
+  run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "mhsa_fused_grad": False},
+                      {"mhsa_fused_grad": True})
 
 
 def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):

@@ -23,6 +23,75 @@ import jax.numpy as jnp
 from flax import struct
 
 
+def _logits(s: jax.Array, p1, p2, p3, p4) -> jax.Array:
+  """s [B, n], p* [h, n, n] -> logits [B, h, n(query i), n(key j)] of the factored form."""
+  si = s[:, None, :, None]                                            # [B, 1, n, 1]
+  sj = s[:, None, None, :]                                            # [B, 1, 1, n]
+  return si * (sj * p1 + p2) + (sj * p3 + p4)
+
+
+def factored_attention(s: jax.Array, p1, p2, p3, p4, a_v, b_v) -> Tuple[jax.Array, jax.Array]:
+  """The factored layer without c and the residual; differentiated by plain autodiff.
+
+  s [B, n], p1..p4 [h, n, n], a_v, b_v [h, n] -> (y [B, n], alpha [B, h, n, n]) with
+  y_i = sum_h sum_j alpha[h, i, j] (s_j a_v[h, j] + b_v[h, j]).
+  """
+  alpha = jax.nn.softmax(_logits(s, p1, p2, p3, p4), axis=-1)
+  vals = s[:, None, :] * a_v + b_v                                   # [B, h, n]
+  # A multiply-and-sum that XLA can fuse with the softmax, not a batched [n, n] x [n] matvec.
+  return jnp.sum(alpha * vals[:, :, None, :], axis=(1, 3)), alpha
+
+
+def _fused_fwd(s, p1, p2, p3, p4, a_v, b_v):
+  """y [B, n] as factored_attention's, and what the backward pass needs: the inputs and two
+  per-row statistics [B, h, n] (the logits' log-sum-exp, z = sum_j alpha vals); no [B, h, n, n]."""
+  logits = _logits(s, p1, p2, p3, p4)
+  m = jnp.max(logits, axis=-1, keepdims=True)
+  e = jnp.exp(logits - m)
+  l = jnp.sum(e, axis=-1, keepdims=True)
+  vals = s[:, None, :] * a_v + b_v                                   # [B, h, n]
+  z = jnp.sum(e * vals[:, :, None, :], axis=-1) / l[..., 0]          # [B, h, n]
+  lse = m[..., 0] + jnp.log(l[..., 0])                               # [B, h, n]
+  return jnp.sum(z, axis=1), (s, p1, p2, p3, p4, a_v, b_v, lse, z)
+
+
+def _fused_bwd(res, g):
+  """Cotangents of (s, p1..p4, a_v, b_v) from g = dL/dy [B, n], alpha recomputed elementwise.
+
+  With ga = g_i alpha[h, i, j]: dvals[h, j] = sum_i ga; the softmax's backward gives
+  dlogits = ga (vals_j - z_i) (as sum_j alpha vals = z); the logits' partial derivatives are
+  s_j p1 + p2 (by s_i), s_i p1 + p3 (by s_j) and s_i s_j, s_i, s_j, 1 (by p1..p4).
+  """
+  s, p1, p2, p3, p4, a_v, b_v, lse, z = res
+  si, sj = s[:, None, :, None], s[:, None, None, :]
+  alpha = jnp.exp(_logits(s, p1, p2, p3, p4) - lse[..., None])      # [B, h, n, n]
+  ga = alpha * g[:, None, :, None]
+  vals = s[:, None, :] * a_v + b_v                                   # [B, h, n]
+  dvals = jnp.sum(ga, axis=2)                                        # [B, h, n]
+  dl = ga * (vals[:, :, None, :] - z[..., None])                     # [B, h, n, n]
+  ds = (jnp.sum(dl * (sj * p1 + p2), axis=(1, 3)) + jnp.sum(dl * (si * p1 + p3), axis=(1, 2))
+        + jnp.sum(dvals * a_v, axis=1))
+  dls = dl * si
+  return (ds, jnp.sum(dls * sj, axis=0), jnp.sum(dls, axis=0), jnp.sum(dl * sj, axis=0),
+          jnp.sum(dl, axis=0), jnp.sum(dvals * s[:, None, :], axis=0), jnp.sum(dvals, axis=0))
+
+
+@jax.custom_vjp
+def fused_attention(s, p1, p2, p3, p4, a_v, b_v) -> jax.Array:
+  """factored_attention's y [B, n] with a hand-written backward pass (custom VJP).
+
+  Autodiff of the softmax keeps [B, h, n, n] float32 tensors (alpha and its products) between
+  the passes and makes more in its backward pass: the SGD phase is memory-bound on them. Here
+  the forward pass keeps only [B, n] and [B, h, n] arrays and the parameter tensors; the
+  backward recomputes alpha from them elementwise, inside the expressions of its cotangents, so
+  that XLA can fuse the [B, h, n, n] work into the reductions that consume it.
+  """
+  return _fused_fwd(s, p1, p2, p3, p4, a_v, b_v)[0]
+
+
+fused_attention.defvjp(_fused_fwd, _fused_bwd)
+
+
 class MHSA(nn.Module):
   """Multi-head self-attention over the feature dimensions of a state vector.
 
@@ -37,9 +106,15 @@ class MHSA(nn.Module):
   an H100 it made the SGD phase of an MHSA-CL-PPO update 2.9x faster (benchmarks/, issue 6). The
   parameters (names, shapes, initialisers) are those of the plain layer, which
   `tests/test_training.py` keeps as the reference it must match.
+
+  fused_grad: the per-sample part (logits -> softmax -> y) gets its gradients from
+  `fused_attention`'s hand-written VJP; False: plain autodiff of `factored_attention` (same
+  values; the reference the tests hold it to). Parameter-only products (P*, a, b, c) stay under
+  autodiff either way. The attention weights are computed only when `intermediates` is mutable.
   """
   num_heads: int = 3
   head_dim: int = 16
+  fused_grad: bool = True
 
   @nn.compact
   def __call__(self, s: jax.Array) -> jax.Array:
@@ -68,16 +143,12 @@ class MHSA(nn.Module):
     a_v = (g(eye * av[None]) - c)                                      # [h, n]
     b_v = (g(eye * bv[None]) - c)
     pair = lambda x, y: jnp.einsum("ihd,jhd->hij", x, y, precision=hi) / jnp.sqrt(d)
-    p1, p2, p3, p4 = pair(aq, ak), pair(aq, bk), pair(bq, ak), pair(bq, bk)
-    si = s[..., None, :, None]                                          # [..., 1, n, 1]
-    sj = s[..., None, None, :]                                          # [..., 1, 1, n]
-    logits = si * (sj * p1 + p2) + (sj * p3 + p4)                      # [..., h, n, n]
-    alpha = jax.nn.softmax(logits, axis=-1)
-    self.sow("intermediates", "attention", alpha)
-    vals = s[..., None, :] * a_v + b_v                                 # [..., h, n]
-    # A multiply-and-sum that XLA can fuse with the softmax, not a batched [n, n] x [n] matvec.
-    y = jnp.sum(alpha * vals[..., :, None, :], axis=(-3, -1)) + c
-    return s + y
+    args = (s.reshape(-1, n), pair(aq, ak), pair(aq, bk), pair(bq, ak), pair(bq, bk), a_v, b_v)
+    y = fused_attention(*args) if self.fused_grad else factored_attention(*args)[0]
+    if self.is_mutable_collection("intermediates"):   # analysis only: training never builds it
+      alpha = factored_attention(*args)[1]
+      self.sow("intermediates", "attention", alpha.reshape(s.shape[:-1] + alpha.shape[1:]))
+    return s + y.reshape(s.shape) + c
 
 
 class Actor(nn.Module):
@@ -89,10 +160,12 @@ class Actor(nn.Module):
   head_dim: int = 16
   init_std: float = 0.6
   min_std: float = 1e-3
+  mhsa_fused_grad: bool = True    # MHSA.fused_grad: its hand-written VJP (False: plain autodiff)
 
   @nn.compact
   def __call__(self, s: jax.Array) -> Tuple[jax.Array, jax.Array]:
-    x = MHSA(self.num_heads, self.head_dim, name="mhsa")(s) if self.use_mhsa else s
+    x = (MHSA(self.num_heads, self.head_dim, fused_grad=self.mhsa_fused_grad, name="mhsa")(s)
+         if self.use_mhsa else s)
     x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
     mean = jnp.tanh(nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(0.01),
                              name="mean")(x))

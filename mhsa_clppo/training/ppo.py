@@ -62,6 +62,10 @@ def default_config(algo: str = "mhsa-cl-ppo",
   c.hidden = 256
   c.num_heads = 3                 # h
   c.head_dim = 16
+  # The MHSA layer's gradients from its hand-written VJP (networks.fused_attention): the same
+  # numbers as plain autodiff, without keeping [B, 3, 27, 27] tensors for the backward pass.
+  # False = plain autodiff (the reference; benchmarks/steps_per_second.py --sgd-autodiff).
+  c.mhsa_fused_grad = True
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
   c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
@@ -143,7 +147,8 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
   base = env if env is not None else envs.load(cfg.env_name, config=cfg.env)
   episode_length = base.config.episode_length
   actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
-                         num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std)
+                         num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std,
+                         mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")

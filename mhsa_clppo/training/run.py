@@ -22,7 +22,9 @@ from mhsa_clppo import plotting
 from mhsa_clppo.training import acting, checkpoint, curriculum as cl, default_config, trainer_module
 
 # Config keys that may differ between a run and its resumption; all others must match.
-RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics")
+# mhsa_fused_grad changes how the gradients are computed, not what they are.
+RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
+                  "mhsa_fused_grad")
 
 
 class ConfigMismatch(Exception):
