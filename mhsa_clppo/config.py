@@ -43,6 +43,8 @@ def parse_sets(items: Optional[Iterable[str]], flag: str = "--set") -> dict:
 
 def _coerce(key: str, old: Any, value: Any) -> Any:
   """`value` in the type of the field it replaces (ints widen to floats), or ConfigError."""
+  if isinstance(old, bool) and isinstance(value, str) and value.lower() in ("true", "false"):
+    return value.lower() == "true"   # shell habit: --set mhsa_fused_grad=false
   if isinstance(old, bool) or isinstance(value, bool):
     if isinstance(old, bool) and isinstance(value, bool):
       return value

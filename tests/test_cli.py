@@ -34,6 +34,11 @@ def test_overrides_are_copies_and_type_checked():
     config_lib.apply_overrides(base, {"env.init": 3})
   with pytest.raises(config_lib.ConfigError, match="must be bool"):
     config_lib.apply_overrides(base, {"use_cl": 1})
+  # As typed in a shell: --set use_cl=false, any case; other words still fail.
+  assert config_lib.apply_overrides(base, config_lib.parse_sets(["use_cl=false"])).use_cl is False
+  assert config_lib.apply_overrides(base, {"use_cl": "TRUE"}).use_cl is True
+  with pytest.raises(config_lib.ConfigError, match="must be bool"):
+    config_lib.apply_overrides(base, {"use_cl": "no"})
 
 
 BAD = [
