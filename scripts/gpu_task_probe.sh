@@ -16,7 +16,9 @@
 #         (UnderactuatedHandCubeFlipEasy); default: these five. All keep yaw +-0.5 rad except easy.
 #   more: littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set entropy_coef=0.01),
 #         littleside-kl02ent01 (both), bench-kl02, bench-ent01: the update-size levers, named on
-#         the command line.
+#         the command line (session 6: the uncapped entropy bonus widened the policy without
+#         bound, 10.8 -> 230 nats); littleside-ent01cap, bench-ent01cap: the bonus with the std
+#         capped at 1 (--set max_std=1.0), bench-kl02-s1: the KL stop on a second seed.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
@@ -49,8 +51,12 @@ args_of() {
     littleside-kl02ent01) echo "$(args_of littleside-s0) --set target_kl=0.02 --set entropy_coef=0.01" ;;
     bench-kl02) echo "--seed 0 --set target_kl=0.02" ;;
     bench-ent01) echo "--seed 0 --set entropy_coef=0.01" ;;
+    bench-kl02-s1) echo "--seed 1 --set target_kl=0.02" ;;
+    littleside-ent01cap) echo "$(args_of littleside-ent01) --set max_std=1.0" ;;
+    bench-ent01cap) echo "$(args_of bench-ent01) --set max_std=1.0" ;;
     *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
-            "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01)" >&2; return 2 ;;
+            "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01 bench-kl02-s1" \
+            "littleside-ent01cap bench-ent01cap)" >&2; return 2 ;;
   esac
 }
 

@@ -59,6 +59,42 @@ def smooth(v: list, k: int = SMOOTH) -> list:
   return [sum(v[max(0, i - k + 1):i + 1]) / (i + 1 - max(0, i - k + 1)) for i in range(len(v))]
 
 
+LEVERS = ("kl02", "ent01")   # probe runs that change the update size (scripts/gpu_task_probe.sh)
+
+
+def lever_figure(curves: dict, path: pathlib.Path, plt) -> list:
+  """Success at the target and policy entropy of the update-size probe runs beside the runs at
+  the paper's settings on the same start region; markdown lines for the figure ([] if none)."""
+  runs = [k for k in curves if any(t in k for t in LEVERS)]
+  bases = {k.split("-")[1] + "-s0" for k in runs}
+  runs = [k for k in curves if k in {f"probe-{b}" for b in bases}] + runs
+  if not any(any(t in k for t in LEVERS) for k in runs):
+    return []
+  fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+  colour = {b.split("-")[0]: f"C{i}" for i, b in enumerate(sorted(bases))}   # one per region
+  for k in runs:
+    rows = curves[k]
+    x = [r["env_steps"] / 1e6 for r in rows]
+    lever = k.split("-")[-1]
+    style = dict(s0="--", kl02="-", ent01=":").get(lever, "-.")   # -. : both levers
+    kw = dict(color=colour[k.split("-")[1]], label=k)
+    axes[0].plot(x, smooth([100 * r["success_rate"] for r in rows]), style, **kw)
+    axes[1].plot(x, [r["entropy"] for r in rows], style, **kw)
+  axes[0].set_title(f"training success at the 0.7 target, % (running mean of {SMOOTH})", fontsize=10)
+  axes[1].set_title("policy entropy, nats (log scale; 12 x 0.9 at init)", fontsize=10)
+  axes[1].set_yscale("log")
+  for ax in axes:
+    ax.set_xlabel("env steps (millions)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+  return ["## The update-size probe (colour: start region; dashed: the paper's settings, solid: "
+          "target_kl 0.02, dotted: entropy_coef 0.01, dash-dot: both)", "",
+          f"![update-size levers]({path.name})", ""]
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--results", default=str(ROOT / "results" / "task"))
@@ -152,16 +188,18 @@ def main(argv=None) -> int:
     lines += [f"Means over the logged updates in each window of env steps (comparable across runs and "
               f"physics backends at the same budget; a run has no row for a window it did not reach):", "",
               "| run | window (M env steps) | updates | success at target | final criterion | "
-              "entropy | approx. KL |", "|---|---|---:|---:|---:|---:|---:|"]
+              "entropy | approx. KL | epochs run |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for algo, rows in curves.items():
       for lo, hi in WINDOWS:
         w = [r for r in rows if lo * 1e6 <= r["env_steps"] < hi * 1e6]
         if not w:
           continue
-        m = lambda k: sum(r.get(k, float("nan")) for r in w) / len(w)
+        m = lambda k, d=float("nan"): sum(r.get(k, d) for r in w) / len(w)
         lines.append(f"| {algo} | {lo:g}-{hi:g} | {len(w)} | {100 * m('success_rate'):.2f}% | "
-                     f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.2f} | {m('approx_kl'):.4f} |")
+                     f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.4g} | "
+                     f"{m('approx_kl'):.4g} | {m('epochs', 8.0):.1f} |")
     lines.append("")
+    lines += lever_figure(curves, pathlib.Path(args.plot).with_name("task_probe_levers.png"), plt)
   pathlib.Path(args.doc).write_text("\n".join(lines))
   print(f"wrote {args.doc}" + (f" and {args.plot}" if curves else ""))
   return 0

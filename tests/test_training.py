@@ -342,6 +342,22 @@ def test_target_kl_stops_the_remaining_epochs():
     ppo.make_agent(toy_cfg(target_kl=-1.0))
 
 
+def test_max_std_caps_what_an_entropy_bonus_would_widen():
+  obs = jax.random.normal(jax.random.PRNGKey(3), (64, 4))
+
+  def std_after(**kw):
+    """The actor's largest std after one update's SGD driven by a large entropy bonus."""
+    agent = ppo.make_agent(toy_cfg(num_epochs=4, lr_actor=5e-2, entropy_coef=10.0, **kw))
+    carry, data, key = _sgd_inputs(agent)
+    (actor_params, *_), _ = jax.jit(lambda c, d, k: ppo.sgd(agent, c, d, k))(carry, data, key)
+    return float(agent.actor.apply(actor_params, obs)[1].max())
+
+  assert std_after() > 0.8                     # uncapped, the bonus widens the Gaussian
+  assert std_after(max_std=0.8) <= 0.8 + 1e-6
+  with pytest.raises(ValueError, match="max_std"):
+    ppo.make_agent(toy_cfg(max_std=0.5))      # at or below init_std (0.6): not a cap
+
+
 def test_resume_treats_settings_added_later_as_their_default():
   saved = {"algo": "ppo", "num_envs": 8}            # saved before target_kl existed
   run.check_resumable(saved, {"algo": "ppo", "num_envs": 8, "target_kl": 0.0}, {"target_kl": 0.0})

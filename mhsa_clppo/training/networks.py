@@ -160,6 +160,9 @@ class Actor(nn.Module):
   head_dim: int = 16
   init_std: float = 0.6
   min_std: float = 1e-3
+  # > 0: std capped there. The env clips actions to [-1, 1], so without a cap an entropy bonus
+  # is maximised by an ever wider Gaussian at no cost in the env (session 6: std -> e^17).
+  max_std: float = 0.0
   mhsa_fused_grad: bool = True    # MHSA.fused_grad: its hand-written VJP (False: plain autodiff)
 
   @nn.compact
@@ -173,7 +176,8 @@ class Actor(nn.Module):
     bias0 = jnp.log(jnp.expm1(self.init_std - self.min_std))
     std = jax.nn.softplus(nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(0.01),
                                    bias_init=nn.initializers.constant(bias0), name="std")(x))
-    return mean, std + self.min_std
+    std = std + self.min_std
+    return mean, (jnp.minimum(std, self.max_std) if self.max_std > 0 else std)
 
 
 class Critic(nn.Module):

@@ -57,6 +57,10 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # > 0: stop an update's remaining epochs once an epoch's mean approx. KL exceeds it (as
   # Stable-Baselines3's target_kl, checked per epoch); 0 = off, the paper's K epochs always.
   c.target_kl = 0.0
+  # > 0: the policy's std is capped there (0 = off, the paper's plain Softplus head). Needed
+  # with entropy_coef > 0: actions are clipped to [-1, 1], so the bonus otherwise widens the
+  # Gaussian without bound (entropy 10.8 -> 230 nats within 40M steps at entropy_coef 0.01).
+  c.max_std = 0.0
   c.max_grad_norm = 0.5           # global-norm clipping (standard PPO practice; not in the paper)
   c.normalize_advantages = True
   c.hidden = 256
@@ -87,6 +91,9 @@ def validate(c: ml_collections.ConfigDict) -> None:
       raise ValueError(f"{k} must be positive, got {c[k]}")
   if float(c.get("target_kl", 0.0)) < 0:
     raise ValueError(f"target_kl must be >= 0 (0 = off), got {c.target_kl}")
+  max_std = float(c.get("max_std", 0.0))
+  if max_std < 0 or 0 < max_std <= float(c.init_std):
+    raise ValueError(f"max_std must be 0 (off) or above init_std ({c.init_std}), got {max_std}")
   n = c.num_envs * c.unroll_length
   if n % c.num_minibatches:
     raise ValueError(f"num_envs*unroll_length ({n}) must be divisible by num_minibatches "
@@ -148,6 +155,7 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
   episode_length = base.config.episode_length
   actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std,
+                         max_std=float(cfg.get("max_std", 0.0)),
                          mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
