@@ -356,6 +356,10 @@ def test_max_std_caps_what_an_entropy_bonus_would_widen():
   assert std_after(max_std=0.8) <= 0.8 + 1e-6
   with pytest.raises(ValueError, match="max_std"):
     ppo.make_agent(toy_cfg(max_std=0.5))      # at or below init_std (0.6): not a cap
+  # train() warns about the uncapped bonus, and only about that.
+  assert any("max_std" in w for w in run.config_warnings(toy_cfg(entropy_coef=0.01)))
+  assert not run.config_warnings(toy_cfg(entropy_coef=0.01, max_std=1.0))
+  assert not run.config_warnings(toy_cfg())
 
 
 def test_resume_treats_settings_added_later_as_their_default():

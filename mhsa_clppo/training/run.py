@@ -88,6 +88,15 @@ def format_line(row: Dict[str, Any], total_updates: int, final_target: float) ->
           f"{' | ' + fails if fails else ''}")
 
 
+def config_warnings(cfg: ml_collections.ConfigDict) -> List[str]:
+  """Settings that run but are known to train badly, one line each."""
+  out = []
+  if float(cfg.get("entropy_coef", 0.0)) > 0 and not float(cfg.get("max_std", 1.0)):
+    out.append("entropy_coef > 0 with an uncapped policy std: actions are clipped to [-1, 1], so "
+               "the bonus can widen the Gaussian without bound; consider --set max_std=1.0")
+  return out
+
+
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
           num_seeds: int = 1, log: Callable[[str], None] = print,
           plot: bool = True, should_stop: Callable[[], bool] = lambda: False) -> Dict[str, Any]:
@@ -160,6 +169,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
       f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
       f"{jax.devices()[0].device_kind}")
+  for w in config_warnings(cfg):
+    log(f"warning: {w}")
   rows: List[List[Dict[str, Any]]] = [[] for _ in dirs]
   if resume:
     for k, d in enumerate(dirs):
