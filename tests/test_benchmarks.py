@@ -302,3 +302,35 @@ def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
                     jax.tree.leaves((s_t.obs, s_t.pipeline_state, s_t.done))):
       assert (x == y).all()
   assert resets >= 8   # every env ended at least twice, so the swap was exercised
+
+
+mhsa_layer = _load("mhsa_layer")
+
+
+def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
+  out = tmp_path / "m.json"
+  assert mhsa_layer.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
+  rows = json.loads(out.read_text())["results"]
+  got = {(r["variant"], r["measure"]) for r in rows}
+  assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
+      (v, m) for v in ("mhsa_fused", "mhsa_autodiff") for m in ("core_fwd", "core_vjp")}
+  assert all(r["median_us"] > 0 and r["kernels"] >= 1 for r in rows)
+  assert mhsa_layer.main(["--batch", "0"]) == 2
+
+
+def test_mhsa_parameter_products_stay_few():
+  """The parameter-only products are batched (one call per projection, one einsum for P1..P4):
+  each separate product is a kernel of its own on a GPU, forward and backward."""
+  import collections
+  import jax
+  from mhsa_clppo.training import networks
+  actor = networks.Actor(action_size=12, use_mhsa=True)
+  obs = jax.numpy.zeros((4, 27))
+  params = actor.init(jax.random.PRNGKey(0), obs)
+  loss = lambda p: sum(x.sum() for x in actor.apply(p, obs))
+  dots = lambda f: collections.Counter(e.primitive.name for e in jax.make_jaxpr(f)(params).jaxpr.eqns)["dot_general"]
+  no_mhsa = networks.Actor(action_size=12, use_mhsa=False)
+  p0 = no_mhsa.init(jax.random.PRNGKey(0), obs)
+  mlp_dots = collections.Counter(e.primitive.name for e in jax.make_jaxpr(
+      jax.grad(lambda p: sum(x.sum() for x in no_mhsa.apply(p, obs))))(p0).jaxpr.eqns)["dot_general"]
+  assert dots(loss) <= 9 and dots(jax.grad(loss)) - mlp_dots <= 20, (dots(loss), dots(jax.grad(loss)), mlp_dots)

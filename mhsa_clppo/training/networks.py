@@ -129,21 +129,29 @@ class MHSA(nn.Module):
     # Zero init so the layer starts as the identity.
     to_state = nn.Dense(1, kernel_init=nn.initializers.zeros, name="to_state", precision=hi)
 
+    # Parameter-only products, each projection applied once to its inputs stacked: on a GPU
+    # every separate tiny product is a kernel launch in the forward pass and two more in the
+    # backward. Batched, the actor's gradient has 27 dot_generals instead of 62 (its MLP alone
+    # has 8): session 6 measured the MHSA SGD step at ~0.4 ms over PPO's per minibatch, far
+    # more than its [B, 3, 27, 27] arithmetic, which is what launch latency would explain.
     def token_affine(name):
       """(A, B) [n, h, d] of projection `name`: proj(e_i) = s_i A_i + B_i."""
-      f = dense(name)
-      return f(w) - f(jnp.zeros_like(w)), f(b)
+      r = dense(name)(jnp.stack([w, b, jnp.zeros_like(w)]))           # [3, n, h, d]
+      return r[0] - r[2], r[1]
 
     aq, bq = token_affine("query")
     ak, bk = token_affine("key")
     av, bv = token_affine("value")
-    g = lambda z: to_state(out(z))[..., 0]                             # [..., h, d] -> [...]
-    c = g(jnp.zeros((h, d)))
     eye = jnp.eye(h)[:, None, :, None]                                 # head mask [h, 1, h, 1]
-    a_v = (g(eye * av[None]) - c)                                      # [h, n]
-    b_v = (g(eye * bv[None]) - c)
-    pair = lambda x, y: jnp.einsum("ihd,jhd->hij", x, y, precision=hi) / jnp.sqrt(d)
-    args = (s.reshape(-1, n), pair(aq, ak), pair(aq, bk), pair(bq, ak), pair(bq, bk), a_v, b_v)
+    z = jnp.concatenate([jnp.zeros((1, h, d)), (eye * av[None]).reshape(-1, h, d),
+                         (eye * bv[None]).reshape(-1, h, d)])          # [1 + 2 h n, h, d]
+    gz = to_state(out(z))[..., 0]                                      # [1 + 2 h n]
+    c = gz[0]
+    a_v = gz[1:1 + h * n].reshape(h, n) - c                            # [h, n]
+    b_v = gz[1 + h * n:].reshape(h, n) - c
+    pairs = jnp.einsum("xihd,yjhd->xyhij", jnp.stack([aq, bq]), jnp.stack([ak, bk]),
+                       precision=hi) / jnp.sqrt(d)                     # [2, 2, h, n, n]
+    args = (s.reshape(-1, n), pairs[0, 0], pairs[0, 1], pairs[1, 0], pairs[1, 1], a_v, b_v)
     y = fused_attention(*args) if self.fused_grad else factored_attention(*args)[0]
     if self.is_mutable_collection("intermediates"):   # analysis only: training never builds it
       alpha = factored_attention(*args)[1]

@@ -1,0 +1,152 @@
+#!/usr/bin/env python
+"""Where the MHSA actor's SGD time goes: the actor's pieces timed alone on one minibatch.
+
+On an H100 (session 6) one SGD step of MHSA-CL-PPO on a minibatch of 8,192 samples took about
+0.6 ms against 0.19 ms for PPO's actor without attention, and the hand-written backward pass
+(`mhsa_fused_grad`) cut only 6% of it. This script splits that time so the next optimisation
+is aimed, not guessed. Per variant (the actor without attention = PPO's; MHSA with the fused
+VJP; MHSA under plain autodiff) it times, on random inputs of --batch samples:
+
+  actor_fwd   the actor's forward pass (mean, std)                      [B, 27] -> [B, 12] x 2
+  actor_grad  value_and_grad of a PPO-like actor loss w.r.t. all actor params (one SGD step's
+              actor work, without Adam)
+  core_fwd    the per-sample attention core alone (s, P1..P4, a, b -> y)  [B, 27] -> [B, 27]
+  core_vjp    its forward + backward w.r.t. every input (MHSA variants only)
+
+Each is jit-compiled ahead of time, run once, then timed --repeats times; the row gives the
+median in microseconds, nanoseconds per sample, and the number of kernels (fusions and custom
+calls) in the compiled program: many small kernels over [B, 3, 27, 27] are the suspect.
+
+Examples:
+  python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
+  python benchmarks/mhsa_layer.py --batch 512 --repeats 5 --out /tmp/mhsa_layer.json   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import re
+import statistics
+import sys
+import time
+from typing import Any, Callable, Dict, List
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+  sys.path.insert(0, str(REPO))
+
+VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff")
+
+
+def kernel_count(compiled) -> int:
+  """Fusions and custom calls in the optimised HLO's entry computation (a proxy for launches)."""
+  text = compiled.as_text()
+  entry = text[text.find("ENTRY"):]
+  return len(re.findall(r"=\s*\S+\s+(?:fusion|custom-call)\(", entry))
+
+
+def _time(fn: Callable, args: tuple, repeats: int) -> Dict[str, Any]:
+  import jax  # pylint: disable=import-outside-toplevel
+  compiled = jax.jit(fn).lower(*args).compile()
+  jax.block_until_ready(compiled(*args))
+  times = []
+  for _ in range(repeats):
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    times.append(time.perf_counter() - t)
+  return {"median_us": 1e6 * statistics.median(times), "kernels": kernel_count(compiled)}
+
+
+def measure(variant: str, batch: int, repeats: int, seed: int = 0) -> List[Dict[str, Any]]:
+  """Rows for one variant: actor_fwd, actor_grad and (MHSA variants) core_fwd, core_vjp."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import losses, networks  # pylint: disable=import-outside-toplevel
+
+  k = jax.random.split(jax.random.PRNGKey(seed), 6)
+  n, a = 27, 12
+  actor = networks.Actor(action_size=a, use_mhsa=variant != "mlp",
+                         mhsa_fused_grad=variant == "mhsa_fused")
+  obs = jax.random.normal(k[0], (batch, n))
+  params = actor.init(k[1], obs[:1])
+  # Random, non-zero parameters: the zero-initialised to_state would make the layer trivial.
+  leaves, tree = jax.tree.flatten(params)
+  params = jax.tree.unflatten(tree, [0.1 * jax.random.normal(kk, x.shape) for kk, x in
+                                     zip(jax.random.split(k[2], len(leaves)), leaves)])
+  action = jax.random.normal(k[3], (batch, a))
+  old_logp = jax.random.normal(k[4], (batch,))
+  adv = jax.random.normal(k[5], (batch,))
+
+  def loss(p, o):
+    mean, std = actor.apply(p, o)
+    logp = networks.gaussian_log_prob(action, mean, std)
+    return losses.ppo_policy_loss(logp, old_logp, adv, 0.15)[0]
+
+  work = {"actor_fwd": (lambda p, o: actor.apply(p, o), (params, obs)),
+          "actor_grad": (jax.value_and_grad(loss), (params, obs))}
+  if variant != "mlp":
+    h = 3
+    core = networks.fused_attention if variant == "mhsa_fused" else (
+        lambda *x: networks.factored_attention(*x)[0])
+    kc = jax.random.split(k[2], 6)
+    pn = [jax.random.normal(kc[i], (h, n, n)) for i in range(4)]
+    av, bv = (jax.random.normal(kc[4], (h, n)), jax.random.normal(kc[5], (h, n)))
+    core_args = (obs, *pn, av, bv)
+
+    def core_vjp(*x):
+      y, pull = jax.vjp(core, *x)
+      return pull(jnp.ones_like(y))
+
+    work["core_fwd"] = (core, core_args)
+    work["core_vjp"] = (core_vjp, core_args)
+  rows = []
+  for name, (fn, args) in work.items():
+    r = _time(fn, args, repeats)
+    rows.append({"variant": variant, "measure": name, "batch": batch, **r,
+                 "ns_per_sample": 1e3 * r["median_us"] / batch})
+  return rows
+
+
+def table(rows: List[Dict[str, Any]]) -> str:
+  out = ["| variant | measure | batch | median us | ns / sample | kernels |",
+         "|---|---|---:|---:|---:|---:|"]
+  out += [f"| {r['variant']} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
+          f"{r['ns_per_sample']:.2f} | {r['kernels']} |" for r in rows]
+  return "\n".join(out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                              epilog=__doc__[__doc__.find("Examples:"):],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--batch", type=int, default=8192,
+                 help="samples per minibatch (default 8,192: 4,096 envs x 32 steps / 16)")
+  p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (median)")
+  p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+  p.add_argument("--out", help="write {meta, results} to this JSON file")
+  return p
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(argv)
+  if args.batch <= 0 or args.repeats <= 0:
+    print("error: --batch and --repeats must be positive", file=sys.stderr)
+    return 2
+  import jax  # pylint: disable=import-outside-toplevel
+  meta = {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
+          "jax": jax.__version__, "argv": sys.argv[1:] if argv is None else list(argv)}
+  rows = []
+  for v in args.variants:
+    for r in measure(v, args.batch, args.repeats):
+      print(json.dumps(r), flush=True)
+      rows.append(r)
+  print(f"\nDevice: {meta['device']} ({meta['backend']}), jax {meta['jax']}\n\n{table(rows)}")
+  if args.out:
+    pathlib.Path(args.out).write_text(json.dumps({"meta": meta, "results": rows}, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
