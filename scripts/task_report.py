@@ -196,8 +196,8 @@ def main(argv=None) -> int:
           continue
         m = lambda k, d=float("nan"): sum(r.get(k, d) for r in w) / len(w)
         lines.append(f"| {algo} | {lo:g}-{hi:g} | {len(w)} | {100 * m('success_rate'):.2f}% | "
-                     f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.4g} | "
-                     f"{m('approx_kl'):.4g} | {m('epochs', 8.0):.1f} |")
+                     f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.2f} | "
+                     f"{m('approx_kl'):.4f} | {m('epochs', 8.0):.1f} |")
     lines.append("")
     lines += lever_figure(curves, pathlib.Path(args.plot).with_name("task_probe_levers.png"), plt)
   pathlib.Path(args.doc).write_text("\n".join(lines))

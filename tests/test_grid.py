@@ -103,7 +103,13 @@ def test_task_report_comes_from_the_result_files(tmp_path):
            "steps_per_second": 1.0} for k in (1, 3)]
   (res / "metrics_probe-x.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
   assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
-  assert "| probe-x | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 |" in doc.read_text()
+  assert "| probe-x | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 | 8.0 |" in doc.read_text()
+  # An update-size lever run gets the lever figure beside its run at the paper's settings.
+  (res / "metrics_probe-x-s0.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
+  (res / "metrics_probe-x-kl02.jsonl").write_text("\n".join(_json.dumps(dict(r, epochs=2.0)) for r in rows))
+  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  assert "| probe-x-kl02 | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 | 2.0 |" in doc.read_text()
+  assert "task_probe_levers.png" in doc.read_text() and (tmp_path / "task_probe_levers.png").stat().st_size > 1000
   assert "| x in [15, 17.5) mm | 2 | 2 | 100.0% |" in text and "| y in [-15, -5) mm | 1 | 0 | 0.0% |" in text
   assert mod.main(["--results", str(tmp_path / "nope")]) == 2
 
