@@ -66,10 +66,10 @@ def lever_figure(curves: dict, path: pathlib.Path, plt) -> list:
   """Success at the target and policy entropy of the update-size probe runs beside the runs at
   the paper's settings on the same start region; markdown lines for the figure ([] if none)."""
   runs = [k for k in curves if any(t in k for t in LEVERS)]
+  if not runs:
+    return []
   bases = {k.split("-")[1] + "-s0" for k in runs}
   runs = [k for k in curves if k in {f"probe-{b}" for b in bases}] + runs
-  if not any(any(t in k for t in LEVERS) for k in runs):
-    return []
   fig, axes = plt.subplots(1, 2, figsize=(12, 4))
   colour = {b.split("-")[0]: f"C{i}" for i, b in enumerate(sorted(bases))}   # one per region
   for k in runs:
@@ -194,6 +194,7 @@ def main(argv=None) -> int:
         w = [r for r in rows if lo * 1e6 <= r["env_steps"] < hi * 1e6]
         if not w:
           continue
+        # Runs logged before the epochs metric existed ran all of the paper's K = 8 epochs.
         m = lambda k, d=float("nan"): sum(r.get(k, d) for r in w) / len(w)
         lines.append(f"| {algo} | {lo:g}-{hi:g} | {len(w)} | {100 * m('success_rate'):.2f}% | "
                      f"{100 * m('final_success_rate'):.3f}% | {m('entropy'):.2f} | "

@@ -324,13 +324,14 @@ def test_mhsa_parameter_products_stay_few():
   import collections
   import jax
   from mhsa_clppo.training import networks
-  actor = networks.Actor(action_size=12, use_mhsa=True)
   obs = jax.numpy.zeros((4, 27))
-  params = actor.init(jax.random.PRNGKey(0), obs)
-  loss = lambda p: sum(x.sum() for x in actor.apply(p, obs))
-  dots = lambda f: collections.Counter(e.primitive.name for e in jax.make_jaxpr(f)(params).jaxpr.eqns)["dot_general"]
-  no_mhsa = networks.Actor(action_size=12, use_mhsa=False)
-  p0 = no_mhsa.init(jax.random.PRNGKey(0), obs)
-  mlp_dots = collections.Counter(e.primitive.name for e in jax.make_jaxpr(
-      jax.grad(lambda p: sum(x.sum() for x in no_mhsa.apply(p, obs))))(p0).jaxpr.eqns)["dot_general"]
-  assert dots(loss) <= 9 and dots(jax.grad(loss)) - mlp_dots <= 20, (dots(loss), dots(jax.grad(loss)), mlp_dots)
+
+  def dots(use_mhsa, grad):
+    actor = networks.Actor(action_size=12, use_mhsa=use_mhsa)
+    loss = lambda p: sum(x.sum() for x in actor.apply(p, obs))
+    f = jax.grad(loss) if grad else loss
+    eqns = jax.make_jaxpr(f)(actor.init(jax.random.PRNGKey(0), obs)).jaxpr.eqns
+    return collections.Counter(e.primitive.name for e in eqns)["dot_general"]
+
+  fwd, grad, mlp_grad = dots(True, False), dots(True, True), dots(False, True)
+  assert fwd <= 9 and grad - mlp_grad <= 20, (fwd, grad, mlp_grad)

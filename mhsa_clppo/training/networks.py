@@ -169,7 +169,7 @@ class Actor(nn.Module):
   init_std: float = 0.6
   min_std: float = 1e-3
   # > 0: std capped there. The env clips actions to [-1, 1], so without a cap an entropy bonus
-  # is maximised by an ever wider Gaussian at no cost in the env (session 6: std -> e^17).
+  # is maximised by an ever wider Gaussian at no cost in the env (session 6: std -> about e^18).
   max_std: float = 0.0
   mhsa_fused_grad: bool = True    # MHSA.fused_grad: its hand-written VJP (False: plain autodiff)
 

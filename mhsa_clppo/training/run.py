@@ -91,7 +91,7 @@ def format_line(row: Dict[str, Any], total_updates: int, final_target: float) ->
 def config_warnings(cfg: ml_collections.ConfigDict) -> List[str]:
   """Settings that run but are known to train badly, one line each."""
   out = []
-  if float(cfg.get("entropy_coef", 0.0)) > 0 and not float(cfg.get("max_std", 1.0)):
+  if float(cfg.get("entropy_coef", 0.0)) > 0 and not float(cfg.get("max_std", 0.0)):
     out.append("entropy_coef > 0 with an uncapped policy std: actions are clipped to [-1, 1], so "
                "the bonus can widen the Gaussian without bound; consider --set max_std=1.0")
   return out
