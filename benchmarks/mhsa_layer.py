@@ -14,8 +14,9 @@ VJP; MHSA under plain autodiff) it times, on random inputs of --batch samples:
   core_vjp    its forward + backward w.r.t. every input (MHSA variants only)
 
 Each is jit-compiled ahead of time, run once, then timed --repeats times; the row gives the
-median in microseconds, nanoseconds per sample, and the number of kernels (fusions and custom
-calls) in the compiled program: many small kernels over [B, 3, 27, 27] are the suspect.
+median in microseconds, nanoseconds per sample, the number of kernels (fusions and custom
+calls) in the compiled program and of matrix products (dot_general) in its jaxpr: many small
+kernels, not the [B, 3, 27, 27] arithmetic, are the suspect.
 
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
@@ -56,7 +57,9 @@ def _time(fn: Callable, args: tuple, repeats: int) -> Dict[str, Any]:
     t = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     times.append(time.perf_counter() - t)
-  return {"median_us": 1e6 * statistics.median(times), "kernels": kernel_count(compiled)}
+  eqns = jax.make_jaxpr(fn)(*args).jaxpr.eqns   # top level: a custom VJP's insides not counted
+  return {"median_us": 1e6 * statistics.median(times), "kernels": kernel_count(compiled),
+          "dot_generals": sum(e.primitive.name == "dot_general" for e in eqns)}
 
 
 def measure(variant: str, batch: int, repeats: int, seed: int = 0) -> List[Dict[str, Any]]:
@@ -110,10 +113,10 @@ def measure(variant: str, batch: int, repeats: int, seed: int = 0) -> List[Dict[
 
 
 def table(rows: List[Dict[str, Any]]) -> str:
-  out = ["| variant | measure | batch | median us | ns / sample | kernels |",
-         "|---|---|---:|---:|---:|---:|"]
+  out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals |",
+         "|---|---|---:|---:|---:|---:|---:|"]
   out += [f"| {r['variant']} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
-          f"{r['ns_per_sample']:.2f} | {r['kernels']} |" for r in rows]
+          f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} |" for r in rows]
   return "\n".join(out)
 
 

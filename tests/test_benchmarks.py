@@ -315,6 +315,7 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
       (v, m) for v in ("mhsa_fused", "mhsa_autodiff") for m in ("core_fwd", "core_vjp")}
   assert all(r["median_us"] > 0 and r["kernels"] >= 1 for r in rows)
+  assert all(r["dot_generals"] >= 1 for r in rows if r["measure"].startswith("actor"))
   assert mhsa_layer.main(["--batch", "0"]) == 2
 
 

@@ -132,7 +132,7 @@ class MHSA(nn.Module):
     # Parameter-only products, each projection applied once to its inputs stacked: on a GPU
     # every separate tiny product is a kernel launch in the forward pass and two more in the
     # backward. Batched, the actor's gradient has 27 dot_generals instead of 62 (its MLP alone
-    # has 8): session 6 measured the MHSA SGD step at ~0.4 ms over PPO's per minibatch, far
+    # has 8; `benchmarks/mhsa_layer.py` counts them): session 6 measured the MHSA SGD step at ~0.4 ms over PPO's per minibatch, far
     # more than its [B, 3, 27, 27] arithmetic, which is what launch latency would explain.
     def token_affine(name):
       """(A, B) [n, h, d] of projection `name`: proj(e_i) = s_i A_i + B_i."""
