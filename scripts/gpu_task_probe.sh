@@ -54,9 +54,13 @@ args_of() {
     bench-kl02-s1) echo "--seed 1 --set target_kl=0.02" ;;
     littleside-ent01cap) echo "$(args_of littleside-ent01) --set max_std=1.0" ;;
     bench-ent01cap) echo "$(args_of bench-ent01) --set max_std=1.0" ;;
+    # The cube on the proximal finger links (centre x 36-50 mm, beyond the knuckle axes), any
+    # heading: near yaw 0 curling tips it E-up (session 7: a constant curl and random actions
+    # flip 98-100% at yaw +-0.5); sideways it must be rolled by the fingers under one side.
+    fingers-yawpi) echo "--seed 0 --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
     *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
             "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01 bench-kl02-s1" \
-            "littleside-ent01cap bench-ent01cap)" >&2; return 2 ;;
+            "littleside-ent01cap bench-ent01cap fingers-yawpi)" >&2; return 2 ;;
   esac
 }
 

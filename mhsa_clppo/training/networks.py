@@ -42,17 +42,32 @@ def factored_attention(s: jax.Array, p1, p2, p3, p4, a_v, b_v) -> Tuple[jax.Arra
   return jnp.sum(alpha * vals[:, :, None, :], axis=(1, 3)), alpha
 
 
+def _logits_t(st: jax.Array, p1, p2, p3, p4) -> jax.Array:
+  """st [n, B] (batch minor), p* [h, n, n] -> logits [h, n(query i), n(key j), B]."""
+  si, sj = st[None, :, None, :], st[None, None, :, :]
+  col = lambda p: p[..., None]
+  return si * (sj * col(p1) + col(p2)) + (sj * col(p3) + col(p4))
+
+
+# The per-sample core below works on the batch-minor layout [h, n, n, B]: every reduction over
+# i or j then runs along a non-minor axis with the batch in the lanes (each thread owns samples
+# and loops over 27 numbers), and the sums over the batch for the parameter cotangents are long
+# row reductions. In the [B, h, n, n] layout the softmax's reductions run over a minor axis of
+# 27, which the GPU does poorly: there the core took ~0.45 ms forward and ~1 ms forward +
+# backward on 8,192 samples of an H100 (`benchmarks/mhsa_layer.py`, session 7), far above its
+# arithmetic.
 def _fused_fwd(s, p1, p2, p3, p4, a_v, b_v):
   """y [B, n] as factored_attention's, and what the backward pass needs: the inputs and two
-  per-row statistics [B, h, n] (the logits' log-sum-exp, z = sum_j alpha vals); no [B, h, n, n]."""
-  logits = _logits(s, p1, p2, p3, p4)
-  m = jnp.max(logits, axis=-1, keepdims=True)
-  e = jnp.exp(logits - m)
-  l = jnp.sum(e, axis=-1, keepdims=True)
-  vals = s[:, None, :] * a_v + b_v                                   # [B, h, n]
-  z = jnp.sum(e * vals[:, :, None, :], axis=-1) / l[..., 0]          # [B, h, n]
-  lse = m[..., 0] + jnp.log(l[..., 0])                               # [B, h, n]
-  return jnp.sum(z, axis=1), (s, p1, p2, p3, p4, a_v, b_v, lse, z)
+  per-row statistics [h, n, B] (the logits' log-sum-exp, z = sum_j alpha vals); no [B, h, n, n]."""
+  st = s.T                                                           # [n, B]
+  logits = _logits_t(st, p1, p2, p3, p4)                             # [h, i, j, B]
+  m = jnp.max(logits, axis=2)                                        # [h, i, B]
+  e = jnp.exp(logits - m[:, :, None])
+  l = jnp.sum(e, axis=2)
+  vals = st[None] * a_v[..., None] + b_v[..., None]                  # [h, j, B]
+  z = jnp.sum(e * vals[:, None], axis=2) / l                         # [h, i, B]
+  lse = m + jnp.log(l)
+  return jnp.sum(z, axis=0).T, (st, p1, p2, p3, p4, a_v, b_v, lse, z)
 
 
 def _fused_bwd(res, g):
@@ -62,18 +77,19 @@ def _fused_bwd(res, g):
   dlogits = ga (vals_j - z_i) (as sum_j alpha vals = z); the logits' partial derivatives are
   s_j p1 + p2 (by s_i), s_i p1 + p3 (by s_j) and s_i s_j, s_i, s_j, 1 (by p1..p4).
   """
-  s, p1, p2, p3, p4, a_v, b_v, lse, z = res
-  si, sj = s[:, None, :, None], s[:, None, None, :]
-  alpha = jnp.exp(_logits(s, p1, p2, p3, p4) - lse[..., None])      # [B, h, n, n]
-  ga = alpha * g[:, None, :, None]
-  vals = s[:, None, :] * a_v + b_v                                   # [B, h, n]
-  dvals = jnp.sum(ga, axis=2)                                        # [B, h, n]
-  dl = ga * (vals[:, :, None, :] - z[..., None])                     # [B, h, n, n]
-  ds = (jnp.sum(dl * (sj * p1 + p2), axis=(1, 3)) + jnp.sum(dl * (si * p1 + p3), axis=(1, 2))
-        + jnp.sum(dvals * a_v, axis=1))
+  st, p1, p2, p3, p4, a_v, b_v, lse, z = res
+  si, sj = st[None, :, None, :], st[None, None, :, :]
+  col = lambda p: p[..., None]
+  alpha = jnp.exp(_logits_t(st, p1, p2, p3, p4) - lse[:, :, None])  # [h, i, j, B]
+  ga = alpha * g.T[None, :, None, :]
+  vals = st[None] * col(a_v) + col(b_v)                              # [h, j, B]
+  dvals = jnp.sum(ga, axis=1)                                        # [h, j, B]
+  dl = ga * (vals[:, None] - z[:, :, None])                          # [h, i, j, B]
+  ds = (jnp.sum(dl * (sj * col(p1) + col(p2)), axis=(0, 2)) + jnp.sum(dl * (si * col(p1) + col(p3)), axis=(0, 1))
+        + jnp.sum(dvals * col(a_v), axis=0))                         # [n, B]
   dls = dl * si
-  return (ds, jnp.sum(dls * sj, axis=0), jnp.sum(dls, axis=0), jnp.sum(dl * sj, axis=0),
-          jnp.sum(dl, axis=0), jnp.sum(dvals * s[:, None, :], axis=0), jnp.sum(dvals, axis=0))
+  return (ds.T, jnp.sum(dls * sj, axis=-1), jnp.sum(dls, axis=-1), jnp.sum(dl * sj, axis=-1),
+          jnp.sum(dl, axis=-1), jnp.sum(dvals * st[None], axis=-1), jnp.sum(dvals, axis=-1))
 
 
 @jax.custom_vjp
@@ -82,9 +98,9 @@ def fused_attention(s, p1, p2, p3, p4, a_v, b_v) -> jax.Array:
 
   Autodiff of the softmax keeps [B, h, n, n] float32 tensors (alpha and its products) between
   the passes and makes more in its backward pass: the SGD phase is memory-bound on them. Here
-  the forward pass keeps only [B, n] and [B, h, n] arrays and the parameter tensors; the
+  the forward pass keeps only [n, B] and [h, n, B] arrays and the parameter tensors; the
   backward recomputes alpha from them elementwise, inside the expressions of its cotangents, so
-  that XLA can fuse the [B, h, n, n] work into the reductions that consume it.
+  that XLA can fuse the [h, n, n, B] work into the reductions that consume it.
   """
   return _fused_fwd(s, p1, p2, p3, p4, a_v, b_v)[0]
 
