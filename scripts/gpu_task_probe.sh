@@ -18,7 +18,9 @@
 #         littleside-kl02ent01 (both), bench-kl02, bench-ent01: the update-size levers, named on
 #         the command line (session 6: the uncapped entropy bonus widened the policy without
 #         bound, 10.8 -> 230 nats); littleside-ent01cap, bench-ent01cap: the bonus with the std
-#         capped at 1 (--set max_std=1.0), bench-kl02-s1: the KL stop on a second seed.
+#         capped at 1 (--set max_std=1.0), bench-kl02-s1: the KL stop on a second seed;
+#         fingers-yawpi (the cube on the proximal finger links, any heading), fingers-yawband
+#         (the same with |yaw| >= 0.8 rad, where a curl alone does not turn face E up).
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
@@ -58,9 +60,11 @@ args_of() {
     # heading: near yaw 0 curling tips it E-up (session 7: a constant curl and random actions
     # flip 98-100% at yaw +-0.5); sideways it must be rolled by the fingers under one side.
     fingers-yawpi) echo "--seed 0 --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
+    # The same without the headings a curl solves (|yaw| >= 0.8 rad: yaw 0.8 to 2 pi - 0.8).
+    fingers-yawband) echo "$(args_of fingers-yawpi) --env-set init.cube_yaw=3.14159 --env-set init.cube_yaw_noise=2.34159" ;;
     *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
             "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01 bench-kl02-s1" \
-            "littleside-ent01cap bench-ent01cap fingers-yawpi)" >&2; return 2 ;;
+            "littleside-ent01cap bench-ent01cap fingers-yawpi fingers-yawband)" >&2; return 2 ;;
   esac
 }
 

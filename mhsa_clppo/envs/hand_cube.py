@@ -128,6 +128,7 @@ def legacy_config() -> ml_collections.ConfigDict:
   # the fingers (they slide the cube back instead), so they would make the task unfair.
   c.init.cube_xy_noise = (0.004, 0.003)
   c.init.cube_yaw_noise = 0.25            # uniform +- rad about z (face A stays up)
+  c.init.cube_yaw = 0.0                   # centre of the yaw range, rad (face E along +x at 0)
   c.init.finger_noise = 0.05              # uniform [0, x] rad on each actuated joint
   c.drop = ml_collections.ConfigDict()
   c.drop.min_z = -0.01      # cube centre below palm plane - half edge: fell off the palm
@@ -441,13 +442,13 @@ class HandCubeFlip(Env):
     """(qpos [nq], ctrl [12]) of a start from NUM_START_UNIFORMS uniforms u in [0, 1).
 
     Cube face A up at config.init.cube_pos +- cube_xy_noise (its height follows the cube's
-    edge), yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their coupled joints
-    following, at rest (ctrl = q, 0).
+    edge), yaw cube_yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their
+    coupled joints following, at rest (ctrl = q, 0).
     """
     c = self._config.init
     sym = 2.0 * u - 1.0
     xy = xp.asarray(c.cube_pos[:2]) + sym[:2] * xp.asarray(c.cube_xy_noise)
-    yaw = sym[2] * c.cube_yaw_noise
+    yaw = c.get("cube_yaw", 0.0) + sym[2] * c.cube_yaw_noise   # .get: configs saved before it
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
     zero = 0.0 * yaw
     # 0.3 mm above the resting height so that the first contact is gentle, not penetrating.
