@@ -41,8 +41,17 @@ def parse_sets(items: Optional[Iterable[str]], flag: str = "--set") -> dict:
   return out
 
 
+# Tuple fields whose length is free (a list of values, not a vector): any count of numbers.
+VARIABLE_LENGTH = ("cube_y_slots",)
+
+
 def _coerce(key: str, old: Any, value: Any) -> Any:
   """`value` in the type of the field it replaces (ints widen to floats), or ConfigError."""
+  if key.split(".")[-1] in VARIABLE_LENGTH and isinstance(old, (tuple, list)):
+    vals = tuple(value) if isinstance(value, (tuple, list)) else (value,)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+      raise ConfigError(f"{key} takes numbers, got {value!r}")
+    return tuple(float(v) for v in vals)
   if isinstance(old, bool) and isinstance(value, str) and value.lower() in ("true", "false"):
     return value.lower() == "true"   # shell habit: --set mhsa_fused_grad=false
   if isinstance(old, bool) or isinstance(value, bool):

@@ -53,7 +53,7 @@ media.setup_gl()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import episodes as runners, utils  # noqa: E402
+from mhsa_clppo import config as config_lib, episodes as runners, utils  # noqa: E402
 from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
 from mhsa_clppo.training import checkpoint, loading  # noqa: E402
 from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)
@@ -301,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                       "TF32 on GPUs, which shifts MJX's physics and the success rate)")
   p.add_argument("--attention", default=None, metavar="OUT.png",
                  help="mean MHSA attention over the evaluated states (MHSA policies only)")
+  p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="evaluate in an env whose config differs from the checkpoint's by a dotted "
+                      "key, as in train.py, e.g. --env-set init.cube_yaw_noise=0.25 (repeatable)")
   return p
 
 
@@ -328,7 +331,11 @@ def main(argv=None) -> int:
       print(f"note: --backend mujoco steps plain MuJoCo in a Python loop; running "
             f"{DEFAULT_EPISODES['mujoco']} episodes (pass --episodes for more)", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    res = evaluate(args.checkpoint, episodes=args.episodes, seed=args.seed,
+    target = args.checkpoint
+    if args.env_set:
+      target = loading.with_env(load(args.checkpoint),
+                                config_lib.parse_sets(args.env_set, "--env-set"))
+    res = evaluate(target, episodes=args.episodes, seed=args.seed,
                    deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
                    video=args.video, video_episodes=args.video_episodes,
                    video_size=tuple(args.video_size), thumbnail=args.thumbnail,

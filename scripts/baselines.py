@@ -125,7 +125,7 @@ def main(argv=None) -> int:
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import envs, utils  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.config import ConfigError, parse_sets  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.evaluate import start_region, wilson_interval  # pylint: disable=import-outside-toplevel
   utils.enable_compile_cache()
   try:
     env = envs.load(args.env, config_overrides=parse_sets(args.env_set, "--env-set"))
@@ -163,7 +163,8 @@ def main(argv=None) -> int:
     k, n = int(ok.sum()), int(ok.size)
     return dict(name=name, successes=k, starts=n, success_rate=k / n, ci95=wilson_interval(k, n),
                 **(extra or {}))
-  res = {"env": args.env, "env_set": list(args.env_set), "physics": env.impl,
+  res = {"env": args.env, "env_set": list(args.env_set), "start": start_region(env),
+         "physics": env.impl,
          "device": jax.devices()[0].device_kind,
          "seed": args.seed, "starts": args.starts, "episode_length": length,
          "searched": int(len(cands)), "structured": int(len(cands) - extra),

@@ -20,13 +20,20 @@ sys.path.insert(0, str(ROOT))
 
 
 def start_text(e) -> str:
-  """'x 12.5-17.5 mm, y +-15 mm, yaw +-0.5' from an evaluation's start region (or its env name)."""
+  """'x 12.5-17.5 mm, y -15..+15 mm, yaw +-0.5' from a result's start region (or its env name)."""
   st = e.get("start")
   if not st:
     return e.get("env", "n/a")
   (x, y, _), (dx, dy) = st["cube_pos"], st["cube_xy_noise"]
-  return (f"x {1e3 * (x - dx):g}-{1e3 * (x + dx):g} mm, y {1e3 * (y - dy):+g}..{1e3 * (y + dy):+g} mm, "
-          f"yaw +-{st['cube_yaw_noise']:g}")
+  slots = st.get("cube_y_slots") or []
+  ys = (f"y {'/'.join(f'{1e3 * s:+g}' for s in slots)} +-{1e3 * dy:g} mm" if slots else
+        f"y {1e3 * (y - dy):+g}..{1e3 * (y + dy):+g} mm")
+  yaw0, dyaw = float(st.get("cube_yaw", 0.0)), float(st["cube_yaw_noise"])
+  # No '|' in the text: it goes into markdown tables.
+  yaw = (f"yaw +-{dyaw:.3g}" if yaw0 == 0 else
+         f"abs(yaw) >= {abs(yaw0) - dyaw:.2g}" if abs(abs(yaw0) - 3.14159) < 1e-4 else
+         f"yaw {yaw0:.3g} +-{dyaw:.3g}")
+  return f"x {1e3 * (x - dx):g}-{1e3 * (x + dx):g} mm, {ys}, {yaw}"
 
 
 def start_map_bands(d) -> list:
@@ -113,7 +120,8 @@ def main(argv=None) -> int:
               "| env | baseline | success | 95% CI | starts | device |", "|---|---|---:|---:|---:|---|"]
     for f in base:
       b = json.loads(f.read_text())
-      env = b["env"] + "".join(f" `{o}`" for o in b.get("env_set", []))
+      env = (f"{b['env']}: {start_text(b)}" if b.get("start") else
+             b["env"] + "".join(f" `{o}`" for o in b.get("env_set", [])))
       for r in b["baselines"]:
         lines.append(f"| {env} | {r['name']} | {100 * r['success_rate']:.1f}% | "
                      f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}% | {r['starts']:,} | "

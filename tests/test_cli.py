@@ -39,6 +39,27 @@ def test_overrides_are_copies_and_type_checked():
   assert config_lib.apply_overrides(base, {"use_cl": "TRUE"}).use_cl is True
   with pytest.raises(config_lib.ConfigError, match="must be bool"):
     config_lib.apply_overrides(base, {"use_cl": "no"})
+  # A list field (cube_y_slots) takes any count of numbers, not the default's length.
+  one = config_lib.apply_overrides(base, config_lib.parse_sets(["env.init.cube_y_slots=0.003"]))
+  assert one.env.init.cube_y_slots == (0.003,) and len(base.env.init.cube_y_slots) == 3
+  assert config_lib.apply_overrides(base, {"env.init.cube_y_slots": ()}).env.init.cube_y_slots == ()
+  with pytest.raises(config_lib.ConfigError, match="takes numbers"):
+    config_lib.apply_overrides(base, {"env.init.cube_y_slots": "middle"})
+  with pytest.raises(config_lib.ConfigError, match="takes 3 values"):   # a vector keeps its length
+    config_lib.apply_overrides(base, {"env.init.cube_pos": (0.01, 0.0)})
+
+
+def test_configs_saved_before_the_yaw_centre_and_slots_keep_their_start_region():
+  from mhsa_clppo.training import loading
+  saved = training.default_config("ppo").to_dict()
+  init = saved["env"]["init"]
+  init.update(cube_pos=[0.015, 0.0, 0.01], cube_xy_noise=[0.0025, 0.015], cube_yaw_noise=0.5)
+  del init["cube_yaw"], init["cube_y_slots"]
+  cfg = loading.config_from_saved(dict(saved, algo="ppo", env_name="UnderactuatedHandCubeFlip"))
+  assert cfg.env.init.cube_yaw == 0.0 and cfg.env.init.cube_y_slots == ()
+  new = loading.config_from_saved(dict(training.default_config("ppo").to_dict(), algo="ppo",
+                                       env_name="UnderactuatedHandCubeFlip"))
+  assert new.env.init.cube_yaw > 3.1 and len(new.env.init.cube_y_slots) == 3
 
 
 BAD = [

@@ -18,7 +18,8 @@ from mhsa_clppo import envs
 from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-RH56 = ("UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR", "UnderactuatedHandCubeFlipEasy")
+RH56 = ("UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR", "UnderactuatedHandCubeFlipEasy",
+        "UnderactuatedHandCubeFlipOverhang")
 B = 8
 
 
@@ -39,9 +40,59 @@ def test_variants_share_the_hand_and_the_paper_interface():
     assert env.config.model_xml == "rh56dfx_cube.xml"
     assert env.observation_size == 27 and env.action_size == 12 and env.final_target == 0.9
     assert env.config.latency_steps == hand_cube.RH56_LATENCY_STEPS and env.config.slew
-  bench, easy = envs.load(RH56[0]), envs.load(RH56[2])
+  bench, easy, overhang = envs.load(RH56[0]), envs.load(RH56[2]), envs.load(RH56[3])
   assert bench.config.init.cube_yaw_noise >= 0.5          # the benchmark's yaw range
-  assert easy.config.init.cube_pos[0] > bench.config.init.cube_pos[0]   # easy: knuckle line
+  assert overhang.config.init.cube_pos[0] + overhang.config.init.cube_xy_noise[0] < 0.0285  # behind the knuckles
+
+
+def _start_poses(env, n, seed=0):
+  """(x, y, yaw wrapped to [-pi, pi]) [n, 3] of n starts drawn by the env's own start_state."""
+  out = []
+  for u in np.random.default_rng(seed).random((n, hand_cube.NUM_START_UNIFORMS)):
+    qpos, _ = env.start_state(u, xp=np)
+    q = env.cube_quat(qpos)
+    out.append([*env.cube_pos_palm(qpos)[:2], np.angle(np.exp(2j * np.arctan2(q[3], q[0])))])
+  return np.array(out)
+
+
+def test_benchmark_starts_lie_in_the_finger_grooves_away_from_a_plain_curl(bench):
+  p = _start_poses(bench, 3000)
+  assert np.all(np.abs(p[:, 2]) >= 0.8 - 1e-6)            # no heading that a curl flips
+  assert np.abs(p[:, 2]).max() > 3.1                       # ... but every other one
+  gap = np.abs(p[:, 1, None] - np.array(hand_cube.FINGER_GROOVES)[None]).min(axis=1)
+  assert gap.max() <= 0.003 + 1e-9                          # within 3 mm of a groove's centre
+  counts = [(np.abs(p[:, 1] - g) <= 0.003 + 1e-9).sum() for g in hand_cube.FINGER_GROOVES]
+  assert min(counts) > 0.28 * len(p), counts               # each groove equally likely
+  assert 0.036 - 1e-9 <= p[:, 0].min() and p[:, 0].max() <= 0.050 + 1e-9
+  easy = _start_poses(envs.load("UnderactuatedHandCubeFlipEasy"), 500)
+  assert np.abs(easy[:, 2]).max() <= 0.5 + 1e-6
+
+
+def test_benchmark_starts_rest_with_the_hand_open(bench):
+  # "A region where it rests": centred over a finger's round pad the cube rolls off sideways
+  # (why y is limited to the grooves); in a groove it stays put for a second with the hand open.
+  sim = hand_cube_mujoco.HandCubeMujoco(bench)
+  rng = np.random.default_rng(6)
+  hold = np.r_[-np.ones(6), np.zeros(6)]                    # targets at the joints' lower limits
+  for _ in range(12):
+    ep, obs = sim.reset(rng)
+    p0 = bench.cube_pos_palm(ep.data.qpos)
+    for _ in range(50):
+      obs, _, done, info = sim.step(ep, hold)
+      assert not done
+    assert np.linalg.norm(bench.cube_pos_palm(ep.data.qpos)[:2] - p0[:2]) < 0.002
+    assert abs(info["align"] - 0.5) < 0.03
+  # The same check catches an unstable start: on the middle finger's pad it rolls off.
+  on_pad = envs.load("UnderactuatedHandCubeFlip", config_overrides={
+      "init.cube_y_slots": (-0.007,), "init.cube_xy_noise": (0.0, 0.0), "init.cube_yaw_noise": 0.0,
+      "init.cube_yaw": 1.7})
+  sim = hand_cube_mujoco.HandCubeMujoco(on_pad)
+  ep, _ = sim.reset(rng)
+  for _ in range(50):
+    _, _, done, info = sim.step(ep, hold)
+    if done:
+      break
+  assert abs(info["align"] - 0.5) > 0.03
 
 
 def test_palm_frame_is_the_world_frame():

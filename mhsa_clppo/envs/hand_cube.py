@@ -69,15 +69,26 @@ ACTION_SIZE = 12
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
 # Start regions of the RH56DFX variants (palm frame, m / rad): docs/task.md says how they were
 # chosen and what a constant action, the open-loop script and trained policies get on them.
-# Hard: the cube overhangs the palm's front edge by 2.5-7.5 mm (centre x 12.5-17.5 mm), its front
-# face 11-16 mm behind the knuckle axes (x = 28.5 mm), across 2-3 fingers, yaw +-0.5 rad: curling
-# alone slides it back onto the thenar step; a flip needs one finger holding the cube's top while
-# another lifts the overhang. (A cube wholly on the palm could not be flipped by any plan found.)
-HARD_START = {"cube_pos": (0.015, 0.0, 0.0100), "cube_xy_noise": (0.0025, 0.015),
-              "cube_yaw_noise": 0.5, "finger_noise": 0.05}
-# Easy: the largest stable overhang, nearly centred, small yaw.
-EASY_START = {"cube_pos": (0.0165, 0.0, 0.0100), "cube_xy_noise": (0.001, 0.003),
-              "cube_yaw_noise": 0.25, "finger_noise": 0.05}
+# Benchmark (session 7): the cube lies on the proximal finger links (centre x 36-50 mm, the
+# knuckle axes at 28.5 mm) in one of the three grooves between neighbouring fingers (y -16.5,
+# +3 or +22.5 mm, +-3 mm: there it rests; centred over a finger's round pad it rolls off), at
+# any heading at least 0.8 rad away from face E pointing along the fingers (yaw pi +- (pi -
+# 0.8)). Near yaw 0 curling the fingers tips the cube E-up, so a constant curl (and even random
+# actions) solve it; at the other headings the fingers under one side must roll it, which finger
+# depending on where it lies and how it is turned.
+FINGER_GROOVES = (-0.0165, 0.003, 0.0225)
+HARD_START = {"cube_pos": (0.043, 0.0, 0.0033), "cube_xy_noise": (0.007, 0.003),
+              "cube_y_slots": FINGER_GROOVES, "cube_yaw": float(np.pi),
+              "cube_yaw_noise": float(np.pi) - 0.8, "finger_noise": 0.05}
+# Easy: the same grooves with face E pointing along the fingers (yaw +-0.5): a curl flips it.
+EASY_START = dict(HARD_START, cube_yaw=0.0, cube_yaw_noise=0.5)
+# Overhang (the benchmark of sessions 3-6): the cube on the palm, overhanging its front edge by
+# 2.5-7.5 mm (centre x 12.5-17.5 mm), its front face 11-16 mm behind the knuckle axes, yaw
+# +-0.5 rad: curling alone slides it back onto the thenar step; a flip needs one finger holding
+# the cube's top while another lifts the overhang. Per-start plans exist for ~40% of starts, but
+# no policy trained for up to 67M env steps passed 3% (docs/task.md).
+OVERHANG_START = {"cube_pos": (0.015, 0.0, 0.0100), "cube_xy_noise": (0.0025, 0.015),
+                  "cube_y_slots": (), "cube_yaw": 0.0, "cube_yaw_noise": 0.5, "finger_noise": 0.05}
 RH56_DROP_DIST = 0.10      # m from the palm centre in xy: the extended fingertips reach 0.106
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
 IMPLS = ("auto", "jax", "warp")
@@ -129,6 +140,7 @@ def legacy_config() -> ml_collections.ConfigDict:
   c.init.cube_xy_noise = (0.004, 0.003)
   c.init.cube_yaw_noise = 0.25            # uniform +- rad about z (face A stays up)
   c.init.cube_yaw = 0.0                   # centre of the yaw range, rad (face E along +x at 0)
+  c.init.cube_y_slots = ()                # y centres to pick from (m); empty: cube_pos[1]
   c.init.finger_noise = 0.05              # uniform [0, x] rad on each actuated joint
   c.drop = ml_collections.ConfigDict()
   c.drop.min_z = -0.01      # cube centre below palm plane - half edge: fell off the palm
@@ -168,28 +180,30 @@ def _rh56_config() -> ml_collections.ConfigDict:
   return c
 
 
-def default_config() -> ml_collections.ConfigDict:
-  """UnderactuatedHandCubeFlip, the benchmark: the RH56DFX hand with its latency and speed caps,
-  the cube anywhere in the start region documented in docs/task.md. Change settings with dotted
-  overrides, e.g. {"reward_config.scales.drop": -5}."""
-  c = _rh56_config()
-  c.init.cube_pos = HARD_START["cube_pos"]
-  c.init.cube_xy_noise = HARD_START["cube_xy_noise"]
-  c.init.cube_yaw_noise = HARD_START["cube_yaw_noise"]
-  c.init.finger_noise = HARD_START["finger_noise"]
+def _with_start(c: ml_collections.ConfigDict, start: Dict[str, Any]) -> ml_collections.ConfigDict:
+  for k, v in start.items():
+    c.init[k] = v
   c.drop.max_dist = RH56_DROP_DIST
   return c
 
 
+def default_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlip, the benchmark: the RH56DFX hand with its latency and speed caps,
+  the cube on the proximal finger links at a heading a plain curl does not solve (HARD_START,
+  docs/task.md). Change settings with dotted overrides, e.g. {"reward_config.scales.drop": -5}."""
+  return _with_start(_rh56_config(), HARD_START)
+
+
 def easy_config() -> ml_collections.ConfigDict:
-  """UnderactuatedHandCubeFlipEasy: the RH56DFX hand with the old knuckle-line start (the cube
-  across the palm's front edge and the proximal finger links), for smoke tests and comparison."""
-  c = default_config()
-  c.init.cube_pos = EASY_START["cube_pos"]
-  c.init.cube_xy_noise = EASY_START["cube_xy_noise"]
-  c.init.cube_yaw_noise = EASY_START["cube_yaw_noise"]
-  c.init.finger_noise = EASY_START["finger_noise"]
-  return c
+  """UnderactuatedHandCubeFlipEasy: the benchmark's patch of the fingers with face E pointing
+  along them (yaw +-0.5 rad), where curling the fingers tips the cube E-up: for smoke tests."""
+  return _with_start(_rh56_config(), EASY_START)
+
+
+def overhang_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlipOverhang: the cube on the palm overhanging its front edge, behind
+  the knuckle line (OVERHANG_START; the benchmark until session 7, unsolved by RL so far)."""
+  return _with_start(_rh56_config(), OVERHANG_START)
 
 
 def dr_config() -> ml_collections.ConfigDict:
@@ -442,12 +456,19 @@ class HandCubeFlip(Env):
     """(qpos [nq], ctrl [12]) of a start from NUM_START_UNIFORMS uniforms u in [0, 1).
 
     Cube face A up at config.init.cube_pos +- cube_xy_noise (its height follows the cube's
-    edge), yaw cube_yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their
+    edge; with cube_y_slots, y is one of those centres, equally likely, +- cube_xy_noise[1]),
+    yaw cube_yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their
     coupled joints following, at rest (ctrl = q, 0).
     """
     c = self._config.init
     sym = 2.0 * u - 1.0
     xy = xp.asarray(c.cube_pos[:2]) + sym[:2] * xp.asarray(c.cube_xy_noise)
+    slots = tuple(c.get("cube_y_slots", ()))
+    if slots:  # one uniform picks the slot and the offset in it: the same draws as without slots
+      k = len(slots)
+      pick = xp.minimum(xp.floor(u[1] * k), k - 1)
+      centre = sum(xp.where(pick == i, s, 0.0) for i, s in enumerate(slots))
+      xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * c.cube_xy_noise[1]])
     yaw = c.get("cube_yaw", 0.0) + sym[2] * c.cube_yaw_noise   # .get: configs saved before it
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
     zero = 0.0 * yaw

@@ -44,6 +44,11 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
       saved["env_name"] = "UnderactuatedHandCubeFlipLegacy"
   for k in METADATA_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
     saved.pop(k, None)
+  init = saved.get("env", {}).get("init")
+  if isinstance(init, dict):
+    # Saved before the start region had a yaw centre and y slots (session 7): yaw was centred
+    # on 0 and y uniform, whereas the benchmark's defaults are now pi and the finger grooves.
+    saved["env"] = dict(saved["env"], init={"cube_yaw": 0.0, "cube_y_slots": [], **init})
   try:
     cfg = training.default_config(saved["algo"], saved.get("env_name"))
     if legacy:
