@@ -8,19 +8,19 @@
 # Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
 #   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000; 0 skips
 #   the evaluations, e.g. to train in several short calls and evaluate in the last); a CPU
-#   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 easy-s0
+#   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 fingers-easy-s0
 #   With $OUT set (the device tool's return folder) the results and a slim, backend-independent
 #   copy of each run's latest checkpoint (`scripts/grid.py export`) go into one $OUT/probe.tgz.
-#   runs: bench-s0 bench-s1 (the benchmark, two seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm),
-#         littleside-s0 (y 0 to +15 mm, where the 67M-step policy's flips were), easy-s0
-#         (UnderactuatedHandCubeFlipEasy); default: these five. All keep yaw +-0.5 rad except easy.
-#   more: littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set entropy_coef=0.01),
-#         littleside-kl02ent01 (both), bench-kl02, bench-ent01: the update-size levers, named on
-#         the command line (session 6: the uncapped entropy bonus widened the policy without
-#         bound, 10.8 -> 230 nats); littleside-ent01cap, bench-ent01cap: the bonus with the std
-#         capped at 1 (--set max_std=1.0), bench-kl02-s1: the KL stop on a second seed;
-#         fingers-yawpi (the cube on the proximal finger links, any heading), fingers-yawband
-#         (the same with |yaw| >= 0.8 rad, where a curl alone does not turn face E up).
+#   runs: grooves-s0 grooves-s1 (the benchmark since session 7: the cube in the finger grooves,
+#         |yaw| >= 0.8), fingers-easy-s0 (UnderactuatedHandCubeFlipEasy); default: these three.
+#   on UnderactuatedHandCubeFlipOverhang (the benchmark of sessions 3-6): bench-s0 bench-s1 (two
+#         seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm), littleside-s0 (y 0 to +15 mm),
+#         easy-s0 (the Easy preset of then: x 16.5 +- 1 mm, y +- 3 mm, yaw +- 0.25), the
+#         update-size levers littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set
+#         entropy_coef=0.01), littleside-kl02ent01 (both), bench-kl02, bench-ent01, bench-kl02-s1,
+#         and the capped bonus littleside-ent01cap, bench-ent01cap (--set max_std=1.0);
+#   fingers-yawpi (the proximal finger links, y +-15 mm, any heading), fingers-yawband (the same
+#         with |yaw| >= 0.8 rad): session 7's probe, before the benchmark was limited to the grooves.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
@@ -29,7 +29,7 @@ set -u
 secs=${1:-540}
 shift || true
 runs=("$@")
-[ ${#runs[@]} -gt 0 ] || runs=(bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0)
+[ ${#runs[@]} -gt 0 ] || runs=(grooves-s0 grooves-s1 fingers-easy-s0)
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false   # several processes share the GPU
 impl=${IMPL:-auto}
@@ -40,31 +40,38 @@ minibatches=16
 mkdir -p runs/probe results/task
 
 args_of() {
+  # Session 7 moved the benchmark onto the finger links; the runs of sessions 5-6 were on the
+  # overhang preset of then, now UnderactuatedHandCubeFlipOverhang, so they name it (their
+  # --env-set values are relative to it). --env given here wins over the loop's default.
+  local oh="--env UnderactuatedHandCubeFlipOverhang"
   case "$1" in
-    bench-s0) echo "--seed 0" ;;
-    bench-s1) echo "--seed 1" ;;
-    overhang-s0) echo "--seed 0 --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
-    littleside-s0) echo "--seed 0 --env-set init.cube_pos=0.015,0.0075,0.01 --env-set init.cube_xy_noise=0.0025,0.0075" ;;
-    easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
+    grooves-s0) echo "--seed 0" ;;            # the benchmark (finger grooves, |yaw| >= 0.8)
+    grooves-s1) echo "--seed 1" ;;
+    fingers-easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
+    bench-s0) echo "--seed 0 $oh" ;;
+    bench-s1) echo "--seed 1 $oh" ;;
+    overhang-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
+    littleside-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.015,0.0075,0.01 --env-set init.cube_xy_noise=0.0025,0.0075" ;;
+    easy-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.0165,0.0,0.01 --env-set init.cube_xy_noise=0.001,0.003 --env-set init.cube_yaw_noise=0.25" ;;
     # The update-size levers (session 5's probe: at the paper's settings the policy's entropy
     # fell 10.8 -> 3.8 and approx. KL rose to 0.2-0.8 by 40M steps): KL early stop, entropy bonus.
     littleside-kl02) echo "$(args_of littleside-s0) --set target_kl=0.02" ;;
     littleside-ent01) echo "$(args_of littleside-s0) --set entropy_coef=0.01" ;;
     littleside-kl02ent01) echo "$(args_of littleside-s0) --set target_kl=0.02 --set entropy_coef=0.01" ;;
-    bench-kl02) echo "--seed 0 --set target_kl=0.02" ;;
-    bench-ent01) echo "--seed 0 --set entropy_coef=0.01" ;;
-    bench-kl02-s1) echo "--seed 1 --set target_kl=0.02" ;;
+    bench-kl02) echo "$(args_of bench-s0) --set target_kl=0.02" ;;
+    bench-ent01) echo "$(args_of bench-s0) --set entropy_coef=0.01" ;;
+    bench-kl02-s1) echo "$(args_of bench-s1) --set target_kl=0.02" ;;
     littleside-ent01cap) echo "$(args_of littleside-ent01) --set max_std=1.0" ;;
     bench-ent01cap) echo "$(args_of bench-ent01) --set max_std=1.0" ;;
-    # The cube on the proximal finger links (centre x 36-50 mm, beyond the knuckle axes), any
-    # heading: near yaw 0 curling tips it E-up (session 7: a constant curl and random actions
-    # flip 98-100% at yaw +-0.5); sideways it must be rolled by the fingers under one side.
-    fingers-yawpi) echo "--seed 0 --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
+    # The cube on the proximal finger links (centre x 36-50 mm, beyond the knuckle axes), y
+    # uniform +-15 mm, any heading: near yaw 0 curling tips it E-up (session 7: a constant curl
+    # and random actions flip 98-100% at yaw +-0.5); sideways it must be rolled by the fingers.
+    fingers-yawpi) echo "--seed 0 $oh --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
     # The same without the headings a curl solves (|yaw| >= 0.8 rad: yaw 0.8 to 2 pi - 0.8).
     fingers-yawband) echo "$(args_of fingers-yawpi) --env-set init.cube_yaw=3.14159 --env-set init.cube_yaw_noise=2.34159" ;;
-    *) echo "unknown run $1 (bench-s0 bench-s1 overhang-s0 littleside-s0 easy-s0 littleside-kl02" \
-            "littleside-ent01 littleside-kl02ent01 bench-kl02 bench-ent01 bench-kl02-s1" \
-            "littleside-ent01cap bench-ent01cap fingers-yawpi fingers-yawband)" >&2; return 2 ;;
+    *) echo "unknown run $1 (grooves-s0 grooves-s1 fingers-easy-s0 bench-s0 bench-s1 overhang-s0" \
+            "littleside-s0 easy-s0 littleside-kl02 littleside-ent01 littleside-kl02ent01 bench-kl02" \
+            "bench-ent01 bench-kl02-s1 littleside-ent01cap bench-ent01cap fingers-yawpi fingers-yawband)" >&2; return 2 ;;
   esac
 }
 

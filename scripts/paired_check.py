@@ -35,6 +35,9 @@ def main(argv=None) -> int:
                  help="the second run: plain MuJoCo (default) or MJX with --other-num-envs")
   p.add_argument("--other-num-envs", type=int, default=250,
                  help="with --against mjx-batch: episodes at once in the second MJX run")
+  p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="both runs in an env whose config differs from the checkpoint's by a "
+                      "dotted key, as in train.py (repeatable)")
   args = p.parse_args(argv)
   if args.episodes <= 0 or args.other_num_envs <= 0:
     print("error: --episodes and --other-num-envs must be positive", file=sys.stderr)
@@ -44,6 +47,8 @@ def main(argv=None) -> int:
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
     loaded = ev.load(args.checkpoint)
+    if args.env_set:
+      loaded = ev.loading.with_env(loaded, ev.config_lib.parse_sets(args.env_set, "--env-set"))
     run = lambda **kw: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed,
                                    return_episodes=True, **kw)
     runs = {"mjx": run(backend="mjx")}

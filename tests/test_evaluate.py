@@ -367,6 +367,8 @@ def test_error_bad_arguments(run_dir, capsys, sentinels):
                   "--episodes must be positive")
   _assert_error(*_cli(["--checkpoint", run_dir, "--episodes", "many"], capsys), "invalid int")
   _assert_error(*_cli(["--checkpoint", run_dir, "--video", "x.avi"], capsys), ".gif or .mp4")
+  _assert_error(*_cli(["--checkpoint", run_dir, "--env-set", "init.cube_yawnoise=0.1", *sentinels],
+                      capsys), "cube_yawnoise")
   with pytest.raises(ValueError):
     ev.evaluate(run_dir, episodes=0)
 
