@@ -207,7 +207,11 @@ def test_cli_json_agrees_with_function_and_renders_video(run_dir, result, tmp_pa
 # --- the MuJoCo backend ----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def mjx_env():
-  env = envs.load("UnderactuatedHandCubeFlip")
+  # The overhang start: there the cube rests on the palm through these few steps, so the two
+  # simulators stay close enough for tight tolerances. On the benchmark the fingers under the
+  # cube move it from the first step, and contact chaos alone drifts its quaternion by ~0.01 in
+  # 5 steps (measured); the paired check compares whole episodes there instead.
+  env = envs.load("UnderactuatedHandCubeFlipOverhang")
   return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
 
