@@ -32,6 +32,9 @@ def main(argv=None) -> int:
   p.add_argument("--strip", default=None, help="PNG filmstrip of the first successful episode")
   p.add_argument("--json", default=None, help="per-episode starts and outcomes (small JSON)")
   p.add_argument("--camera", default="overview", help="camera of the filmstrip (the XML's)")
+  p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="an env whose config differs from the checkpoint's by a dotted key, as in "
+                      "train.py (repeatable)")
   args = p.parse_args(argv)
   if args.episodes <= 0:
     print("error: --episodes must be positive", file=sys.stderr)
@@ -45,6 +48,8 @@ def main(argv=None) -> int:
   from mhsa_clppo import episodes as runners, evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
     loaded = ev.load(args.checkpoint)
+    if args.env_set:
+      loaded = ev.loading.with_env(loaded, ev.config_lib.parse_sets(args.env_set, "--env-set"))
     res = ev.evaluate(loaded, episodes=args.episodes, seed=args.seed, return_episodes=True)
   except ev.ERRORS + (ev.EvaluationError,) as e:
     print(f"error: {e}", file=sys.stderr)
@@ -55,7 +60,7 @@ def main(argv=None) -> int:
   starts = jax.jit(jax.vmap(env.reset))(reset_keys)
   q = np.asarray(starts.pipeline_state.qpos[:, env.cube_qadr:env.cube_qadr + 7])
   x, y = 1e3 * q[:, 0], 1e3 * q[:, 1]
-  yaw = 2.0 * np.arctan2(q[:, 6], q[:, 3])
+  yaw = np.angle(np.exp(2j * np.arctan2(q[:, 6], q[:, 3])))   # wrapped to [-pi, pi]
   out = np.asarray(res["per_episode"]["outcome"])
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
