@@ -53,7 +53,7 @@ media.setup_gl()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import config as config_lib, episodes as runners, utils  # noqa: E402
+from mhsa_clppo import episodes as runners, utils  # noqa: E402
 from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
 from mhsa_clppo.training import checkpoint, loading  # noqa: E402
 from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)
@@ -331,10 +331,7 @@ def main(argv=None) -> int:
       print(f"note: --backend mujoco steps plain MuJoCo in a Python loop; running "
             f"{DEFAULT_EPISODES['mujoco']} episodes (pass --episodes for more)", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    target = args.checkpoint
-    if args.env_set:
-      target = loading.with_env(load(args.checkpoint),
-                                config_lib.parse_sets(args.env_set, "--env-set"))
+    target = loading.load_with_env_set(args.checkpoint, args.env_set) if args.env_set else args.checkpoint
     res = evaluate(target, episodes=args.episodes, seed=args.seed,
                    deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
                    video=args.video, video_episodes=args.video_episodes,

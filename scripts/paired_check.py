@@ -46,9 +46,7 @@ def main(argv=None) -> int:
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
-    loaded = ev.load(args.checkpoint)
-    if args.env_set:
-      loaded = ev.loading.with_env(loaded, ev.config_lib.parse_sets(args.env_set, "--env-set"))
+    loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
     run = lambda **kw: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed,
                                    return_episodes=True, **kw)
     runs = {"mjx": run(backend="mjx")}

@@ -47,9 +47,7 @@ def main(argv=None) -> int:
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import episodes as runners, evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
-    loaded = ev.load(args.checkpoint)
-    if args.env_set:
-      loaded = ev.loading.with_env(loaded, ev.config_lib.parse_sets(args.env_set, "--env-set"))
+    loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
     res = ev.evaluate(loaded, episodes=args.episodes, seed=args.seed, return_episodes=True)
   except ev.ERRORS + (ev.EvaluationError,) as e:
     print(f"error: {e}", file=sys.stderr)

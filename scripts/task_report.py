@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 
@@ -31,7 +32,7 @@ def start_text(e) -> str:
   yaw0, dyaw = float(st.get("cube_yaw", 0.0)), float(st["cube_yaw_noise"])
   # No '|' in the text: it goes into markdown tables.
   yaw = (f"yaw +-{dyaw:.3g}" if yaw0 == 0 else
-         f"abs(yaw) >= {abs(yaw0) - dyaw:.2g}" if abs(abs(yaw0) - 3.14159) < 1e-4 else
+         f"abs(yaw) >= {abs(yaw0) - dyaw:.2g}" if abs(abs(yaw0) - math.pi) < 1e-4 else
          f"yaw {yaw0:.3g} +-{dyaw:.3g}")
   return f"x {1e3 * (x - dx):g}-{1e3 * (x + dx):g} mm, {ys}, {yaw}"
 

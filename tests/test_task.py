@@ -241,3 +241,15 @@ def test_robustness_rows_pin_every_range_and_move_one_factor(name):
   wide = rows["start ranges x2"]
   assert wide["init.cube_xy_noise"] == pytest.approx(tuple(2 * v for v in cfg.init.cube_xy_noise))
   assert wide["init.cube_yaw_noise"] == pytest.approx(2 * cfg.init.cube_yaw_noise)
+
+
+def test_rest_check_script_counts_starts(capsys):
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  spec = importlib.util.spec_from_file_location("rest_check", ROOT / "scripts" / "rest_check.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  assert mod.main(["--starts", "3", "--steps", "5", "--json"]) == 0
+  res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert res["starts"] == 3 and 0 <= res["flipped"] <= res["moved"] <= 3
+  assert mod.main(["--starts", "0"]) == 2
+  assert mod.main(["--env-set", "init.cube_yawnoise=1"]) == 2

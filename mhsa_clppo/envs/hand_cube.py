@@ -463,13 +463,12 @@ class HandCubeFlip(Env):
     c = self._config.init
     sym = 2.0 * u - 1.0
     xy = xp.asarray(c.cube_pos[:2]) + sym[:2] * xp.asarray(c.cube_xy_noise)
-    slots = tuple(c.get("cube_y_slots", ()))
-    if slots:  # one uniform picks the slot and the offset in it: the same draws as without slots
-      k = len(slots)
+    if c.cube_y_slots:  # one uniform picks the slot and the offset in it: no extra draws
+      k = len(c.cube_y_slots)
       pick = xp.minimum(xp.floor(u[1] * k), k - 1)
-      centre = sum(xp.where(pick == i, s, 0.0) for i, s in enumerate(slots))
+      centre = xp.asarray(c.cube_y_slots)[pick.astype(int)]
       xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * c.cube_xy_noise[1]])
-    yaw = c.get("cube_yaw", 0.0) + sym[2] * c.cube_yaw_noise   # .get: configs saved before it
+    yaw = c.cube_yaw + sym[2] * c.cube_yaw_noise
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
     zero = 0.0 * yaw
     # 0.3 mm above the resting height so that the first contact is gentle, not penetrating.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Iterable, Mapping, Optional
 
 import jax
 import ml_collections
@@ -128,6 +128,12 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
   # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
   env_steps = saved.get("env_steps_trained", update * int(agent.steps_per_update))
   return Loaded(step_dir, cfg, module, agent, params, step, env_steps)
+
+
+def load_with_env_set(path, env_set: Optional[Iterable[str]]) -> Loaded:
+  """`load`, then `with_env` from --env-set style 'KEY=VALUE' strings (none: the saved env)."""
+  loaded = load(path)
+  return with_env(loaded, config_lib.parse_sets(env_set, "--env-set")) if env_set else loaded
 
 
 def with_env(loaded: Loaded, overrides: Mapping[str, Any]) -> Loaded:
