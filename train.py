@@ -100,7 +100,7 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
     if found is None:
       raise ValueError(f"--resume: no checkpoint to resume in {first} (drop --resume to start "
                        f"a fresh run)")
-    cfg = loading.config_from_saved(checkpoint.read_config(found[1]))
+    cfg = loading.config_from_saved(loading.as_trained(checkpoint.read_config(found[1])))
     for name, key in (("algo", "algo"), ("env", "env_name")):
       if getattr(args, name) is not None and getattr(args, name) != cfg[key]:
         raise ValueError(f"--resume: the run in {out} trains {key}={cfg[key]!r}, not "

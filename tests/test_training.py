@@ -4,6 +4,7 @@ problem, checkpoint round trips, resume == uninterrupted, and no recompiles acro
 import functools
 import json
 import math
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,7 @@ from mhsa_clppo.training import checkpoint, curriculum as cl, losses, networks, 
 from tests.toy_env import ToyReach, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def toy_cfg(**kw):
@@ -406,6 +408,32 @@ def test_resume_equals_uninterrupted(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
   rows = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
   assert [r["update"] for r in rows] == [10, 20]
+
+
+def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
+  """A slim export (one env, one minibatch: what the device tool can carry back) resumes with the
+  settings it was trained with: the learner exactly as saved, a fresh env batch."""
+  import importlib.util
+  spec = importlib.util.spec_from_file_location("grid", ROOT / "scripts" / "grid.py")
+  grid = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(grid)
+  half = run.train(toy_cfg(), tmp_path / "part", log=lambda _: None, plot=False)
+  assert grid.main(["export", "--run", str(tmp_path / "part"), "--out", str(tmp_path / "slim")]) == 0
+  saved = json.loads((tmp_path / "slim" / "config.json").read_text())
+  assert (saved["num_envs"], saved["trained_num_envs"], saved["trained_num_minibatches"]) == (1, 32, 4)
+  lines = []
+  resumed = run.train(toy_cfg(total_steps=32 * 8 * 20), tmp_path / "slim", resume=True,
+                      log=lines.append, plot=False)
+  assert any("slim export" in l and "fresh batch" in l for l in lines)
+  assert resumed["update"] == 20
+  assert resumed["final_state"].env_state.obs.shape[0] == 32
+  start = checkpoint.restore_learner(tmp_path / "slim" / "checkpoints" / "10", half["final_state"])
+  for x, y in zip(jax.tree.leaves(start), jax.tree.leaves(
+      {k: getattr(half["final_state"], k) for k in start})):
+    np.testing.assert_array_equal(x, y)
+  with pytest.raises(run.ConfigMismatch, match="lr_actor"):
+    run.train(toy_cfg(total_steps=32 * 8 * 30, lr_actor=1e-4), tmp_path / "slim", resume=True,
+              log=lambda _: None, plot=False)
 
 
 def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):

@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import acting, checkpoint, curriculum as cl, default_config, trainer_module
+from mhsa_clppo.training import acting, checkpoint, curriculum as cl, default_config, loading, trainer_module
 
 # Config keys that may differ between a run and its resumption; all others must match.
 # mhsa_fused_grad changes how the gradients are computed, not what they are.
@@ -137,15 +137,18 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       found = checkpoint.latest(d)
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
-      saved = checkpoint.read_config(found[1])
+      raw = checkpoint.read_config(found[1])
+      saved = loading.as_trained(raw)
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
-      if saved.get("physics", physics) == physics:
+      if raw is saved and saved.get("physics", physics) == physics:
         states.append(checkpoint.restore(found[1], template))
         continue
       # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
-      # Data layouts): restore the learner, start a fresh env batch (as the first update does).
-      log(f"resume: {d} ran its envs on {saved['physics']} physics, this run on {physics}: "
-          f"keeping the learner, starting a fresh batch of envs")
+      # Data layouts) or cut to one env (a slim export): restore the learner, start a fresh env
+      # batch (as the first update does).
+      why = (f"is a slim export (one env)" if raw is not saved else
+             f"ran its envs on {saved['physics']} physics, this run on {physics}")
+      log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
       got = checkpoint.restore_learner(found[1], template)
       keys = jax.random.split(jax.random.fold_in(got["rng"], 1), cfg.num_envs)
       fresh = acting.constrain_batch(jax.jit(agent.env.reset)(keys), mesh, cfg.num_envs)
