@@ -3,6 +3,24 @@
 __version__ = "0.1.0"
 
 
+def _setup_gl() -> None:
+  """MUJOCO_GL / PYOPENGL_PLATFORM for offscreen rendering, unless MUJOCO_GL is set already.
+  MuJoCo binds its GL backend when first imported, which the line below does, so this runs first.
+  egl wherever libEGL is installed (Mesa's renders without a GPU too; MuJoCo's osmesa binding
+  failed with this machine's PyOpenGL), else osmesa. Only a library that is installed: `import
+  mujoco` fails on an absent one, and nothing but rendering needs it."""
+  import ctypes.util  # pylint: disable=import-outside-toplevel
+  import os  # pylint: disable=import-outside-toplevel
+  import sys  # pylint: disable=import-outside-toplevel
+  if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules:
+    for gl, lib in (("egl", "EGL"), ("osmesa", "OSMesa")):
+      if ctypes.util.find_library(lib) is not None:
+        os.environ["MUJOCO_GL"] = gl
+        break
+  if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
 def _import_mjx_quietly() -> None:
   """Imports mujoco.mjx once, here, without the two lines it prints on stdout when warp-lang is
   absent ("Failed to import warp: ..." and "Failed to import mujoco_warp: ...", plain print()s in
@@ -21,4 +39,5 @@ def _import_mjx_quietly() -> None:
                                                    "Failed to import mujoco_warp"))))
 
 
+_setup_gl()
 _import_mjx_quietly()

@@ -46,14 +46,10 @@ def _setup_xla() -> None:
 
 
 _setup_xla()
-from mhsa_clppo import media  # noqa: E402  (before mujoco: it picks the GL backend)
-
-media.setup_gl()
-
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mhsa_clppo import episodes as runners, utils  # noqa: E402
+from mhsa_clppo import episodes as runners, media, utils  # noqa: E402
 from mhsa_clppo.episodes import DROPPED, OUTCOME_NAMES, SUCCESS, TIMEOUT, UNSTABLE  # noqa: E402
 from mhsa_clppo.training import checkpoint, loading  # noqa: E402
 from mhsa_clppo.training.loading import Loaded, load  # noqa: E402,F401  (public API)

@@ -1,7 +1,7 @@
 """What evaluation shows rather than counts: episode videos, their thumbnail and the MHSA map.
 
-Rendering is offscreen with mujoco.Renderer: MUJOCO_GL=egl on a GPU machine, osmesa otherwise,
-unless MUJOCO_GL is set (`setup_gl`, before mujoco is imported). mp4 needs imageio-ffmpeg (the
+Rendering is offscreen with mujoco.Renderer, through the GL backend the package picked when it
+first imported mujoco (`mhsa_clppo._setup_gl`). mp4 needs imageio-ffmpeg (the
 `video` extra); without it a GIF is written and the log says so.
 """
 
@@ -19,24 +19,6 @@ from mhsa_clppo.envs import hand_cube
 
 class RenderError(Exception):
   """Offscreen rendering is not available here (one-line message)."""
-
-
-def setup_gl() -> None:
-  """MUJOCO_GL / PYOPENGL_PLATFORM for offscreen rendering; must run before `import mujoco`.
-
-  egl on a GPU machine, osmesa otherwise, unless MUJOCO_GL is set already. Only where the
-  library is installed: `import mujoco` itself fails if MUJOCO_GL names an absent one, and
-  evaluating needs no rendering (--video then says rendering failed).
-  """
-  import ctypes.util  # pylint: disable=import-outside-toplevel
-  if "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules:
-    import jax  # pylint: disable=import-outside-toplevel
-    gl = "egl" if jax.default_backend() == "gpu" else "osmesa"
-    if ctypes.util.find_library({"egl": "EGL", "osmesa": "OSMesa"}[gl]) is not None:
-      os.environ["MUJOCO_GL"] = gl
-  if os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-
 
 
 def obs_names(size: int) -> List[str]:

@@ -56,12 +56,6 @@ def parse_args(argv=None) -> argparse.Namespace:
   return args
 
 
-def _setup_gl() -> None:
-  os.environ.setdefault("MUJOCO_GL", "osmesa")
-  if os.environ["MUJOCO_GL"] == "osmesa":
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
-
 class Sim:
   """The flip in plain MuJoCo (the env's twin) or through the MJX env, exposing an MjData for
   the renderer. Both use the env's own actuation (mapping, latency, slew)."""
@@ -125,8 +119,8 @@ def _label(img, text):
 
 def main(argv=None) -> int:
   args = parse_args(argv)
-  _setup_gl()
   sys.path.insert(0, str(ROOT))
+  import mhsa_clppo  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import  (GL backend, before mujoco)
   import mujoco  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
   from PIL import Image  # pylint: disable=import-outside-toplevel

@@ -8,7 +8,7 @@ Evaluates the checkpoint (MJX, deterministic, `python -m mhsa_clppo.evaluate`'s 
 i starts from the env's reset of its own key), recovers each start's cube x, y and yaw from that
 same reset, and plots them coloured by success / drop / time-out. With --strip, the first
 successful episode is replayed through the MJX env and 6 frames of it are rendered (needs an
-offscreen OpenGL: MUJOCO_GL=egl or osmesa).
+offscreen OpenGL: EGL or OSMesa, picked by the package; MUJOCO_GL overrides).
 """
 
 from __future__ import annotations
@@ -40,8 +40,6 @@ def main(argv=None) -> int:
     print("error: --episodes must be positive", file=sys.stderr)
     return 2
   sys.path.insert(0, str(ROOT))
-  from mhsa_clppo import media  # pylint: disable=import-outside-toplevel
-  media.setup_gl()
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel

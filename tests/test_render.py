@@ -21,7 +21,6 @@ def test_render_help():
 def test_render_small_still(tmp_path):
   out = tmp_path / "scene.png"
   env = dict(os.environ, PYTHONPATH=str(ROOT))
-  env.setdefault("MUJOCO_GL", "osmesa")
   proc = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--width", "160",
                          "--height", "120", "--camera", "closeup"], capture_output=True,
                         text=True, env=env, timeout=120)
