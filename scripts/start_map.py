@@ -6,9 +6,9 @@
 
 Evaluates the checkpoint (MJX, deterministic, `python -m mhsa_clppo.evaluate`'s episodes: episode
 i starts from the env's reset of its own key), recovers each start's cube x, y and yaw from that
-same reset, and plots them coloured by success / drop / time-out. With --strip, the first
-successful episode is replayed through the MJX env and 6 frames of it are rendered (needs an
-offscreen OpenGL: EGL or OSMesa, picked by the package; MUJOCO_GL overrides).
+same reset, and plots them coloured by success / drop / time-out. With --strip, the successful
+episode of largest start |yaw| is replayed through the MJX env and 6 frames of it are rendered
+(needs an offscreen OpenGL: EGL or OSMesa, picked by the package; MUJOCO_GL overrides).
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, default=2000)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=str(ROOT / "docs" / "task_start_map.png"))
-  p.add_argument("--strip", default=None, help="PNG filmstrip of the first successful episode")
+  p.add_argument("--strip", default=None,
+                 help="PNG filmstrip of the successful episode from the hardest start (largest |yaw|)")
   p.add_argument("--json", default=None, help="per-episode starts and outcomes (small JSON)")
   p.add_argument("--camera", default="overview", help="camera of the filmstrip (the XML's)")
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
@@ -91,7 +92,9 @@ def main(argv=None) -> int:
     if not ok.size:
       print("no successful episode to film", file=sys.stderr)
       return 0
-    i = int(ok[0])
+    # The hardest start that was flipped: the heading farthest from 0, where a plain curl tips
+    # the cube (docs/task.md: the benchmark leaves |yaw| < 0.8 out for that reason).
+    i = int(ok[np.argmax(np.abs(yaw[ok]))])
     policy = jax.jit(lambda o, k: runners.actions(loaded, True, loaded.params, o[None], k[None], 0)[0])
     step = jax.jit(env.step)
     s = jax.tree.map(lambda a: a[i], starts)
@@ -116,8 +119,10 @@ def main(argv=None) -> int:
       mujoco.mj_forward(m, d)
       r.update_scene(d, args.camera)
       frames.append(Image.fromarray(r.render()))
+    from PIL import ImageDraw  # pylint: disable=import-outside-toplevel
     strip = Image.new("RGB", (6 * 320 + 20, 240), (255, 255, 255))
-    for j, f in enumerate(frames):
+    for j, (f, t) in enumerate(zip(frames, picks)):
+      ImageDraw.Draw(f).text((6, 4), f"step {t} ({t * env.dt:.2f} s)", fill=(0, 0, 0))
       strip.paste(f, (j * 324, 0))
     strip.save(args.strip)
     print(f"wrote {args.strip}: episode {i}, start x {x[i]:.1f} mm y {y[i]:.1f} mm yaw {yaw[i]:.2f}, "

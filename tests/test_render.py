@@ -30,3 +30,30 @@ def test_render_small_still(tmp_path):
   from PIL import Image  # pylint: disable=import-outside-toplevel
   with Image.open(out) as img:
     assert img.size == (160, 120)
+
+
+@pytest.mark.slow
+def test_start_map_and_filmstrip_of_the_shipped_policy(tmp_path):
+  """scripts/start_map.py: the start-region plot, its JSON, and the filmstrip of the flipped start
+  of largest |yaw| (skipped only where no offscreen OpenGL works)."""
+  import json  # pylint: disable=import-outside-toplevel
+  png, strip, js = tmp_path / "map.png", tmp_path / "strip.png", tmp_path / "map.json"
+  proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "start_map.py"), "--checkpoint",
+                         str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--episodes", "12", "--out",
+                         str(png), "--strip", str(strip), "--json", str(js)],
+                        capture_output=True, text=True, timeout=600, cwd=ROOT,
+                        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+  if proc.returncode != 0 and "rendering failed" in proc.stderr:
+    pytest.skip(f"no offscreen OpenGL here: {proc.stderr.strip().splitlines()[-1]}")
+  assert proc.returncode == 0, proc.stderr
+  rec = json.loads(js.read_text())
+  assert len(rec["outcome"]) == len(rec["yaw"]) == 12 and png.stat().st_size > 1000
+  flipped = [abs(y) for y, o in zip(rec["yaw"], rec["outcome"]) if o == 1]
+  assert flipped, "the shipped policy flips most Legacy starts"
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+  with Image.open(strip) as img:
+    assert img.size == (6 * 320 + 20, 240)
+  # The strip's episode is the flipped start of largest |yaw| (printed with its start).
+  import re  # pylint: disable=import-outside-toplevel
+  printed = float(re.search(r"yaw (-?[0-9.]+), flipped", proc.stdout).group(1))
+  assert abs(abs(printed) - max(flipped)) < 0.006
