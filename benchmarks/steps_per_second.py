@@ -323,13 +323,12 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
 
 
-def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
-                impl: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
-  """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
-
-  No physics runs here: one measurement serves every impl of the same (algo, num_envs).
-  fused_grad: the config's mhsa_fused_grad (False: the MHSA layer under plain autodiff).
-  """
+def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, impl: Optional[str] = None,
+              fused_grad: bool = True) -> Dict[str, Any]:
+  """ppo.update's SGD phase (K epochs x M minibatches) compiled ahead of time on a random batch of
+  one update's size [num_envs * 32, ...], warmed up once. Returns {"call": a no-argument function
+  running it once more (carry donated and kept), "cfg", "steps" (env steps of one update),
+  "physics", "xla_compile_s", "xla_bytes", "t_start", "t_first"}. No physics runs here."""
   jax = _jax()
   import jax.numpy as jnp
   from mhsa_clppo.training import ppo
@@ -337,7 +336,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   cfg.mhsa_fused_grad = fused_grad
   env = _env(env_name, impl)
   agent = ppo.make_agent(cfg, env=env)
-  n, m = agent.steps_per_update, cfg.num_minibatches
+  n = agent.steps_per_update
   obs_size, act_size = agent.env.observation_size, agent.env.action_size
   t_start = time.perf_counter()
   st = ppo.init_state(agent, jax.random.PRNGKey(0))
@@ -364,14 +363,29 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
     box["k"] += 1
     return mt
 
-  times = _timed_calls(call, repeats)
+  return {"call": call, "cfg": cfg, "steps": n, "physics": physics_of(env),
+          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled), "t_start": t_start,
+          "t_first": t_first}
+
+
+def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
+                impl: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
+  """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
+
+  No physics runs here: one measurement serves every impl of the same (algo, num_envs).
+  fused_grad: the config's mhsa_fused_grad (False: the MHSA layer under plain autodiff).
+  """
+  ph = sgd_phase(algo, num_envs, env_name, impl, fused_grad)
+  cfg, n = ph["cfg"], ph["steps"]
+  m = cfg.num_minibatches
+  times = _timed_calls(ph["call"], repeats)
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
-         "physics": physics_of(env), "env_impl": impl, "num_minibatches": m,
+         "physics": ph["physics"], "env_impl": impl, "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
          "sgd_s_per_update": statistics.median(times),
-         "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
+         "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
-  return _finish(row, t_start, t_first, times, n)
+  return _finish(row, ph["t_start"], ph["t_first"], times, n)
 
 
 def install_brax_shims() -> List[str]:

@@ -319,6 +319,20 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert mhsa_layer.main(["--batch", "0"]) == 2
 
 
+def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path):
+  prof = _load("profile_sgd")
+  assert prof._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
+  out = tmp_path / "p.json"
+  assert prof.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
+                    "--calls", "1", "--out", str(out)]) == 0
+  rows = json.loads(out.read_text())["rows"]
+  assert [r["algo"] for r in rows] == ["mhsa-cl-ppo", "ppo"]
+  for r in rows:
+    assert r["sgd_steps"] == 8 * sps.num_minibatches(8) and r["wall_ms"] > 0
+    assert r["kernels_per_step"] > 0 and 0 < r["busy_ms_per_step"] <= 1.01 * r["wall_ms_per_step"]
+    assert r["top_ops"] and all(0 < o["share"] <= 1.0 for o in r["top_ops"])
+
+
 def test_mhsa_parameter_products_stay_few():
   """The parameter-only products are batched (one call per projection, one einsum for P1..P4):
   each separate product is a kernel of its own on a GPU, forward and backward."""
