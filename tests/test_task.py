@@ -253,3 +253,23 @@ def test_rest_check_script_counts_starts(capsys):
   assert res["starts"] == 3 and 0 <= res["flipped"] <= res["moved"] <= 3
   assert mod.main(["--starts", "0"]) == 2
   assert mod.main(["--env-set", "init.cube_yawnoise=1"]) == 2
+
+
+@pytest.mark.slow
+def test_contact_check_compares_the_two_engines_per_geom_pair(tmp_path):
+  """scripts/contact_check.py on the shipped policy: one row per geom pair in contact (all of
+  them cube pairs: hand geoms never collide with each other), the comparison at a second solver
+  setting, and a one-line error for a bad argument."""
+  import importlib.util  # pylint: disable=import-outside-toplevel
+  spec = importlib.util.spec_from_file_location("contact_check", ROOT / "scripts" / "contact_check.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  out = tmp_path / "c.json"
+  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--episodes", "3",
+                   "--steps", "12", "--every", "3", "--more-iterations", "20",
+                   "--json", str(out)]) == 0
+  rec = json.loads(out.read_text())
+  assert rec["pairs"] and all(r["states"] > 0 and "cube" in r["pair"] for r in rec["pairs"])
+  assert [a["solver_iterations"] for a in rec["acceleration"]][1] == 20
+  assert all(a["states_in_contact"] > 0 for a in rec["acceleration"])
+  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--every", "0"]) == 2
