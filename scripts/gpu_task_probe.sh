@@ -23,8 +23,12 @@
 #         with |yaw| >= 0.8 rad): session 7's probe, before the benchmark was limited to the grooves.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
-# on a warm machine (where runs/probe/ stays) add up to one long run; a machine taken back
-# mid-call takes runs/probe/ with it.
+# on a warm machine (where runs/probe/ stays) add up to one long run. A machine taken back
+# mid-call takes runs/probe/ with it; the slim exports that came back in probe.tgz carry a run
+# on: FROM_SLIM=<folder holding slim/<run>/ and metrics_probe-<run>.jsonl> seeds each run folder
+# that has no checkpoint from its slim export (train.py --resume then keeps the learner and
+# starts a fresh env batch), e.g. after `tar xzf probe.tgz -C .carry` locally and carrying .carry:
+#   FROM_SLIM=.carry NUM_ENVS=4096 EPISODES=0 bash scripts/gpu_task_probe.sh 300 grooves-s0
 set -u
 secs=${1:-540}
 shift || true
@@ -76,6 +80,19 @@ args_of() {
 }
 
 for r in "${runs[@]}"; do args_of "$r" > /dev/null || exit 2; done
+if [ -n "${FROM_SLIM:-}" ]; then
+  for r in "${runs[@]}"; do
+    slim=$FROM_SLIM/runs/probe/slim/$r
+    [ -d "$slim" ] || slim=$FROM_SLIM/slim/$r
+    if ! ls runs/probe/"$r"/checkpoints/[0-9]* > /dev/null 2>&1 && [ -d "$slim" ]; then
+      rm -rf "runs/probe/$r" && cp -r "$slim" "runs/probe/$r" || exit 3
+      m=$FROM_SLIM/results/task/metrics_probe-$r.jsonl
+      [ -f "$m" ] || m=$FROM_SLIM/metrics_probe-$r.jsonl
+      [ -f "$m" ] && cp "$m" "runs/probe/$r/metrics.jsonl"
+      echo "$r: continues from the slim export $slim"
+    fi
+  done
+fi
 pids=()
 for r in "${runs[@]}"; do
   out=runs/probe/$r
