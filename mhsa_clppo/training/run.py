@@ -19,7 +19,8 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import acting, checkpoint, curriculum as cl, default_config, loading, trainer_module
+from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, loading,
+                                 trainer_module)
 
 # Config keys that may differ between a run and its resumption; all others must match.
 # mhsa_fused_grad changes how the gradients are computed, not what they are.
@@ -146,7 +147,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
       # Data layouts) or cut to one env (a slim export): restore the learner, start a fresh env
       # batch (as the first update does).
-      why = (f"is a slim export (one env)" if raw is not saved else
+      why = ("is a slim export (one env)" if raw is not saved else
              f"ran its envs on {saved['physics']} physics, this run on {physics}")
       log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
       got = checkpoint.restore_learner(found[1], template)
