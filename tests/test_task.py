@@ -273,3 +273,12 @@ def test_contact_check_compares_the_two_engines_per_geom_pair(tmp_path):
   assert [a["solver_iterations"] for a in rec["acceleration"]][1] == 20
   assert all(a["states_in_contact"] > 0 for a in rec["acceleration"])
   assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--every", "0"]) == 2
+  # The what-ifs: the palm box's cube contact as capsules (one pair in the table), plus a margin.
+  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--episodes", "3",
+                   "--steps", "12", "--every", "3", "--more-iterations", "0", "--margin", "0.0002",
+                   "--palm-capsules", "0.01", "0.004", "--json", str(out)]) == 0
+  rec = json.loads(out.read_text())
+  assert rec["margin"] == 0.0002 and rec["palm_capsules"] == [0.01, 0.004]
+  labels = [r["pair"] for r in rec["pairs"]]
+  assert not any(l.startswith("palm-") for l in labels)       # the box no longer collides
+  assert sum(l == "palm_caps-cube (capsule-box)" for l in labels) == 1   # one row for all capsules
