@@ -102,8 +102,7 @@ def profile(algo: str, num_envs: int, calls: int, fused_grad: bool = True,
   import jax  # pylint: disable=import-outside-toplevel
   import steps_per_second as sps  # pylint: disable=import-outside-toplevel
   ph = sps.sgd_phase(algo, num_envs, env_name, fused_grad=fused_grad)
-  ph["call"]()                                      # one more untraced warm-up
-  jax.block_until_ready(ph["call"]())
+  jax.block_until_ready(ph["call"]())               # one more untraced warm-up
   walls = []
   with tempfile.TemporaryDirectory() as d:
     with jax.profiler.trace(d):

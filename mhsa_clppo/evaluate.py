@@ -327,7 +327,8 @@ def main(argv=None) -> int:
       print(f"note: --backend mujoco steps plain MuJoCo in a Python loop; running "
             f"{DEFAULT_EPISODES['mujoco']} episodes (pass --episodes for more)", file=sys.stderr)
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    target = loading.load_with_env_set(args.checkpoint, args.env_set) if args.env_set else args.checkpoint
+    target = (loading.load_with_env_set(args.checkpoint, args.env_set) if args.env_set
+              else args.checkpoint)
     res = evaluate(target, episodes=args.episodes, seed=args.seed,
                    deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
                    video=args.video, video_episodes=args.video_episodes,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import pathlib
-import sys
 from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np

@@ -37,7 +37,6 @@ import sys
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-GEOM_TYPES = ["plane", "hfield", "sphere", "capsule", "ellipsoid", "cylinder", "box", "mesh", "sdf"]
 def variant_model(env, margin: float = 0.0, palm_capsules=None):
   """The env's model (its XML and physics step) with the palm-cube contact changed: a margin (m)
   on the palm and the cube, and/or the collisions of the box geom "palm" replaced by capsules
@@ -107,7 +106,8 @@ def main(argv=None) -> int:
     return 2
   env = loaded.env
   n = args.episodes
-  reset_keys, act_keys = jax.jit(runners.episode_keys)(jax.random.PRNGKey(args.seed), jnp.arange(n))
+  reset_keys, act_keys = jax.jit(runners.episode_keys)(jax.random.PRNGKey(args.seed),
+                                                       jnp.arange(n))
   s = jax.jit(jax.vmap(env.reset))(reset_keys)
   policy = jax.jit(lambda o, k: runners.actions(loaded, True, loaded.params, o, k, 0))
   step = jax.jit(jax.vmap(env.step))
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
 
   m0 = env.mj_model
   if args.margin or args.palm_capsules:
-    if args.palm_capsules and "palm" not in [m0.geom(i).name for i in range(m0.ngeom)]:
+    if args.palm_capsules and mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_GEOM, "palm") < 0:
       print(f"error: {loaded.config.env_name} has no palm geom to replace", file=sys.stderr)
       return 2
     m0 = variant_model(env, args.margin, args.palm_capsules)
@@ -130,7 +130,9 @@ def main(argv=None) -> int:
     g1, g2 = sorted((int(g1), int(g2)))
     names = ["palm_caps" if n_.startswith("palm_cap") else n_
              for n_ in (mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_GEOM, g) for g in (g1, g2))]
-    return f"{names[0]}-{names[1]} ({GEOM_TYPES[m0.geom_type[g1]]}-{GEOM_TYPES[m0.geom_type[g2]]})"
+    types = [mujoco.mjtGeom(int(m0.geom_type[g])).name.removeprefix("mjGEOM_").lower()
+             for g in (g1, g2)]
+    return f"{names[0]}-{names[1]} ({types[0]}-{types[1]})"
   iterations = [int(m0.opt.iterations)] + ([args.more_iterations] if args.more_iterations else [])
   pairs = collections.defaultdict(lambda: dict(states=0, n_mujoco=0, n_mjx=0, deepest_mujoco=0.0,
                                                deepest_mjx=0.0, only_mujoco=0, only_mjx=0,

@@ -269,12 +269,11 @@ def cmd_export(args) -> int:
   saved = checkpoint.read_config(loaded.step_dir)
   slim_cfg = dict(cfg.to_dict(), num_envs=1, env_steps_trained=loaded.env_steps,
                   trained_num_envs=saved.get("trained_num_envs", cfg.num_envs),
-                  **({"trained_num_minibatches": saved.get("trained_num_minibatches",
-                                                           cfg.num_minibatches)}
-                     if "num_minibatches" in cfg else {}),
                   physics=getattr(loaded.agent.env, "impl", "jax"),
-                  trained_physics=saved.get("trained_physics", saved.get("physics", "jax")),
-                  **({"num_minibatches": 1} if "num_minibatches" in cfg else {}))
+                  trained_physics=saved.get("trained_physics", saved.get("physics", "jax")))
+  if "num_minibatches" in cfg:   # PPO-family: SGD over the one env's batch in one minibatch
+    slim_cfg.update(num_minibatches=1, trained_num_minibatches=saved.get(
+        "trained_num_minibatches", cfg.num_minibatches))
   if "impl" in saved.get("env", {}):
     # The backend asked for in training (the one slim env above is JAX's): a resume trains on it.
     slim_cfg["env"]["impl"] = saved["env"]["impl"]

@@ -30,11 +30,17 @@ class LoadError(Exception):
   """A checkpoint whose config cannot be turned back into an agent (one-line message)."""
 
 
+def is_slim_export(saved: Dict[str, Any]) -> bool:
+  """Whether a saved config is a slim export's (`scripts/grid.py export`: its env batch cut to
+  one env, what was trained recorded as trained_*)."""
+  return "trained_num_envs" in saved
+
+
 def as_trained(saved: Dict[str, Any]) -> Dict[str, Any]:
-  """A saved config with the settings it was trained with. A slim export (`scripts/grid.py
-  export`: one env, one minibatch, for evaluation) records those as trained_*; a run resumed from
-  it trains on with them. Other configs come back unchanged."""
-  if "trained_num_envs" not in saved:
+  """A saved config with the settings it was trained with. A slim export (one env, one
+  minibatch, for evaluation) records those as trained_*; a run resumed from it trains on with
+  them. Other configs come back unchanged."""
+  if not is_slim_export(saved):
     return saved
   if "num_minibatches" in saved and "trained_num_minibatches" not in saved:
     raise LoadError("this slim export does not record the number of minibatches it trained "

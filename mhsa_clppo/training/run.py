@@ -139,15 +139,16 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
       raw = checkpoint.read_config(found[1])
+      slim = loading.is_slim_export(raw)
       saved = loading.as_trained(raw)
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
-      if raw is saved and saved.get("physics", physics) == physics:
+      if not slim and saved.get("physics", physics) == physics:
         states.append(checkpoint.restore(found[1], template))
         continue
       # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
       # Data layouts) or cut to one env (a slim export): restore the learner, start a fresh env
       # batch (as the first update does).
-      why = ("is a slim export (one env)" if raw is not saved else
+      why = ("is a slim export (one env)" if slim else
              f"ran its envs on {saved['physics']} physics, this run on {physics}")
       log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
       got = checkpoint.restore_learner(found[1], template)
