@@ -51,6 +51,9 @@ args_of() {
   case "$1" in
     grooves-s0) echo "--seed 0" ;;            # the benchmark (finger grooves, |yaw| >= 0.8)
     grooves-s1) echo "--seed 1" ;;
+    grooves-s2) echo "--seed 2" ;;
+    grooves-ppo-s0) echo "--seed 0 --algo ppo" ;;   # issue 14's PPO row on the benchmark
+    grooves-ppo-s1) echo "--seed 1 --algo ppo" ;;
     fingers-easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
     bench-s0) echo "--seed 0 $oh" ;;
     bench-s1) echo "--seed 1 $oh" ;;
@@ -73,7 +76,7 @@ args_of() {
     fingers-yawpi) echo "--seed 0 $oh --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
     # The same without the headings a curl solves (|yaw| >= 0.8 rad: yaw 0.8 to 2 pi - 0.8).
     fingers-yawband) echo "$(args_of fingers-yawpi) --env-set init.cube_yaw=3.14159 --env-set init.cube_yaw_noise=2.34159" ;;
-    *) echo "unknown run $1 (grooves-s0 grooves-s1 fingers-easy-s0 bench-s0 bench-s1 overhang-s0" \
+    *) echo "unknown run $1 (grooves-s0 grooves-s1 grooves-s2 grooves-ppo-s0 grooves-ppo-s1 fingers-easy-s0 bench-s0 bench-s1 overhang-s0" \
             "littleside-s0 easy-s0 littleside-kl02 littleside-ent01 littleside-kl02ent01 bench-kl02" \
             "bench-ent01 bench-kl02-s1 littleside-ent01cap bench-ent01cap fingers-yawpi fingers-yawband)" >&2; return 2 ;;
   esac

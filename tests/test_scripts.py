@@ -1,0 +1,41 @@
+"""The shell helpers under scripts/ stop with a clear message on bad input (no GPU needed)."""
+import pathlib
+import shutil
+import subprocess
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _repo(tmp_path):
+  """A scratch git repo holding only scripts/pack_warp.sh (the script works in its repo root)."""
+  subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+  (tmp_path / "scripts").mkdir()
+  shutil.copy(ROOT / "scripts" / "pack_warp.sh", tmp_path / "scripts")
+  return tmp_path
+
+
+def _pack(repo, *args):
+  return subprocess.run(["bash", "scripts/pack_warp.sh", *args], cwd=repo,
+                        capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_pack_warp_without_the_wheel_parts_says_what_to_run(tmp_path):
+  r = _pack(_repo(tmp_path))
+  assert r.returncode == 2
+  assert "fetch-warp.sh" in r.stderr and ".warp/a/p1" in r.stderr
+  assert not (tmp_path / ".warp" / "s9").exists()
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_pack_warp_refuses_parts_whose_hash_does_not_match(tmp_path):
+  repo = _repo(tmp_path)
+  for part, data in (("a/p1", b"x" * 10), ("b/p2", b"y" * 10), ("c/p3", b"z" * 10)):
+    (repo / ".warp" / part).parent.mkdir(parents=True, exist_ok=True)
+    (repo / ".warp" / part).write_bytes(data)
+  (repo / ".warp" / "c" / "sha256").write_text("0" * 64 + "\n")
+  r = _pack(repo)
+  assert r.returncode == 4 and "hash mismatch" in r.stderr
+  assert not (repo / ".warp" / "s9").exists()
