@@ -423,3 +423,12 @@ def test_committed_pretrained_policy_evaluates():
   assert res["algo"] == "mhsa-cl-ppo" and res["episodes"] == 32
   assert res["env_steps_trained"] == 3145728
   assert res["success_rate"] >= 0.8, res
+
+
+@pytest.mark.slow
+def test_committed_benchmark_policy_beats_the_no_learning_baselines():
+  """The benchmark checkpoint (RH56DFX, 4M CPU env steps) loads from its slim export and flips far
+  more often than the best constant action does (9.8% of 1,000 starts; it flips 40% of 10,000)."""
+  res = ev.evaluate(str(ROOT / "checkpoints" / "benchmark-cpu-4m"), episodes=64, num_envs=64, seed=0)
+  assert res["env"] == "UnderactuatedHandCubeFlip" and res["env_steps_trained"] == 4014080
+  assert res["success_rate"] >= 0.2, res
