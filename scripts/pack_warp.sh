@@ -7,16 +7,20 @@
 # CPU JIT (bin/warp-clang.so, 69 MB: Warp loads it only if present and compiles CUDA kernels with
 # the NVRTC inside bin/warp.so), its examples or its tests; what is left, as an xz tarball, is
 # ~79 MB, in two parts:
-#   .warp/s9/a/x00 (sized to travel beside .whl and the tree), .warp/s9/b/x01 + sha256.
+#   .warp/slim/a/x00 (sized to travel beside .whl and the tree), .warp/slim/b/x01 + sha256.
 # Here, in the project root (~3 min on 2 cores):   bash scripts/pack_warp.sh
 # Then, back to back on one warm machine:
-#   call 1: carry [".whl", ".warp/s9/a"]: <the usual .whl install line>; mkdir -p /tmp/wp && cp .warp/s9/a/x00 /tmp/wp/
-#   call 2: carry [".warp/s9/b"]: bash scripts/pack_warp.sh --install && export PYTHONPATH=/tmp/site
+#   call 1: carry [".whl", ".warp/slim/a"]: <the usual .whl install line>; mkdir -p /tmp/wp && cp .warp/slim/a/x00 /tmp/wp/
+#   call 2: carry [".warp/slim/b"]: bash scripts/pack_warp.sh --install && export PYTHONPATH=/tmp/site
 # (--install joins the parts, checks the hash and unpacks into /tmp/site, next to the wheels.)
 set -euo pipefail
+same_hash() { [ "$(sha256sum "$1" | cut -d' ' -f1)" = "$(cat "$2")" ]; }
 if [ "${1:-}" = "--install" ]; then
-  cat /tmp/wp/x00 .warp/s9/b/x01 > /tmp/wp/warp.tar.xz
-  [ "$(sha256sum /tmp/wp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/s9/b/sha256)" ] \
+  for p in /tmp/wp/x00 .warp/slim/b/x01 .warp/slim/b/sha256; do
+    [ -f "$p" ] || { echo "pack_warp: $p missing (call 1 copies x00 to /tmp/wp; call 2 carries .warp/slim/b)" >&2; exit 2; }
+  done
+  cat /tmp/wp/x00 .warp/slim/b/x01 > /tmp/wp/warp.tar.xz
+  same_hash /tmp/wp/warp.tar.xz .warp/slim/b/sha256 \
     || { echo "pack_warp: hash mismatch (were both parts sent to the same machine?)" >&2; exit 4; }
   mkdir -p /tmp/site
   python3 -c "import tarfile; tarfile.open('/tmp/wp/warp.tar.xz', 'r:xz').extractall('/tmp/site', filter='data')"
@@ -29,17 +33,17 @@ for p in .warp/a/p1 .warp/b/p2 .warp/c/p3; do
 done
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
 cat .warp/a/p1 .warp/b/p2 .warp/c/p3 > "$tmp/w.whl"
-[ "$(sha256sum "$tmp/w.whl" | cut -d' ' -f1)" = "$(cat .warp/c/sha256)" ] || { echo "pack_warp: wheel hash mismatch" >&2; exit 4; }
+same_hash "$tmp/w.whl" .warp/c/sha256 || { echo "pack_warp: wheel hash mismatch" >&2; exit 4; }
 python3 -c "import zipfile, sys; zipfile.ZipFile(sys.argv[1]).extractall(sys.argv[2])" "$tmp/w.whl" "$tmp/x"
 rm -rf "$tmp/x/warp/examples" "$tmp/x/warp/tests" "$tmp/x/warp/bin/warp-clang.so"
 echo "packing $(du -sh "$tmp/x" | cut -f1) with xz -9e ..."
 (cd "$tmp/x" && tar cf - warp warp_lang-*.dist-info | xz -9e -T0 > "$tmp/warp.tar.xz")
 # Part 1 fills what call 1 leaves: 64 MiB minus the tree, .whl and a 1 MB margin.
 tree=$(git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1)
-whl=$(du -sb .whl 2>/dev/null | cut -f1 || echo 0)
+whl=$(du -sb .whl 2>/dev/null | cut -f1 || true)
 first=$((67108864 - tree - ${whl:-0} - 1000000))
-rm -rf .warp/s9 && mkdir -p .warp/s9/a .warp/s9/b
-head -c "$first" "$tmp/warp.tar.xz" > .warp/s9/a/x00
-tail -c +"$((first + 1))" "$tmp/warp.tar.xz" > .warp/s9/b/x01
-sha256sum "$tmp/warp.tar.xz" | cut -d' ' -f1 > .warp/s9/b/sha256
-ls -l .warp/s9/a .warp/s9/b
+rm -rf .warp/slim && mkdir -p .warp/slim/a .warp/slim/b
+head -c "$first" "$tmp/warp.tar.xz" > .warp/slim/a/x00
+tail -c +"$((first + 1))" "$tmp/warp.tar.xz" > .warp/slim/b/x01
+sha256sum "$tmp/warp.tar.xz" | cut -d' ' -f1 > .warp/slim/b/sha256
+ls -l .warp/slim/a .warp/slim/b

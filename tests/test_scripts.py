@@ -26,7 +26,7 @@ def test_pack_warp_without_the_wheel_parts_says_what_to_run(tmp_path):
   r = _pack(_repo(tmp_path))
   assert r.returncode == 2
   assert "fetch-warp.sh" in r.stderr and ".warp/a/p1" in r.stderr
-  assert not (tmp_path / ".warp" / "s9").exists()
+  assert not (tmp_path / ".warp" / "slim").exists()
 
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
@@ -38,4 +38,10 @@ def test_pack_warp_refuses_parts_whose_hash_does_not_match(tmp_path):
   (repo / ".warp" / "c" / "sha256").write_text("0" * 64 + "\n")
   r = _pack(repo)
   assert r.returncode == 4 and "hash mismatch" in r.stderr
-  assert not (repo / ".warp" / "s9").exists()
+  assert not (repo / ".warp" / "slim").exists()
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_pack_warp_install_without_the_second_part_says_which_is_missing(tmp_path):
+  r = _pack(_repo(tmp_path), "--install")   # the scratch repo carries no .warp/slim/b
+  assert r.returncode == 2 and "missing" in r.stderr and "warp unpacked" not in r.stdout
