@@ -1,28 +1,64 @@
 #!/usr/bin/env bash
 # The whole Table 4/5 grid on one GPU in one go: the five algorithms train at once as five
-# processes (their XLA compiles overlap on the host CPUs; the GPU is shared), 3 seeds each
-# vmapped, the same env-step budget, then each final checkpoint is evaluated on 10,000 episodes.
-# Then docs/results.md + docs/results_curves.png are regenerated from results/grid/*.json and the
-# best MHSA-CL-PPO seed is exported (slim) to runs/grid/best-mhsa-cl-ppo (copy it to checkpoints/).
-# Usage: bash scripts/gpu_grid.sh [TOTAL_STEPS_PER_SEED] [NUM_ENVS]; results in results/grid/.
+# processes (their XLA compiles overlap on the host CPUs; the GPU is shared), 3 seeds each (on
+# MuJoCo Warp one after another, on MJX-JAX vmapped), the same env-step budget, then each final
+# checkpoint is evaluated on 10,000 episodes (MJX-JAX, deterministic) and the best MHSA-CL-PPO
+# seed is exported (slim) to $RUNS/best-mhsa-cl-ppo (copy it to checkpoints/).
+#
+# Usage: bash scripts/gpu_grid.sh [TOTAL_STEPS_PER_SEED] [NUM_ENVS]
+#   env: RESULTS (default results/grid: one <algo>.json per row), RUNS (default runs/grid),
+#        ALGOS (default "ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo"), EPISODES (default 10000),
+#        LIMIT_S (default none: at this many seconds every process gets SIGTERM, saves its runs
+#        and exits; run the same command again on the warm machine to resume), ENV_SETS (extra
+#        --env-set KEY=VALUE words for every row, e.g. "impl=jax").
+#   A row whose $RESULTS/<algo>.json exists for this budget is skipped, so calls add up.
+#   With $OUT set (the device tool's return folder): $OUT/grid.tgz holds $RESULTS, the logs and
+#   the best MHSA-CL-PPO seed's slim export.
+# e.g. the benchmark grid at 10M env steps per seed:
+#   RESULTS=results/grid_bench/10m RUNS=runs/grid10m LIMIT_S=520 bash scripts/gpu_grid.sh 10000000 4096
 set -u
 steps=${1:-3000000}
 envs=${2:-2048}
+results=${RESULTS:-results/grid}
+runs=${RUNS:-runs/grid}
+algos=${ALGOS:-ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo}
+episodes=${EPISODES:-10000}
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} XLA_PYTHON_CLIENT_MEM_FRACTION=0.15
-mkdir -p results/grid runs/grid
+export PYTHONUNBUFFERED=1
+mkdir -p "$results" "$runs"
+env_sets=()
+for kv in ${ENV_SETS:-}; do env_sets+=(--env-set "$kv"); done
+limit=()
+[ -n "${LIMIT_S:-}" ] && limit=(timeout -k 60 "$LIMIT_S")
+
+done_for_budget() {   # is $results/$1.json a finished row of this budget and batch?
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); sys.exit(not (d['config']['total_steps'] == int(sys.argv[2]) and d['num_envs'] == int(sys.argv[3])))" \
+      "$results/$1.json" "$steps" "$envs" 2>/dev/null
+}
+
 pids=()
-for algo in ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo; do
+for algo in $algos; do
+  if done_for_budget "$algo"; then echo "$algo: $results/$algo.json done, skipped"; continue; fi
   extra=()
   # DDPG on thousands of envs: a 1M-transition buffer and 128 gradient steps per update
   # (batch 256: each transition is sampled ~0.5 times); see mhsa_clppo/training/ddpg.py.
   [ "$algo" = ddpg ] && extra=(--set buffer_size=1048576 --set grad_steps=128)
-  python3 scripts/grid.py run --algos "$algo" --seeds 3 --total-steps "$steps" --num-envs "$envs" \
-      --set updates_per_call=8 "${extra[@]}" > "runs/grid/$algo.log" 2>&1 &
+  resume=()
+  ls "$runs/$algo"/seed0/checkpoints/[0-9]* > /dev/null 2>&1 && resume=(--resume)
+  "${limit[@]}" python3 scripts/grid.py run --algos "$algo" --seeds 3 --total-steps "$steps" \
+      --num-envs "$envs" --episodes "$episodes" --out "$runs" --results "$results" \
+      --set updates_per_call=8 "${extra[@]}" "${env_sets[@]}" "${resume[@]}" >> "$runs/$algo.log" 2>&1 &
   pids+=($!)
 done
 rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=1; done
-grep -h -v warp runs/grid/*.log | grep -E "===|seed|wrote|error|Error" || true
-[ $rc = 0 ] || exit $rc
-python3 scripts/grid.py report || exit
-python3 scripts/grid.py export --best mhsa-cl-ppo --out runs/grid/best-mhsa-cl-ppo
+grep -h -v warp "$runs"/*.log | grep -E "===|seed [0-9]|wrote|interrupted|rror" || true
+best=()
+if done_for_budget mhsa-cl-ppo; then
+  python3 scripts/grid.py export --best mhsa-cl-ppo --runs "$runs" --results "$results" \
+      --out "$runs/best-mhsa-cl-ppo" && best=("$runs/best-mhsa-cl-ppo")
+fi
+if [ -n "${OUT:-}" ]; then   # one file: the device tool returns at most 8
+  tar czf "$OUT/grid.tgz" "$results" "$runs"/*.log "${best[@]}" 2>/dev/null
+fi
+exit $rc

@@ -236,15 +236,17 @@ def resolve_impl(impl: str) -> str:
   """"jax" or "warp" for a config's impl ("auto": Warp on a CUDA GPU when warp-lang imports)."""
   if impl not in IMPLS:
     raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
-  if impl != "auto":
-    return impl
-  if jax.default_backend() != "gpu":
+  if impl == "jax" or (impl == "auto" and jax.default_backend() != "gpu"):
     return "jax"
   try:
     import warp  # pylint: disable=import-outside-toplevel
   except ImportError:
+    if impl == "warp":   # MJX's own error, later, is a long traceback
+      raise ImportError('impl="warp" needs warp-lang: pip install -e ".[warp]"') from None
     return "jax"
-  warp.config.log_level = warp.LOG_WARNING   # no init banner, no per-module load lines
+  # No init banner and no per-module load lines (one per kernel, ~40 a run), whether Warp was
+  # asked for by name or picked by "auto".
+  warp.config.log_level = warp.LOG_WARNING
   return "warp"
 
 
