@@ -282,3 +282,16 @@ def test_contact_check_compares_the_two_engines_per_geom_pair(tmp_path):
   labels = [r["pair"] for r in rec["pairs"]]
   assert not any(l.startswith("palm-") for l in labels)       # the box no longer collides
   assert sum(l == "palm_caps-cube (capsule-box)" for l in labels) == 1   # one row for all capsules
+
+
+def test_physics_backend_choice(monkeypatch):
+  """impl "auto" keeps MJX-JAX on a CPU; "warp" named without warp-lang stops with the install
+  line (not MJX's traceback from deep inside the first step); a typo is refused."""
+  assert hand_cube.resolve_impl("jax") == "jax"
+  if jax.default_backend() == "cpu":
+    assert hand_cube.resolve_impl("auto") == "jax"
+  monkeypatch.setitem(sys.modules, "warp", None)   # import warp -> ImportError
+  with pytest.raises(ImportError, match=r"pip install -e \"\.\[warp\]\""):
+    hand_cube.resolve_impl("warp")
+  with pytest.raises(ValueError, match="impl must be one of"):
+    hand_cube.resolve_impl("wrap")
