@@ -281,6 +281,29 @@ def test_curriculum_off_is_final_criterion():
   assert float(cs2.target) == pytest.approx(0.9) and int(cs2.phase) == 2
 
 
+def _first_wave(num_envs: int, kw: dict, p_success: float = 0.1, horizon: int = 100) -> int:
+  """Phase after the first `horizon` steps of a fresh batch: each env's episode succeeds with
+  probability p_success at a step uniform in 20..60 (then restarts), else times out at horizon."""
+  rng = np.random.default_rng(0)
+  succ_at = np.where(rng.random(num_envs) < p_success, rng.integers(20, 61, num_envs), -1)
+  cs = cl.init(True, 0.9)
+  for t in range(1, horizon + 1):
+    n_succ = float(np.sum(succ_at == t) + np.sum((succ_at > 0) & (t == 2 * succ_at)))
+    n_done = n_succ + (float(np.sum(succ_at < 0)) if t == horizon else 0.0)
+    cs = cl.update(cs, jnp.float32(n_done), jnp.float32(n_succ), **kw)
+  return int(cs.phase)
+
+
+def test_curriculum_waits_for_the_whole_batch():
+  """In a fresh batch the successes finish first and the failures only at the time limit: with
+  4,096 envs at 10% success the paper-sized 200-episode rate would skip both phases inside the
+  first episode; floored at the batch size (batch_kwargs) the curriculum stays in Initial."""
+  kw = dict(enabled=True, advance_threshold=0.8, ramp_episodes=200.0, final=0.9)
+  assert _first_wave(4096, dict(kw, window=200.0, min_phase_episodes=200.0)) == 2   # the bias
+  assert _first_wave(4096, dict(kw, **cl.batch_kwargs(200.0, 200.0, 4096))) == 0
+  assert cl.batch_kwargs(200.0, 200.0, 64) == dict(window=200.0, min_phase_episodes=200.0)
+
+
 def test_parallel_episodes_all_count():
   kw = dict(enabled=True, window=100.0, advance_threshold=0.99, min_phase_episodes=1e9,
             ramp_episodes=200.0, final=0.9)

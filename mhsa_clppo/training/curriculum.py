@@ -11,6 +11,14 @@ recent finished episodes, window ~`window` episodes) reaches `advance_threshold`
 `min_phase_episodes` episodes finished in the phase. The paper gives no threshold; ours is in
 the trainer config (default 0.8). The moving average restarts at each phase change so that it
 measures success against the new target. Episodes finishing in the same step all count.
+
+With B parallel envs both counts are at least B (`batch_kwargs`): the first episodes to finish
+after training starts are the short ones, successes, while every failure runs to the time limit,
+so a rate over the first 200 finished episodes of 4,096 envs says "success" long before one
+episode per env has ended (session 11, before this floor: Initial -> Final inside the first
+update of a 4,096-env run whose success at the 0.7 target was ~10%). At least one episode per
+env in the window and in the phase makes it a rate over the whole batch. At B <= 200 (the CPU
+runs) the paper-sized 200 stands unchanged.
 """
 
 from __future__ import annotations
@@ -53,6 +61,13 @@ def _rate(num: jax.Array, den: jax.Array) -> jax.Array:
 
 def success_rate(cs: CurriculumState) -> jax.Array:
   return _rate(cs.succ_num, cs.succ_den)
+
+
+def batch_kwargs(window: float, min_phase_episodes: float, num_envs: int) -> dict:
+  """{window, min_phase_episodes} for `update` with num_envs parallel envs: each at least
+  num_envs (see the module docstring)."""
+  return dict(window=max(float(window), float(num_envs)),
+              min_phase_episodes=max(float(min_phase_episodes), float(num_envs)))
 
 
 def update(cs: CurriculumState, n_done: jax.Array, n_success: jax.Array, *, enabled: bool,

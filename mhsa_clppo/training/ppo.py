@@ -73,6 +73,7 @@ def default_config(algo: str = "mhsa-cl-ppo",
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
   c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
+  # Both at least num_envs in training (curriculum.batch_kwargs: a fair rate over the batch).
   c.curriculum.window = 200.0           # episodes in the moving-average success rate
   c.curriculum.min_phase_episodes = 200.0
   c.curriculum.ramp_episodes = 200.0    # the paper's n_epi / 200
@@ -138,10 +139,9 @@ class Agent:
   @property
   def curriculum_kwargs(self) -> Dict[str, Any]:
     c = self.cfg.curriculum
-    return dict(enabled=bool(self.cfg.use_cl), window=c.window,
-                advance_threshold=c.advance_threshold,
-                min_phase_episodes=c.min_phase_episodes, ramp_episodes=c.ramp_episodes,
-                final=self.final_target)
+    return dict(enabled=bool(self.cfg.use_cl), advance_threshold=c.advance_threshold,
+                ramp_episodes=c.ramp_episodes, final=self.final_target,
+                **cl.batch_kwargs(c.window, c.min_phase_episodes, self.cfg.num_envs))
 
   @property
   def final_target(self) -> float:
