@@ -1,9 +1,14 @@
-"""Learning-curve figures (matplotlib, headless)."""
+"""Learning-curve figures (matplotlib, headless).
+
+  python -m mhsa_clppo.plotting runs/x/metrics.jsonl curve.png --title "MHSA-CL-PPO, 100M steps"
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
+import sys
 from typing import Dict, List, Sequence
 
 import matplotlib
@@ -44,3 +49,27 @@ def learning_curve(rows: Sequence[Dict], out_png: str | pathlib.Path, title: str
   fig.tight_layout()
   fig.savefig(out_png, dpi=110)
   plt.close(fig)
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description="Plot a run's metrics.jsonl (train.py's log) as its "
+                              "learning curve: episode reward, success, drop, curriculum target.")
+  p.add_argument("metrics", help="a metrics.jsonl written by train.py")
+  p.add_argument("out", help="the PNG to write")
+  p.add_argument("--title", default="")
+  args = p.parse_args(argv)
+  try:
+    rows = read_jsonl(args.metrics)
+  except (OSError, json.JSONDecodeError) as e:
+    print(f"error: cannot read {args.metrics}: {e}", file=sys.stderr)
+    return 2
+  if not rows:
+    print(f"error: {args.metrics} has no rows", file=sys.stderr)
+    return 2
+  learning_curve(rows, args.out, args.title)
+  print(f"wrote {args.out} ({len(rows)} points, {rows[-1]['env_steps']:,} env steps)")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -3,6 +3,8 @@ line on stderr, exit code 2 and no output written (table-driven; nothing here co
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 import train
@@ -127,3 +129,15 @@ def test_first_stop_signal_sets_a_flag_and_the_second_raises(capsys):
     with pytest.raises(KeyboardInterrupt):
       os.kill(os.getpid(), signal.SIGINT)
   assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_plotting_cli_draws_a_run_and_refuses_a_missing_file(tmp_path, capsys):
+  from mhsa_clppo import plotting
+  rows = [{"env_steps": 1000 * (i + 1), "episode_reward": float(i), "success_rate": 0.1 * i,
+           "final_success_rate": 0.05 * i, "dropped_rate": 0.0, "align_target": 0.7}
+          for i in range(5)]
+  (tmp_path / "m.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+  assert plotting.main([str(tmp_path / "m.jsonl"), str(tmp_path / "c.png")]) == 0
+  assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG" and "5 points" in capsys.readouterr().out
+  assert plotting.main([str(tmp_path / "none.jsonl"), str(tmp_path / "d.png")]) == 2
+  assert not (tmp_path / "d.png").exists()
