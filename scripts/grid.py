@@ -167,6 +167,26 @@ def ordering_lines(recs) -> list:
           "| paper's claim | ours: higher minus lower | ours |", "|---|---:|---|", *rows]
 
 
+def robustness_lines(files) -> list:
+  """Issue 14's one-factor table from `scripts/robustness.py` JSON files: one column pair (MJX,
+  plain MuJoCo) per policy, success % with its 95% interval."""
+  recs = [json.loads(pathlib.Path(f).read_text()) for f in files]
+  if not recs:
+    return []
+  cell = lambda r, b: ("n/a" if b not in r else f"{100 * r[b]['success_rate']:.1f} "
+                       f"({100 * r[b]['success_ci95'][0]:.1f}-{100 * r[b]['success_ci95'][1]:.1f})")
+  head = " | ".join(f"{pathlib.Path(f).stem} ({d['env_steps_trained'] / 1e6:.1f}M steps): MJX | plain MuJoCo"
+                    for f, d in zip(files, recs))
+  lines = ["", "## Robustness: one factor at a time (`scripts/robustness.py`)", "",
+           f"Success % (95% interval), {', '.join(sorted({str(d['episodes']) for d in recs}))} "
+           f"episodes per cell, the same episode seeds in every row, on `{recs[0]['env']}`.", "",
+           f"| perturbation | {head} |", "|---|" + "---:|" * (2 * len(recs))]
+  for i, row in enumerate(recs[0]["rows"]):
+    cells = " | ".join(f"{cell(d['rows'][i], 'mjx')} | {cell(d['rows'][i], 'mujoco')}" for d in recs)
+    lines.append(f"| {row['name']} | {cells} |")
+  return lines + [""]
+
+
 def cmd_report(args) -> int:
   import numpy as np
   import matplotlib
@@ -232,6 +252,7 @@ def cmd_report(args) -> int:
   ax.legend(fontsize=8)
   ax.set_title("Training curves, mean ± std over seeds")
   fig.tight_layout()
+  lines += robustness_lines(sorted(pathlib.Path(args.robustness).glob("benchmark-*.json")))
   notes = pathlib.Path(args.notes) if args.notes else results / "NOTES.md"
   if notes.exists():
     lines += [notes.read_text()]
@@ -311,6 +332,8 @@ def main(argv=None) -> int:
   g = sub.add_parser("report", help="docs/results.md + docs/results_curves.png from results/grid")
   g.add_argument("--results", default=str(ROOT / "results" / "grid"))
   g.add_argument("--doc", default=str(ROOT / "docs" / "results.md"), help="markdown to write")
+  g.add_argument("--robustness", default=str(ROOT / "results" / "robustness"),
+                 help="folder of scripts/robustness.py JSON: benchmark-*.json become a table")
   g.add_argument("--notes", default=None,
                  help="markdown appended to the report (the analysis)")
   e = sub.add_parser("export", help="slim, committable copy of a run's latest checkpoint")

@@ -167,3 +167,17 @@ def test_grid_run_trains_warp_seeds_one_by_one_and_resumes(tmp_path, monkeypatch
   for k in (0, 1):
     rows = [json.loads(l) for l in (runs / "ppo" / f"seed{k}" / "metrics.jsonl").read_text().splitlines()]
     assert [r["update"] for r in rows] == [1, 2]
+
+
+def test_report_robustness_table_from_json(tmp_path):
+  row = lambda name, p: {"name": name, "mjx": {"success_rate": p, "success_ci95": [p - 0.03, p + 0.03]}}
+  for stem, p in (("benchmark-a", 0.4), ("benchmark-b", 0.6)):
+    (tmp_path / f"{stem}.json").write_text(json.dumps(
+        {"env": "UnderactuatedHandCubeFlip", "env_steps_trained": 4_000_000, "episodes": 1000,
+         "rows": [row("nominal", p), row("friction x0.5", p / 2)]}))
+  lines = grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json")))
+  table = [l for l in lines if l.startswith("| ")]
+  assert "benchmark-a (4.0M steps): MJX" in table[0] and "benchmark-b" in table[0]
+  assert table[1] == "| nominal | 40.0 (37.0-43.0) | n/a | 60.0 (57.0-63.0) | n/a |"
+  assert table[2].startswith("| friction x0.5 | 20.0 (17.0-23.0)")
+  assert grid.robustness_lines([]) == []
