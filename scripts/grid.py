@@ -181,9 +181,13 @@ def robustness_lines(files) -> list:
            f"Success % (95% interval), {', '.join(sorted({str(d['episodes']) for d in recs}))} "
            f"episodes per cell, the same episode seeds in every row, on `{recs[0]['env']}`.", "",
            f"| perturbation | {head} |", "|---|" + "---:|" * (2 * len(recs))]
-  for i, row in enumerate(recs[0]["rows"]):
-    cells = " | ".join(f"{cell(d['rows'][i], 'mjx')} | {cell(d['rows'][i], 'mujoco')}" for d in recs)
-    lines.append(f"| {row['name']} | {cells} |")
+  # Rows by name: a file written with `robustness.py --rows ...` holds only some of them.
+  by_name = [{r["name"]: r for r in d["rows"]} for d in recs]
+  names = list(dict.fromkeys(r["name"] for d in recs for r in d["rows"]))
+  for name in names:
+    cells = " | ".join(f"{cell(rows.get(name, {}), 'mjx')} | {cell(rows.get(name, {}), 'mujoco')}"
+                       for rows in by_name)
+    lines.append(f"| {name} | {cells} |")
   return lines + [""]
 
 
