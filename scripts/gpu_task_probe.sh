@@ -106,6 +106,8 @@ for r in "${runs[@]}"; do
   out=runs/probe/$r
   if ls "$out"/checkpoints/[0-9]* > /dev/null 2>&1; then
     cmd=(python3 train.py --resume --out "$out" --no-plot)
+    # IMPL named: continue on that backend (a slim export starts a fresh env batch anyway).
+    [ -n "${IMPL:-}" ] && cmd+=(--env-set impl="$IMPL")
   else
     # shellcheck disable=SC2046
     cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs "$num_envs" --num-minibatches "$minibatches"
