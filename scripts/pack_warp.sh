@@ -13,6 +13,8 @@
 #   call 1: carry [".whl", ".warp/slim/a"]: <the usual .whl install line>; mkdir -p /tmp/wp && cp .warp/slim/a/x00 /tmp/wp/
 #   call 2: carry [".warp/slim/b"]: bash scripts/pack_warp.sh --install && export PYTHONPATH=/tmp/site
 # (--install joins the parts, checks the hash and unpacks into /tmp/site, next to the wheels.)
+# `bash scripts/pack_warp.sh --check [WHEEL_FOLDER]` says whether call 1 still fits (session 12:
+# the tree had grown by ~0.6 MB since the parts were cut, so call 1 with .whl did not).
 set -euo pipefail
 same_hash() { [ "$(sha256sum "$1" | cut -d' ' -f1)" = "$(cat "$2")" ]; }
 if [ "${1:-}" = "--install" ]; then
@@ -28,6 +30,16 @@ if [ "${1:-}" = "--install" ]; then
   exit 0
 fi
 root=$(git rev-parse --show-toplevel); cd "$root"
+if [ "${1:-}" = "--check" ]; then   # does call 1 still fit 64 MiB? (the tree grows with commits)
+  wheels=${2:-.whl}
+  tree=$(git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1)
+  total=$((tree + $(du -sb "$wheels" | cut -f1) + $(du -b .warp/slim/a/x00 | cut -f1)))
+  echo "call 1 carries $total bytes (tree $tree + $wheels + .warp/slim/a) of 67108864"
+  [ "$total" -le 67108864 ] && exit 0
+  echo "too much: rerun bash scripts/pack_warp.sh (resizes the parts), or carry a copy of .whl" \
+       "without pyopengl (rendering only, not needed to train) and name it: --check <that folder>" >&2
+  exit 1
+fi
 for p in .warp/a/p1 .warp/b/p2 .warp/c/p3; do
   [ -f "$p" ] || { echo "pack_warp: $p missing: run ../shared/device/fetch-warp.sh first" >&2; exit 2; }
 done
