@@ -167,6 +167,13 @@ def ordering_lines(recs) -> list:
           "| paper's claim | ours: higher minus lower | ours |", "|---|---:|---|", *rows]
 
 
+def dr_note(recs) -> str:
+  """Why a DR policy's column is the same task as the nominal ones (robustness.py pins its ranges)."""
+  return ("" if not any(d["env"].endswith("DR") for d in recs) else
+          " (the DR policy's randomisation ranges and observation noise pinned at their nominal "
+          "values, so every column meets the same benchmark with one factor moved)")
+
+
 def robustness_lines(files) -> list:
   """Issue 14's one-factor table from `scripts/robustness.py` JSON files: one column pair (MJX,
   plain MuJoCo) per policy, success % with its 95% interval."""
@@ -179,7 +186,9 @@ def robustness_lines(files) -> list:
                     for f, d in zip(files, recs))
   lines = ["", "## Robustness: one factor at a time (`scripts/robustness.py`)", "",
            f"Success % (95% interval), {', '.join(sorted({str(d['episodes']) for d in recs}))} "
-           f"episodes per cell, the same episode seeds in every row, on `{recs[0]['env']}`.", "",
+           f"episodes per cell, the same episode seeds in every row, on "
+           f"{' / '.join(f'`{e}`' for e in dict.fromkeys(d['env'] for d in recs))}"
+           f"{dr_note(recs)}.", "",
            f"| perturbation | {head} |", "|---|" + "---:|" * (2 * len(recs))]
   # Rows by name: a file written with `robustness.py --rows ...` holds only some of them.
   by_name = [{r["name"]: r for r in d["rows"]} for d in recs]

@@ -180,4 +180,11 @@ def test_report_robustness_table_from_json(tmp_path):
   assert "benchmark-a (4.0M steps): MJX" in table[0] and "benchmark-b" in table[0]
   assert table[1] == "| nominal | 40.0 (37.0-43.0) | n/a | 60.0 (57.0-63.0) | n/a |"
   assert table[2].startswith("| friction x0.5 | 20.0 (17.0-23.0)")
+  assert "pinned" not in "".join(lines)
+  # A DR policy's column: both envs named, and why they are the same task here.
+  (tmp_path / "benchmark-c.json").write_text(json.dumps(
+      {"env": "UnderactuatedHandCubeFlipDR", "env_steps_trained": 4_000_000, "episodes": 1000,
+       "rows": [row("nominal", 0.5)]}))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert "`UnderactuatedHandCubeFlip` / `UnderactuatedHandCubeFlipDR`" in text and "pinned" in text
   assert grid.robustness_lines([]) == []
