@@ -16,6 +16,8 @@
 # `bash scripts/pack_warp.sh --check [WHEEL_FOLDER]` says whether call 1 still fits (session 12:
 # the tree had grown by ~0.6 MB since the parts were cut, so call 1 with .whl did not).
 set -euo pipefail
+# Bytes the device tool carries of the project tree (tracked + untracked, not ignored).
+tree_bytes() { git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1; }
 same_hash() { [ "$(sha256sum "$1" | cut -d' ' -f1)" = "$(cat "$2")" ]; }
 if [ "${1:-}" = "--install" ]; then
   for p in /tmp/wp/x00 .warp/slim/b/x01 .warp/slim/b/sha256; do
@@ -32,7 +34,7 @@ fi
 root=$(git rev-parse --show-toplevel); cd "$root"
 if [ "${1:-}" = "--check" ]; then   # does call 1 still fit 64 MiB? (the tree grows with commits)
   wheels=${2:-.whl}
-  tree=$(git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1)
+  tree=$(tree_bytes)
   total=$((tree + $(du -sb "$wheels" | cut -f1) + $(du -b .warp/slim/a/x00 | cut -f1)))
   echo "call 1 carries $total bytes (tree $tree + $wheels + .warp/slim/a) of 67108864"
   [ "$total" -le 67108864 ] && exit 0
@@ -51,7 +53,7 @@ rm -rf "$tmp/x/warp/examples" "$tmp/x/warp/tests" "$tmp/x/warp/bin/warp-clang.so
 echo "packing $(du -sh "$tmp/x" | cut -f1) with xz -9e ..."
 (cd "$tmp/x" && tar cf - warp warp_lang-*.dist-info | xz -9e -T0 > "$tmp/warp.tar.xz")
 # Part 1 fills what call 1 leaves: 64 MiB minus the tree, .whl and a 1 MB margin.
-tree=$(git ls-files -co --exclude-standard -z | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1)
+tree=$(tree_bytes)
 whl=$(du -sb .whl 2>/dev/null | cut -f1 || true)
 first=$((67108864 - tree - ${whl:-0} - 1000000))
 rm -rf .warp/slim && mkdir -p .warp/slim/a .warp/slim/b
