@@ -14,6 +14,7 @@
 #   runs: grooves-s0 grooves-s1 (the benchmark since session 7: the cube in the finger grooves,
 #         |yaw| >= 0.8), fingers-easy-s0 (UnderactuatedHandCubeFlipEasy); default: these three.
 #         grooves-cl-s0 grooves-cl-s1: the benchmark again after session 11's curriculum fix.
+#         sideways-cl-s0 sideways-cl-s1: the grooves with |yaw| 0.8 to pi - 0.8 (issue 12's fallback).
 #   on UnderactuatedHandCubeFlipOverhang (the benchmark of sessions 3-6): bench-s0 bench-s1 (two
 #         seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm), littleside-s0 (y 0 to +15 mm),
 #         easy-s0 (the Easy preset of then: x 16.5 +- 1 mm, y +- 3 mm, yaw +- 0.25), the
@@ -57,6 +58,11 @@ args_of() {
     # envs skipped both phases in their first update); new names keep probe_grooves-s0.json.
     grooves-cl-s0) echo "--seed 0" ;;
     grooves-cl-s1) echo "--seed 1" ;;
+    # Session 13, issue 12's fallback (the 183M run plateaued at 62.5%, its failures at the
+    # headings near face E pointing back at the palm): the same grooves with face E pointing
+    # sideways, |yaw| 0.8 to pi - 0.8, so the flip is a 90-degree roll by the fingers under one side.
+    sideways-cl-s0) echo "--seed 0 --env-set init.cube_yaw=0 --env-set init.cube_yaw_noise=2.34159 --env-set init.cube_yaw_gap=0.8" ;;
+    sideways-cl-s1) echo "$(args_of sideways-cl-s0 | sed 's/--seed 0/--seed 1/')" ;;
     grooves-ppo-s0) echo "--seed 0 --algo ppo" ;;   # issue 14's PPO row on the benchmark
     grooves-ppo-s1) echo "--seed 1 --algo ppo" ;;
     fingers-easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
@@ -81,7 +87,7 @@ args_of() {
     fingers-yawpi) echo "--seed 0 $oh --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
     # The same without the headings a curl solves (|yaw| >= 0.8 rad: yaw 0.8 to 2 pi - 0.8).
     fingers-yawband) echo "$(args_of fingers-yawpi) --env-set init.cube_yaw=3.14159 --env-set init.cube_yaw_noise=2.34159" ;;
-    *) echo "unknown run $1 (grooves-s0 grooves-s1 grooves-s2 grooves-cl-s0 grooves-cl-s1 grooves-ppo-s0 grooves-ppo-s1 fingers-easy-s0 bench-s0 bench-s1 overhang-s0" \
+    *) echo "unknown run $1 (grooves-s0 grooves-s1 grooves-s2 grooves-cl-s0 grooves-cl-s1 sideways-cl-s0 sideways-cl-s1 grooves-ppo-s0 grooves-ppo-s1 fingers-easy-s0 bench-s0 bench-s1 overhang-s0" \
             "littleside-s0 easy-s0 littleside-kl02 littleside-ent01 littleside-kl02ent01 bench-kl02" \
             "bench-ent01 bench-kl02-s1 littleside-ent01cap bench-ent01cap fingers-yawpi fingers-yawband)" >&2; return 2 ;;
   esac

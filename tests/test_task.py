@@ -68,6 +68,22 @@ def test_benchmark_starts_lie_in_the_finger_grooves_away_from_a_plain_curl(bench
   assert np.abs(easy[:, 2]).max() <= 0.5 + 1e-6
 
 
+def test_yaw_gap_leaves_out_the_headings_near_the_centre():
+  sideways = envs.load("UnderactuatedHandCubeFlip", config_overrides={
+      "init.cube_yaw": 0.0, "init.cube_yaw_noise": 2.3, "init.cube_yaw_gap": 0.8})
+  yaw = np.abs(_start_poses(sideways, 2000)[:, 2])
+  assert yaw.min() >= 0.8 - 1e-6 and yaw.max() <= 2.3 + 1e-6
+  assert yaw.min() < 0.82 and yaw.max() > 2.28              # both bands, filled to their ends
+  assert abs(np.mean(yaw < 1.55) - 0.5) < 0.05               # uniform over them
+  # The MJX path maps the uniforms the same way.
+  u = np.random.default_rng(1).random((16, hand_cube.NUM_START_UNIFORMS))
+  q_np = np.stack([sideways.start_state(x, xp=np)[0] for x in u])
+  q_jx = jax.vmap(lambda x: sideways.start_state(x)[0])(jnp.asarray(u))
+  np.testing.assert_allclose(q_np, np.asarray(q_jx), atol=1e-6)
+  with pytest.raises(ValueError, match="cube_yaw_gap"):
+    envs.load("UnderactuatedHandCubeFlip", config_overrides={"init.cube_yaw_gap": 3.0})
+
+
 def test_benchmark_starts_rest_with_the_hand_open(bench):
   # "A region where it rests": centred over a finger's round pad the cube rolls off sideways
   # (why y is limited to the grooves); in a groove it stays put for a second with the hand open.

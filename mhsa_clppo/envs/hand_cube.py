@@ -140,6 +140,8 @@ def legacy_config() -> ml_collections.ConfigDict:
   c.init.cube_xy_noise = (0.004, 0.003)
   c.init.cube_yaw_noise = 0.25            # uniform +- rad about z (face A stays up)
   c.init.cube_yaw = 0.0                   # centre of the yaw range, rad (face E along +x at 0)
+  # Headings closer than this to cube_yaw are left out: yaw = cube_yaw +- [gap, cube_yaw_noise].
+  c.init.cube_yaw_gap = 0.0
   c.init.cube_y_slots = ()                # y centres to pick from (m); empty: cube_pos[1]
   c.init.finger_noise = 0.05              # uniform [0, x] rad on each actuated joint
   c.drop = ml_collections.ConfigDict()
@@ -282,6 +284,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
   for name in ("cube_yaw_noise", "finger_noise"):
     if c.init[name] < 0:
       raise ValueError(f"init.{name} must be >= 0, got {c.init[name]}")
+  if not 0 <= c.init.cube_yaw_gap <= c.init.cube_yaw_noise:
+    raise ValueError(f"init.cube_yaw_gap must lie in [0, cube_yaw_noise], got {c.init.cube_yaw_gap}")
   if c.drop.max_dist <= 0:
     raise ValueError(f"drop.max_dist must be positive, got {c.drop.max_dist}")
   if c.unstable_qvel <= 0:
@@ -459,8 +463,8 @@ class HandCubeFlip(Env):
 
     Cube face A up at config.init.cube_pos +- cube_xy_noise (its height follows the cube's
     edge; with cube_y_slots, y is one of those centres, equally likely, +- cube_xy_noise[1]),
-    yaw cube_yaw +- cube_yaw_noise, actuated joints in [0, finger_noise] with their
-    coupled joints following, at rest (ctrl = q, 0).
+    yaw cube_yaw +- cube_yaw_noise (less the headings within cube_yaw_gap of cube_yaw), actuated
+    joints in [0, finger_noise] with their coupled joints following, at rest (ctrl = q, 0).
     """
     c = self._config.init
     sym = 2.0 * u - 1.0
@@ -470,7 +474,11 @@ class HandCubeFlip(Env):
       pick = xp.minimum(xp.floor(u[1] * k), k - 1)
       centre = xp.asarray(c.cube_y_slots)[pick.astype(int)]
       xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * c.cube_xy_noise[1]])
-    yaw = c.cube_yaw + sym[2] * c.cube_yaw_noise
+    if c.cube_yaw_gap > 0:  # the same one uniform, mapped onto the two bands either side
+      span = c.cube_yaw_noise - c.cube_yaw_gap
+      yaw = c.cube_yaw + xp.sign(sym[2]) * (c.cube_yaw_gap + xp.abs(sym[2]) * span)
+    else:
+      yaw = c.cube_yaw + sym[2] * c.cube_yaw_noise
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
     zero = 0.0 * yaw
     # 0.3 mm above the resting height so that the first contact is gentle, not penetrating.
