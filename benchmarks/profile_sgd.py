@@ -70,8 +70,10 @@ def read_trace(trace_dir: str, calls: int) -> Dict[str, Any]:
   data = ProfileData.from_file(files[-1])
   kernels: List[Tuple[float, float]] = []
   ops: Dict[str, List[float]] = collections.defaultdict(list)
+  by_kernel: Dict[str, List[float]] = collections.defaultdict(list)
   source = "gpu"
   gpu = [p for p in data.planes if p.name.startswith("/device:GPU")]
+  lines = sorted({line.name for plane in gpu for line in plane.lines})
   for plane in gpu:
     for line in plane.lines:
       if line.name == "XLA Ops":
@@ -79,6 +81,12 @@ def read_trace(trace_dir: str, calls: int) -> Dict[str, Any]:
           ops[ev.name].append(ev.duration_ns)
       elif line.name.startswith("Stream"):
         kernels += [(ev.start_ns, ev.end_ns) for ev in line.events]
+        for ev in line.events:
+          by_kernel[ev.name].append(ev.duration_ns)
+  if gpu and not ops:
+    # Session 13's H200 trace (JAX 0.11) had no "XLA Ops" line: rank the kernels by name instead
+    # (XLA names its kernels after the fusion they run, e.g. loop_reduce_fusion_12).
+    ops, source = by_kernel, "gpu kernels"
   if not gpu:   # CPU: the XLA client's thunks stand in for kernels and ops
     source = "cpu"
     for plane in data.planes:
@@ -92,7 +100,8 @@ def read_trace(trace_dir: str, calls: int) -> Dict[str, Any]:
             ops[ev.name].append(ev.duration_ns)
   busy = _union_ns(kernels)
   top = sorted(ops.items(), key=lambda kv: -sum(kv[1]))[:15]
-  return {"source": source, "busy_ms": busy / 1e6 / calls, "kernels": len(kernels) / calls,
+  return {"source": source, "trace_lines": lines, "busy_ms": busy / 1e6 / calls,
+          "kernels": len(kernels) / calls,
           "top_ops": [{"op": name, "ms": sum(d) / 1e6 / calls, "count": len(d) / calls,
                        "share": sum(d) / busy if busy else None} for name, d in top]}
 
