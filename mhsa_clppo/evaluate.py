@@ -299,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
                  help="mean MHSA attention over the evaluated states (MHSA policies only)")
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
                  help="evaluate in an env whose config differs from the checkpoint's by a dotted "
-                      "key, as in train.py, e.g. --env-set init.cube_yaw_noise=0.25 (repeatable)")
+                      "key, as in train.py, e.g. --env-set init.cube_yaw_gap=0 (repeatable)")
   return p
 
 

@@ -11,10 +11,11 @@
 #   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 fingers-easy-s0
 #   With $OUT set (the device tool's return folder) the results and a slim, backend-independent
 #   copy of each run's latest checkpoint (`scripts/grid.py export`) go into one $OUT/probe.tgz.
-#   runs: grooves-s0 grooves-s1 (the benchmark since session 7: the cube in the finger grooves,
-#         |yaw| >= 0.8), fingers-easy-s0 (UnderactuatedHandCubeFlipEasy); default: these three.
-#         grooves-cl-s0 grooves-cl-s1: the benchmark again after session 11's curriculum fix.
-#         sideways-cl-s0 sideways-cl-s1: the grooves with |yaw| 0.8 to pi - 0.8 (issue 12's fallback).
+#   runs: sideways-cl-s0 sideways-cl-s1 (the benchmark since session 13: the cube in the finger
+#         grooves, |yaw| 0.8 to pi - 0.8), fingers-easy-s0 (UnderactuatedHandCubeFlipEasy);
+#         default: these three. grooves-s0 grooves-s1 grooves-s2 (UnderactuatedHandCubeFlipWide,
+#         the benchmark of sessions 7-12: |yaw| >= 0.8), grooves-cl-s0 grooves-cl-s1 (the same
+#         after session 11's curriculum fix), grooves-ppo-s0 grooves-ppo-s1 (PPO on it).
 #   on UnderactuatedHandCubeFlipOverhang (the benchmark of sessions 3-6): bench-s0 bench-s1 (two
 #         seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm), littleside-s0 (y 0 to +15 mm),
 #         easy-s0 (the Easy preset of then: x 16.5 +- 1 mm, y +- 3 mm, yaw +- 0.25), the
@@ -35,7 +36,7 @@ set -u
 secs=${1:-540}
 shift || true
 runs=("$@")
-[ ${#runs[@]} -gt 0 ] || runs=(grooves-s0 grooves-s1 fingers-easy-s0)
+[ ${#runs[@]} -gt 0 ] || runs=(sideways-cl-s0 sideways-cl-s1 fingers-easy-s0)
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false   # several processes share the GPU
 impl=${IMPL:-auto}
@@ -49,22 +50,23 @@ args_of() {
   # Session 7 moved the benchmark onto the finger links; the runs of sessions 5-6 were on the
   # overhang preset of then, now UnderactuatedHandCubeFlipOverhang, so they name it (their
   # --env-set values are relative to it). --env given here wins over the loop's default.
-  local oh="--env UnderactuatedHandCubeFlipOverhang"
+  local oh="--env UnderactuatedHandCubeFlipOverhang" wide="--env UnderactuatedHandCubeFlipWide"
   case "$1" in
-    grooves-s0) echo "--seed 0" ;;            # the benchmark (finger grooves, |yaw| >= 0.8)
-    grooves-s1) echo "--seed 1" ;;
-    grooves-s2) echo "--seed 2" ;;
-    # The same benchmark runs after session 11's curriculum fix (before it, runs of thousands of
-    # envs skipped both phases in their first update); new names keep probe_grooves-s0.json.
-    grooves-cl-s0) echo "--seed 0" ;;
-    grooves-cl-s1) echo "--seed 1" ;;
-    # Session 13, issue 12's fallback (the 183M run plateaued at 62.5%, its failures at the
-    # headings near face E pointing back at the palm): the same grooves with face E pointing
-    # sideways, |yaw| 0.8 to pi - 0.8, so the flip is a 90-degree roll by the fingers under one side.
-    sideways-cl-s0) echo "--seed 0 --env-set init.cube_yaw=0 --env-set init.cube_yaw_noise=2.34159 --env-set init.cube_yaw_gap=0.8" ;;
-    sideways-cl-s1) echo "$(args_of sideways-cl-s0 | sed 's/--seed 0/--seed 1/')" ;;
-    grooves-ppo-s0) echo "--seed 0 --algo ppo" ;;   # issue 14's PPO row on the benchmark
-    grooves-ppo-s1) echo "--seed 1 --algo ppo" ;;
+    # The benchmark of sessions 7-12 (finger grooves, |yaw| >= 0.8), now ...Wide.
+    grooves-s0) echo "--seed 0 $wide" ;;
+    grooves-s1) echo "--seed 1 $wide" ;;
+    grooves-s2) echo "--seed 2 $wide" ;;
+    # The same runs after session 11's curriculum fix (before it, runs of thousands of envs
+    # skipped both phases in their first update); new names keep probe_grooves-s0.json.
+    grooves-cl-s0) echo "--seed 0 $wide" ;;
+    grooves-cl-s1) echo "--seed 1 $wide" ;;
+    # The benchmark since session 13 (issue 12's fallback: the 183M run on ...Wide plateaued at
+    # 62.5%, its failures at the headings near face E pointing back at the palm): the grooves
+    # with face E pointing sideways, |yaw| 0.8 to pi - 0.8 (init.cube_yaw_gap 0.8 about yaw pi).
+    sideways-cl-s0) echo "--seed 0" ;;
+    sideways-cl-s1) echo "--seed 1" ;;
+    grooves-ppo-s0) echo "--seed 0 --algo ppo $wide" ;;   # issue 14's PPO row on ...Wide
+    grooves-ppo-s1) echo "--seed 1 --algo ppo $wide" ;;
     fingers-easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
     bench-s0) echo "--seed 0 $oh" ;;
     bench-s1) echo "--seed 1 $oh" ;;

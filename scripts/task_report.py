@@ -30,10 +30,11 @@ def start_text(e) -> str:
   ys = (f"y {'/'.join(f'{1e3 * s:+g}' for s in slots)} +-{1e3 * dy:g} mm" if slots else
         f"y {1e3 * (y - dy):+g}..{1e3 * (y + dy):+g} mm")
   yaw0, dyaw = float(st.get("cube_yaw", 0.0)), float(st["cube_yaw_noise"])
+  gap = float(st.get("cube_yaw_gap", 0.0))
   # No '|' in the text: it goes into markdown tables.
-  yaw = (f"yaw +-{dyaw:.3g}" if yaw0 == 0 else
-         f"abs(yaw) >= {abs(yaw0) - dyaw:.2g}" if abs(abs(yaw0) - math.pi) < 1e-4 else
-         f"yaw {yaw0:.3g} +-{dyaw:.3g}")
+  yaw = (f"yaw +-{dyaw:.3g}" if yaw0 == 0 and not gap else
+         f"abs(yaw) {abs(yaw0) - dyaw:.2g}-{math.pi - gap:.3g}" if abs(abs(yaw0) - math.pi) < 1e-4 else
+         f"yaw {yaw0:.3g} +-[{gap:.3g}, {dyaw:.3g}]" if gap else f"yaw {yaw0:.3g} +-{dyaw:.3g}")
   return f"x {1e3 * (x - dx):g}-{1e3 * (x + dx):g} mm, {ys}, {yaw}"
 
 

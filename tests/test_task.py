@@ -19,7 +19,7 @@ from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RH56 = ("UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR", "UnderactuatedHandCubeFlipEasy",
-        "UnderactuatedHandCubeFlipOverhang")
+        "UnderactuatedHandCubeFlipOverhang", "UnderactuatedHandCubeFlipWide")
 B = 8
 
 
@@ -58,7 +58,14 @@ def _start_poses(env, n, seed=0):
 def test_benchmark_starts_lie_in_the_finger_grooves_away_from_a_plain_curl(bench):
   p = _start_poses(bench, 3000)
   assert np.all(np.abs(p[:, 2]) >= 0.8 - 1e-6)            # no heading that a curl flips
-  assert np.abs(p[:, 2]).max() > 3.1                       # ... but every other one
+  assert np.all(np.abs(p[:, 2]) <= np.pi - 0.8 + 1e-6)    # nor one pointing back at the palm
+  assert np.abs(p[:, 2]).max() > np.pi - 0.82 and np.abs(p[:, 2]).min() < 0.82
+  # Centred on pi: every start quaternion has q_z > 0, as in the Wide region the 183M policy
+  # was trained on (it reads q, and -q, the same rotation, is outside what it saw).
+  u = np.random.default_rng(2).random((500, hand_cube.NUM_START_UNIFORMS))
+  assert all(bench.cube_quat(bench.start_state(x, xp=np)[0])[3] > 0 for x in u)
+  wide = _start_poses(envs.load("UnderactuatedHandCubeFlipWide"), 1000)
+  assert np.abs(wide[:, 2]).min() >= 0.8 - 1e-6 and np.abs(wide[:, 2]).max() > 3.1
   gap = np.abs(p[:, 1, None] - np.array(hand_cube.FINGER_GROOVES)[None]).min(axis=1)
   assert gap.max() <= 0.003 + 1e-9                          # within 3 mm of a groove's centre
   counts = [(np.abs(p[:, 1] - g) <= 0.003 + 1e-9).sum() for g in hand_cube.FINGER_GROOVES]
@@ -101,7 +108,7 @@ def test_benchmark_starts_rest_with_the_hand_open(bench):
   # The same check catches an unstable start: on the middle finger's pad it rolls off.
   on_pad = envs.load("UnderactuatedHandCubeFlip", config_overrides={
       "init.cube_y_slots": (-0.007,), "init.cube_xy_noise": (0.0, 0.0), "init.cube_yaw_noise": 0.0,
-      "init.cube_yaw": 1.7})
+      "init.cube_yaw_gap": 0.0, "init.cube_yaw": 1.7})
   sim = hand_cube_mujoco.HandCubeMujoco(on_pad)
   ep, _ = sim.reset(rng)
   for _ in range(50):

@@ -14,11 +14,13 @@ from mhsa_clppo.envs import hand_cube
 from mhsa_clppo.envs.hand_cube import HandCubeFlip
 
 # One env class, config presets (docs/task.md): the benchmark, with domain randomisation, the
-# easy start (a curl solves it), the overhang start behind the knuckle line (the benchmark until
-# session 7, unsolved), and the first hand of this project.
+# benchmark of sessions 7-12 (every heading but those a curl solves), the easy start (a curl
+# solves it), the overhang start behind the knuckle line (the benchmark of sessions 3-6,
+# unsolved), and the first hand of this project.
 _REGISTRY: Dict[str, Tuple[Callable[..., Any], Callable[[], ml_collections.ConfigDict]]] = {
     "UnderactuatedHandCubeFlip": (HandCubeFlip, hand_cube.default_config),
     "UnderactuatedHandCubeFlipDR": (HandCubeFlip, hand_cube.dr_config),
+    "UnderactuatedHandCubeFlipWide": (HandCubeFlip, hand_cube.wide_config),
     "UnderactuatedHandCubeFlipEasy": (HandCubeFlip, hand_cube.easy_config),
     "UnderactuatedHandCubeFlipOverhang": (HandCubeFlip, hand_cube.overhang_config),
     "UnderactuatedHandCubeFlipLegacy": (HandCubeFlip, hand_cube.legacy_config),

@@ -69,19 +69,23 @@ ACTION_SIZE = 12
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
 # Start regions of the RH56DFX variants (palm frame, m / rad): docs/task.md says how they were
 # chosen and what a constant action, the open-loop script and trained policies get on them.
-# Benchmark (session 7): the cube lies on the proximal finger links (centre x 36-50 mm, the
+# Benchmark (session 13): the cube lies on the proximal finger links (centre x 36-50 mm, the
 # knuckle axes at 28.5 mm) in one of the three grooves between neighbouring fingers (y -16.5,
-# +3 or +22.5 mm, +-3 mm: there it rests; centred over a finger's round pad it rolls off), at
-# any heading at least 0.8 rad away from face E pointing along the fingers (yaw pi +- (pi -
-# 0.8)). Near yaw 0 curling the fingers tips the cube E-up, so a constant curl (and even random
-# actions) solve it; at the other headings the fingers under one side must roll it, which finger
-# depending on where it lies and how it is turned.
+# +3 or +22.5 mm, +-3 mm: there it rests; centred over a finger's round pad it rolls off), face
+# E pointing sideways: at least 0.8 rad away from pointing along the fingers (near yaw 0 curling
+# tips the cube E-up, so a constant curl and even random actions solve it) and at least 0.8 rad
+# away from pointing back at the palm (near yaw pi no policy trained for 183M env steps flipped
+# more than 13-39%: docs/task.md, "The start region's path"), i.e. yaw pi +- [0.8, pi - 0.8].
+# The fingers under one side must roll it 90 degrees, which finger depending on where it lies
+# and which way it is turned. Centred on pi, the start quaternions have q_z > 0 (the policy reads
+# q, not -q). Wide (the benchmark of sessions 7-12): the same without the gap near pi.
 FINGER_GROOVES = (-0.0165, 0.003, 0.0225)
-HARD_START = {"cube_pos": (0.043, 0.0, 0.0033), "cube_xy_noise": (0.007, 0.003),
+WIDE_START = {"cube_pos": (0.043, 0.0, 0.0033), "cube_xy_noise": (0.007, 0.003),
               "cube_y_slots": FINGER_GROOVES, "cube_yaw": float(np.pi),
-              "cube_yaw_noise": float(np.pi) - 0.8, "finger_noise": 0.05}
+              "cube_yaw_noise": float(np.pi) - 0.8, "cube_yaw_gap": 0.0, "finger_noise": 0.05}
+HARD_START = dict(WIDE_START, cube_yaw_gap=0.8)
 # Easy: the same grooves with face E pointing along the fingers (yaw +-0.5): a curl flips it.
-EASY_START = dict(HARD_START, cube_yaw=0.0, cube_yaw_noise=0.5)
+EASY_START = dict(WIDE_START, cube_yaw=0.0, cube_yaw_noise=0.5)
 # Overhang (the benchmark of sessions 3-6): the cube on the palm, overhanging its front edge by
 # 2.5-7.5 mm (centre x 12.5-17.5 mm), its front face 11-16 mm behind the knuckle axes, yaw
 # +-0.5 rad: curling alone slides it back onto the thenar step; a flip needs one finger holding
@@ -191,9 +195,15 @@ def _with_start(c: ml_collections.ConfigDict, start: Dict[str, Any]) -> ml_colle
 
 def default_config() -> ml_collections.ConfigDict:
   """UnderactuatedHandCubeFlip, the benchmark: the RH56DFX hand with its latency and speed caps,
-  the cube on the proximal finger links at a heading a plain curl does not solve (HARD_START,
-  docs/task.md). Change settings with dotted overrides, e.g. {"reward_config.scales.drop": -5}."""
+  the cube on the proximal finger links with face E pointing sideways, a heading a plain curl
+  does not solve (HARD_START, docs/task.md). Change settings with dotted overrides, e.g. {"reward_config.scales.drop": -5}."""
   return _with_start(_rh56_config(), HARD_START)
+
+
+def wide_config() -> ml_collections.ConfigDict:
+  """UnderactuatedHandCubeFlipWide: the benchmark of sessions 7-12, any heading at least 0.8 rad
+  from face E along the fingers (yaw 0.8 to 2 pi - 0.8), the headings near pi included."""
+  return _with_start(_rh56_config(), WIDE_START)
 
 
 def easy_config() -> ml_collections.ConfigDict:
@@ -285,7 +295,8 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     if c.init[name] < 0:
       raise ValueError(f"init.{name} must be >= 0, got {c.init[name]}")
   if not 0 <= c.init.cube_yaw_gap <= c.init.cube_yaw_noise:
-    raise ValueError(f"init.cube_yaw_gap must lie in [0, cube_yaw_noise], got {c.init.cube_yaw_gap}")
+    raise ValueError(f"init.cube_yaw_gap ({c.init.cube_yaw_gap}) must lie in [0, init.cube_yaw_noise "
+                     f"({c.init.cube_yaw_noise}); set init.cube_yaw_gap=0 for a range without a gap")
   if c.drop.max_dist <= 0:
     raise ValueError(f"drop.max_dist must be positive, got {c.drop.max_dist}")
   if c.unstable_qvel <= 0:

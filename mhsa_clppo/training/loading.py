@@ -71,8 +71,10 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
   init = saved.get("env", {}).get("init")
   if isinstance(init, dict):
     # Saved before the start region had a yaw centre and y slots (session 7): yaw was centred
-    # on 0 and y uniform, whereas the benchmark's defaults are now pi and the finger grooves.
-    saved["env"] = dict(saved["env"], init={"cube_yaw": 0.0, "cube_y_slots": [], **init})
+    # on 0 and y uniform, whereas the benchmark's defaults are now pi and the finger grooves;
+    # before the yaw gap (session 13) every heading in the range was drawn.
+    saved["env"] = dict(saved["env"], init={"cube_yaw": 0.0, "cube_y_slots": [],
+                                            "cube_yaw_gap": 0.0, **init})
   try:
     cfg = training.default_config(saved["algo"], saved.get("env_name"))
     if legacy:
