@@ -92,6 +92,10 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0, help="evaluation seed (the same for every row)")
   p.add_argument("--out", default=None, help="write the result JSON here")
   p.add_argument("--plot", default=None, help="write a bar chart (PNG) here")
+  p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
+                 help="the nominal env differs from the checkpoint's by a dotted key, as in "
+                      "train.py (repeatable), e.g. init.cube_yaw_gap=0.8: a policy trained on "
+                      "...Wide on the benchmark of session 13")
   args = p.parse_args(argv)
   if args.episodes <= 0:
     print("error: --episodes must be positive", file=sys.stderr)
@@ -100,7 +104,7 @@ def main(argv=None) -> int:
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
   try:
-    loaded = ev.load(args.checkpoint)
+    loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
   except ev.ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -114,6 +118,7 @@ def main(argv=None) -> int:
     return 2
   names = args.rows or list(table)
   result = {"checkpoint": str(loaded.step_dir), "algo": loaded.algo, "env": str(loaded.config.env_name),
+            "env_set": list(args.env_set or []),
             "env_steps_trained": loaded.env_steps, "episodes": args.episodes, "seed": args.seed,
             "backends": args.backends, "rows": []}
   t0 = time.time()

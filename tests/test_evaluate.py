@@ -286,14 +286,17 @@ def test_robustness_script_evaluates_rows_in_both_simulators(run_dir, tmp_path, 
   spec.loader.exec_module(mod)
   out, png = tmp_path / "r.json", tmp_path / "r.png"
   assert mod.main(["--checkpoint", str(run_dir), "--rows", "friction x0.5", "--episodes", "2",
-                   "--out", str(out), "--plot", str(png)]) == 0
+                   "--out", str(out), "--plot", str(png), "--env-set", "init.finger_noise=0.02"]) == 0
   d = json.loads(out.read_text())
+  assert d["env_set"] == ["init.finger_noise=0.02"]
   (row,) = d["rows"]
   assert row["name"] == "friction x0.5" and row["overrides"]["randomize.friction"] == [0.5, 0.5]
   assert "MuJoCo" in row["mujoco"]["device"] and 0 <= row["mjx"]["success_rate"] <= 1
   assert png.stat().st_size > 1000 and "| friction x0.5 |" in capsys.readouterr().out
   assert mod.main(["--checkpoint", str(run_dir), "--rows", "nope"]) == 2
   assert "unknown row 'nope'" in capsys.readouterr().err
+  assert mod.main(["--checkpoint", str(run_dir), "--env-set", "init.nope=1"]) == 2
+  assert "nope" in capsys.readouterr().err
 
 
 # --- errors: one line on stderr, exit code 2, nothing written --------------------------------
