@@ -171,7 +171,15 @@ def dr_note(recs) -> str:
   """Why a DR policy's column is the same task as the nominal ones (robustness.py pins its ranges)."""
   return ("" if not any(d["env"].endswith("DR") for d in recs) else
           " (the DR policy's randomisation ranges and observation noise pinned at their nominal "
-          "values, so every column meets the same benchmark with one factor moved)")
+          "values, so its column meets the nominal task with one factor moved)")
+
+
+def env_set_note(recs) -> str:
+  """Which columns met another env than their policy's own (robustness.py --env-set)."""
+  return ("" if not any(d.get("env_set") for d in recs) else
+          ". Each column meets the env its policy was trained on (named as on that day: before "
+          "session 13 `UnderactuatedHandCubeFlip` meant today's `...Wide`) unless its heading "
+          "names --env-set overrides")
 
 
 def robustness_lines(files) -> list:
@@ -182,13 +190,14 @@ def robustness_lines(files) -> list:
     return []
   cell = lambda r, b: ("n/a" if b not in r else f"{100 * r[b]['success_rate']:.1f} "
                        f"({100 * r[b]['success_ci95'][0]:.1f}-{100 * r[b]['success_ci95'][1]:.1f})")
-  head = " | ".join(f"{pathlib.Path(f).stem} ({d['env_steps_trained'] / 1e6:.1f}M steps): MJX | plain MuJoCo"
-                    for f, d in zip(files, recs))
+  sets = lambda d: "".join(f"; --env-set {kv}" for kv in d.get("env_set") or [])
+  head = " | ".join(f"{pathlib.Path(f).stem} ({d['env_steps_trained'] / 1e6:.1f}M steps{sets(d)}): "
+                    "MJX | plain MuJoCo" for f, d in zip(files, recs))
   lines = ["", "## Robustness: one factor at a time (`scripts/robustness.py`)", "",
            f"Success % (95% interval), {', '.join(sorted({str(d['episodes']) for d in recs}))} "
            f"episodes per cell, the same episode seeds in every row, on "
            f"{' / '.join(f'`{e}`' for e in dict.fromkeys(d['env'] for d in recs))}"
-           f"{dr_note(recs)}.", "",
+           f"{dr_note(recs)}{env_set_note(recs)}.", "",
            f"| perturbation | {head} |", "|---|" + "---:|" * (2 * len(recs))]
   # Rows by name: a file written with `robustness.py --rows ...` holds only some of them.
   by_name = [{r["name"]: r for r in d["rows"]} for d in recs]

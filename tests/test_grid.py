@@ -187,4 +187,12 @@ def test_report_robustness_table_from_json(tmp_path):
        "rows": [row("nominal", 0.5)]}))
   text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "`UnderactuatedHandCubeFlip` / `UnderactuatedHandCubeFlipDR`" in text and "pinned" in text
+  assert "--env-set" not in text
+  # A policy met on another env than its own: the heading names the overrides.
+  (tmp_path / "benchmark-d.json").write_text(json.dumps(
+      {"env": "UnderactuatedHandCubeFlip", "env_steps_trained": 4_000_000, "episodes": 1000,
+       "env_set": ["init.cube_yaw_gap=0.8"], "rows": [row("nominal", 0.8)]}))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert "benchmark-d (4.0M steps; --env-set init.cube_yaw_gap=0.8): MJX" in text
+  assert "unless its heading names --env-set overrides" in text
   assert grid.robustness_lines([]) == []
