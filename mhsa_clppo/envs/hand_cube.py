@@ -196,7 +196,8 @@ def _with_start(c: ml_collections.ConfigDict, start: Dict[str, Any]) -> ml_colle
 def default_config() -> ml_collections.ConfigDict:
   """UnderactuatedHandCubeFlip, the benchmark: the RH56DFX hand with its latency and speed caps,
   the cube on the proximal finger links with face E pointing sideways, a heading a plain curl
-  does not solve (HARD_START, docs/task.md). Change settings with dotted overrides, e.g. {"reward_config.scales.drop": -5}."""
+  does not solve (HARD_START, docs/task.md). Change settings with dotted overrides, e.g.
+  {"reward_config.scales.drop": -5}."""
   return _with_start(_rh56_config(), HARD_START)
 
 
@@ -487,7 +488,8 @@ class HandCubeFlip(Env):
       xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * c.cube_xy_noise[1]])
     if c.cube_yaw_gap > 0:  # the same one uniform, mapped onto the two bands either side
       span = c.cube_yaw_noise - c.cube_yaw_gap
-      yaw = c.cube_yaw + xp.sign(sym[2]) * (c.cube_yaw_gap + xp.abs(sym[2]) * span)
+      side = xp.where(sym[2] < 0, -1.0, 1.0)   # not sign(): 0 would land inside the gap
+      yaw = c.cube_yaw + side * (c.cube_yaw_gap + xp.abs(sym[2]) * span)
     else:
       yaw = c.cube_yaw + sym[2] * c.cube_yaw_noise
     q_act = u[3:3 + len(ACTUATED_JOINTS)] * c.finger_noise
