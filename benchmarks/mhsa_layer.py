@@ -5,7 +5,9 @@ On an H100 (session 6) one SGD step of MHSA-CL-PPO on a minibatch of 8,192 sampl
 0.6 ms against 0.19 ms for PPO's actor without attention, and the hand-written backward pass
 (`mhsa_fused_grad`) cut only 6% of it. This script splits that time so the next optimisation
 is aimed, not guessed. Per variant (the actor without attention = PPO's; MHSA with the fused
-VJP; MHSA under plain autodiff) it times, on random inputs of --batch samples:
+VJP; MHSA under plain autodiff; MHSA with its core as the Pallas kernels of
+`training/pallas_attention.py`, once per --pallas-configs entry) it times, on random inputs of
+--batch samples:
 
   actor_fwd   the actor's forward pass (mean, std)                      [B, 27] -> [B, 12] x 2
   actor_grad  value_and_grad of a PPO-like actor loss w.r.t. all actor params (one SGD step's
@@ -16,11 +18,15 @@ VJP; MHSA under plain autodiff) it times, on random inputs of --batch samples:
 Each is jit-compiled ahead of time, run once, then timed --repeats times; the row gives the
 median in microseconds, nanoseconds per sample, the number of kernels (fusions and custom
 calls) in the compiled program and of matrix products (dot_general) in its jaxpr: many small
-kernels, not the [B, 3, 27, 27] arithmetic, are the suspect.
+kernels, not the [B, 3, 27, 27] arithmetic, are the suspect. Pallas rows also give max_err, the
+largest absolute difference from the fused variant's outputs (core_fwd: y; core_vjp: every
+cotangent), so a kernel that is fast but wrong shows.
 
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
   python benchmarks/mhsa_layer.py --batch 512 --repeats 5 --out /tmp/mhsa_layer.json   # CPU
+  python benchmarks/mhsa_layer.py --variants mhsa_fused mhsa_pallas --pallas-configs 32x1 64x2 16x1
+  (on a CPU the Pallas rows run Pallas's interpreter: correct, far slower, not a timing)
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
   sys.path.insert(0, str(REPO))
 
-VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff")
+VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff", "mhsa_pallas")
 
 
 def kernel_count(compiled) -> int:
@@ -62,16 +68,33 @@ def _time(fn: Callable, args: tuple, repeats: int) -> Dict[str, Any]:
           "dot_generals": sum(e.primitive.name == "dot_general" for e in eqns)}
 
 
-def measure(variant: str, batch: int, repeats: int, seed: int = 0) -> List[Dict[str, Any]]:
+def parse_config(text: str) -> tuple:
+  """'32x1' -> (block 32, num_warps 1); a clear error otherwise."""
+  try:
+    block, warps = (int(x) for x in text.lower().split("x"))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected BLOCKxWARPS such as 32x1, got {text!r}") from None
+  if block <= 0 or block & (block - 1) or warps <= 0 or warps & (warps - 1):
+    raise argparse.ArgumentTypeError(f"block and warps must be powers of two, got {text!r}")
+  return block, warps
+
+
+def measure(variant: str, batch: int, repeats: int, seed: int = 0,
+            pallas_config: tuple = (32, 1)) -> List[Dict[str, Any]]:
   """Rows for one variant: actor_fwd, actor_grad and (MHSA variants) core_fwd, core_vjp."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import losses, networks  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import pallas_attention as pa  # pylint: disable=import-outside-toplevel
+
+  pallas = variant == "mhsa_pallas"
+  if pallas:   # read when the kernels are traced, i.e. by every jit below
+    pa.BLOCK, pa.NUM_WARPS = pallas_config
 
   k = jax.random.split(jax.random.PRNGKey(seed), 6)
   n, a = 27, 12
   actor = networks.Actor(action_size=a, use_mhsa=variant != "mlp",
-                         mhsa_fused_grad=variant == "mhsa_fused")
+                         mhsa_fused_grad=variant == "mhsa_fused", mhsa_pallas=pallas)
   obs = jax.random.normal(k[0], (batch, n))
   params = actor.init(k[1], obs[:1])
   # Random, non-zero parameters: the zero-initialised to_state would make the layer trivial.
@@ -91,32 +114,46 @@ def measure(variant: str, batch: int, repeats: int, seed: int = 0) -> List[Dict[
           "actor_grad": (jax.value_and_grad(loss), (params, obs))}
   if variant != "mlp":
     h = 3
-    core = networks.fused_attention if variant == "mhsa_fused" else (
-        lambda *x: networks.factored_attention(*x)[0])
+    core = {"mhsa_fused": networks.fused_attention, "mhsa_pallas": pa.pallas_attention}.get(
+        variant, lambda *x: networks.factored_attention(*x)[0])
     kc = jax.random.split(k[2], 6)
     pn = [jax.random.normal(kc[i], (h, n, n)) for i in range(4)]
     av, bv = (jax.random.normal(kc[4], (h, n)), jax.random.normal(kc[5], (h, n)))
     core_args = (obs, *pn, av, bv)
 
-    def core_vjp(*x):
-      y, pull = jax.vjp(core, *x)
-      return pull(jnp.ones_like(y))
+    def vjp_of(fn):
+      def core_vjp(*x):
+        y, pull = jax.vjp(fn, *x)
+        return pull(jnp.sin(y))   # a cotangent that differs per entry
+      return core_vjp
+    core_vjp = vjp_of(core)
 
     work["core_fwd"] = (core, core_args)
     work["core_vjp"] = (core_vjp, core_args)
   rows = []
   for name, (fn, args) in work.items():
     r = _time(fn, args, repeats)
-    rows.append({"variant": variant, "measure": name, "batch": batch, **r,
-                 "ns_per_sample": 1e3 * r["median_us"] / batch})
+    row = {"variant": variant, "measure": name, "batch": batch, **r,
+           "ns_per_sample": 1e3 * r["median_us"] / batch}
+    if pallas:
+      row.update(block=pallas_config[0], num_warps=pallas_config[1])
+      ref = {"core_fwd": networks.fused_attention,
+             "core_vjp": vjp_of(networks.fused_attention)}.get(name)
+      if ref is not None:
+        got, want = jax.jit(fn)(*args), jax.jit(ref)(*args)
+        row["max_err"] = max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                             zip(jax.tree.leaves(got), jax.tree.leaves(want)))
+    rows.append(row)
   return rows
 
 
 def table(rows: List[Dict[str, Any]]) -> str:
-  out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals |",
-         "|---|---|---:|---:|---:|---:|---:|"]
-  out += [f"| {r['variant']} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
-          f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} |" for r in rows]
+  out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals | max_err |",
+         "|---|---|---:|---:|---:|---:|---:|---:|"]
+  name = lambda r: r["variant"] + (f" {r['block']}x{r['num_warps']}" if "block" in r else "")
+  err = lambda r: f"{r['max_err']:.1e}" if "max_err" in r else ""
+  out += [f"| {name(r)} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
+          f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} | {err(r)} |" for r in rows]
   return "\n".join(out)
 
 
@@ -128,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="samples per minibatch (default 8,192: 4,096 envs x 32 steps / 16)")
   p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (median)")
   p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+  p.add_argument("--pallas-configs", nargs="+", type=parse_config, default=[(32, 1)],
+                 metavar="BLOCKxWARPS", help="mhsa_pallas: samples per program x Triton warps, "
+                 "one set of rows each (default 32x1)")
   p.add_argument("--out", help="write {meta, results} to this JSON file")
   return p
 
@@ -142,9 +182,10 @@ def main(argv=None) -> int:
           "jax": jax.__version__, "argv": sys.argv[1:] if argv is None else list(argv)}
   rows = []
   for v in args.variants:
-    for r in measure(v, args.batch, args.repeats):
-      print(json.dumps(r), flush=True)
-      rows.append(r)
+    for cfg in (args.pallas_configs if v == "mhsa_pallas" else [None]):
+      for r in measure(v, args.batch, args.repeats, pallas_config=cfg or (32, 1)):
+        print(json.dumps(r), flush=True)
+        rows.append(r)
   print(f"\nDevice: {meta['device']} ({meta['backend']}), jax {meta['jax']}\n\n{table(rows)}")
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps({"meta": meta, "results": rows}, indent=1))

@@ -107,10 +107,10 @@ def read_trace(trace_dir: str, calls: int) -> Dict[str, Any]:
 
 
 def profile(algo: str, num_envs: int, calls: int, fused_grad: bool = True,
-            env_name: str = "UnderactuatedHandCubeFlip") -> Dict[str, Any]:
+            env_name: str = "UnderactuatedHandCubeFlip", pallas: bool = False) -> Dict[str, Any]:
   import jax  # pylint: disable=import-outside-toplevel
   import steps_per_second as sps  # pylint: disable=import-outside-toplevel
-  ph = sps.sgd_phase(algo, num_envs, env_name, fused_grad=fused_grad)
+  ph = sps.sgd_phase(algo, num_envs, env_name, fused_grad=fused_grad, pallas=pallas)
   jax.block_until_ready(ph["call"]())               # one more untraced warm-up
   walls = []
   with tempfile.TemporaryDirectory() as d:
@@ -124,7 +124,7 @@ def profile(algo: str, num_envs: int, calls: int, fused_grad: bool = True,
   steps = cfg.num_epochs * cfg.num_minibatches
   wall_ms = 1e3 * statistics.median(walls)
   return {"kind": "sgd_profile", "algo": algo, "env": env_name, "num_envs": num_envs,
-          "mhsa_fused_grad": fused_grad, "sgd_steps": steps,
+          "mhsa_fused_grad": fused_grad, "mhsa_pallas": pallas, "sgd_steps": steps,
           "minibatch_size": ph["steps"] // cfg.num_minibatches, "calls": calls,
           "wall_ms": wall_ms, "wall_ms_per_step": wall_ms / steps,
           "busy_ms_per_step": got["busy_ms"] / steps, "kernels_per_step": got["kernels"] / steps,
@@ -136,11 +136,12 @@ def table(rows: List[Dict[str, Any]]) -> str:
   out = ["| algo | minibatch | wall ms / SGD phase | ms / step | busy ms / step | idle | kernels / step |",
          "|---|---|---|---|---|---|---|"]
   for r in rows:
-    out.append(f"| {r['algo']} | {r['minibatch_size']} | {r['wall_ms']:.2f} | "
+    name = r["algo"] + (" (Pallas core)" if r.get("mhsa_pallas") else "")
+    out.append(f"| {name} | {r['minibatch_size']} | {r['wall_ms']:.2f} | "
                f"{r['wall_ms_per_step']:.3f} | {r['busy_ms_per_step']:.3f} | "
                f"{100 * r['idle_share']:.0f}% | {r['kernels_per_step']:.0f} |")
   for r in rows:
-    out += ["", f"{r['algo']}: top ops by device time ({r['source']}), per SGD phase",
+    out += ["", f"{r['algo']}{' (Pallas core)' if r.get('mhsa_pallas') else ''}: top ops by device time ({r['source']}), per SGD phase",
             "| op | ms | count | share of busy |", "|---|---|---|---|"]
     for o in r["top_ops"]:
       share = "n/a" if o["share"] is None else f"{100 * o['share']:.1f}%"
@@ -160,6 +161,8 @@ def main(argv=None) -> int:
                  help="registered env (only its observation and action sizes matter)")
   p.add_argument("--autodiff", action="store_true",
                  help="also MHSA under plain autodiff (mhsa_fused_grad false)")
+  p.add_argument("--pallas", action="store_true",
+                 help="also MHSA with its core as Pallas kernels (mhsa_pallas true)")
   p.add_argument("--out", default=None, help="JSON file for all rows")
   args = p.parse_args(argv)
   if args.calls < 1 or (args.num_envs is not None and args.num_envs < 1):
@@ -168,9 +171,11 @@ def main(argv=None) -> int:
   num_envs = args.num_envs or (4096 if jax.default_backend() == "gpu" else 64)
   rows = []
   for algo in args.algos:
-    variants = [True, False] if args.autodiff and algo.startswith("mhsa") else [True]
-    for fused in variants:
-      row = profile(algo, num_envs, args.calls, fused, args.env)
+    variants = [(True, False)]
+    if algo.startswith("mhsa"):
+      variants += [(False, False)] * args.autodiff + [(True, True)] * args.pallas
+    for fused, pallas in variants:
+      row = profile(algo, num_envs, args.calls, fused, args.env, pallas)
       print(json.dumps(row), flush=True)
       rows.append(row)
   if args.out:

@@ -273,6 +273,9 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
+PALLAS_ENV = "MHSA_CLPPO_BENCH_PALLAS"
+
+
 def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = None):
   from mhsa_clppo.training import ppo
   cfg = ppo.default_config(algo, env_name)
@@ -282,6 +285,8 @@ def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = Non
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)
   cfg.num_epochs = EPOCHS
+  # --mhsa-pallas (carried to isolated workers by the environment): the MHSA core as Pallas kernels.
+  cfg.mhsa_pallas = os.environ.get(PALLAS_ENV) == "1"
   return cfg
 
 
@@ -317,14 +322,14 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
   times = _timed_calls(call, repeats)
   row = {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
-         "physics": physics, "env_impl": impl,
+         "physics": physics, "env_impl": impl, "mhsa_pallas": cfg.mhsa_pallas,
          "unroll_length": UNROLL, "num_minibatches": cfg.num_minibatches, "num_epochs": EPOCHS,
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
 
 
 def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, impl: Optional[str] = None,
-              fused_grad: bool = True) -> Dict[str, Any]:
+              fused_grad: bool = True, pallas: Optional[bool] = None) -> Dict[str, Any]:
   """ppo.update's SGD phase (K epochs x M minibatches) compiled ahead of time on a random batch of
   one update's size [num_envs * 32, ...], warmed up once. Returns {"call": a no-argument function
   running it once more (carry donated and kept), "cfg", "steps" (env steps of one update),
@@ -334,6 +339,8 @@ def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, impl: Optional
   from mhsa_clppo.training import ppo
   cfg = _ours_cfg(algo, num_envs, env_name, impl)
   cfg.mhsa_fused_grad = fused_grad
+  if pallas is not None:
+    cfg.mhsa_pallas = pallas
   env = _env(env_name, impl)
   agent = ppo.make_agent(cfg, env=env)
   n = agent.steps_per_update
@@ -382,7 +389,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
          "physics": ph["physics"], "env_impl": impl, "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
-         "sgd_s_per_update": statistics.median(times),
+         "mhsa_pallas": cfg.mhsa_pallas, "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
   return _finish(row, ph["t_start"], ph["t_first"], times, n)
@@ -1108,6 +1115,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--sgd-autodiff", action="store_true",
                  help="time MHSA-CL-PPO's SGD phase a second time with the MHSA layer under plain "
                       "autodiff (mhsa_fused_grad=False) beside its hand-written VJP (the default)")
+  p.add_argument("--mhsa-pallas", action="store_true",
+                 help="our trainers' MHSA layer with its core as Pallas kernels (config "
+                      "mhsa_pallas; every train and sgd row records it)")
   p.add_argument("--train-py-startup", action="store_true",
                  help="time `python train.py` to its first update, cold and warm cache (on with --quick)")
   p.add_argument("--no-startup", action="store_true", help="no train.py startup timing, even with --quick")
@@ -1140,6 +1150,8 @@ def main(argv=None) -> int:
   if args.compile_cache:
     from mhsa_clppo import utils
     utils.enable_compile_cache()
+  if args.mhsa_pallas:
+    os.environ[PALLAS_ENV] = "1"
   if args._worker:
     return worker_main(args._worker)
   for name in ("num_envs", "train_num_envs"):

@@ -4,6 +4,7 @@ the summary's ratios and targets, the markdown and the plot, without compiling M
 (jax / warp) plan and cross-impl summary on fabricated rows, and one tiny MuJoCo Warp env-only
 measurement on the CPU."""
 
+import argparse
 import importlib.util
 import json
 import pathlib
@@ -313,10 +314,19 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   rows = json.loads(out.read_text())["results"]
   got = {(r["variant"], r["measure"]) for r in rows}
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
-      (v, m) for v in ("mhsa_fused", "mhsa_autodiff") for m in ("core_fwd", "core_vjp")}
+      (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas") for m in ("core_fwd", "core_vjp")}
   assert all(r["median_us"] > 0 and r["kernels"] >= 1 for r in rows)
   assert all(r["dot_generals"] >= 1 for r in rows if r["measure"].startswith("actor"))
+  # The Pallas rows (the interpreter here) say which kernel shape they ran and how far their
+  # values are from the fused layer's.
+  pallas = [r for r in rows if r["variant"] == "mhsa_pallas"]
+  assert all((r["block"], r["num_warps"]) == (32, 1) for r in pallas)
+  assert [r["measure"] for r in pallas if r.get("max_err", 1.0) < 1e-4] == ["core_fwd", "core_vjp"]
   assert mhsa_layer.main(["--batch", "0"]) == 2
+  assert mhsa_layer.parse_config("64x2") == (64, 2)
+  for bad in ("24x1", "32", "axb"):
+    with pytest.raises(argparse.ArgumentTypeError):
+      mhsa_layer.parse_config(bad)
 
 
 def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path):
@@ -324,9 +334,10 @@ def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path):
   assert prof._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
   assert prof.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
-                    "--calls", "1", "--out", str(out)]) == 0
+                    "--calls", "1", "--pallas", "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
-  assert [r["algo"] for r in rows] == ["mhsa-cl-ppo", "ppo"]
+  assert [(r["algo"], r["mhsa_pallas"]) for r in rows] == [
+      ("mhsa-cl-ppo", False), ("mhsa-cl-ppo", True), ("ppo", False)]
   for r in rows:
     assert r["sgd_steps"] == 8 * sps.num_minibatches(8) and r["wall_ms"] > 0
     assert r["kernels_per_step"] > 0 and 0 < r["busy_ms_per_step"] <= 1.01 * r["wall_ms_per_step"]

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from mhsa_clppo import envs
-from mhsa_clppo.training import checkpoint, curriculum as cl, losses, networks, ppo, run
+from mhsa_clppo.training import (checkpoint, curriculum as cl, losses, networks, pallas_attention,
+                                 ppo, run)
 from tests.toy_env import ToyReach, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
@@ -233,6 +234,55 @@ def test_mhsa_fused_vjp_keeps_no_attention_sized_tensor():
   assert (5, 3, 27, 27) not in kept[True] and (5, 3, 27, 27) in kept[False]
   assert ppo.default_config().mhsa_fused_grad and ppo.make_agent(toy_cfg()).actor.mhsa_fused_grad
   assert not ppo.make_agent(toy_cfg(mhsa_fused_grad=False)).actor.mhsa_fused_grad
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _mhsa_grads_pallas(block, params, s):
+  """_mhsa_grads with the layer's core from the Pallas kernels (their interpreter on a CPU)."""
+  pallas_attention.BLOCK = block   # read when traced: the jit's static block keys the cache
+  layer = networks.MHSA(num_heads=3, head_dim=16, pallas=True)
+  w = jnp.cos(jnp.arange(s.shape[-1], dtype=s.dtype))
+  return jax.grad(lambda p, x: jnp.sum(jnp.sin(layer.apply(p, x)) * w), argnums=(0, 1))(params, s)
+
+
+def test_mhsa_pallas_kernels_equal_the_fused_layer():
+  # 37 samples: not a multiple of either block, so the padded samples (and the 5 padded tokens)
+  # must drop out of the values and of every gradient.
+  params, s = _random_mhsa(b=37)
+  st = s.reshape(1, 37, 27)                                         # [T, B, n] as in training
+  layer = networks.MHSA(num_heads=3, head_dim=16, pallas=True)
+  np.testing.assert_allclose(jax.jit(layer.apply)(params, st)[0], _mhsa_apply(params, s)[0],
+                             rtol=1e-5, atol=1e-5)
+  want = _mhsa_grads(True, params, s)
+  try:
+    for block in (16, 32):
+      got = _mhsa_grads_pallas(block, params, st)
+      _assert_trees_close((got[0], got[1][0]), want, rtol=1e-5, scale_atol=1e-5)
+  finally:
+    pallas_attention.BLOCK = 32
+  with pytest.raises(ValueError, match="power of two"):
+    pallas_attention.pallas_attention(s, *[jnp.zeros((3, 27, 27))] * 4, *[jnp.zeros((3, 27))] * 2,
+                                      block=24)
+  assert not ppo.default_config().mhsa_pallas
+  assert ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
+
+
+def test_mhsa_pallas_kernels_lower_for_triton():
+  # CI has no GPU, but Pallas's Triton lowering runs in Python: lowering the forward and the
+  # gradient for CUDA catches what Triton refuses (e.g. a load or store whose size is not a power
+  # of two) before a device call does. Compiling to GPU code is not done here.
+  k = jax.random.split(jax.random.PRNGKey(0), 2)
+  s, p = jax.random.normal(k[0], (100, 27)), jax.random.normal(k[1], (3, 27, 27))
+  args = (s, p, p, p, p, p[:, 0], p[:, 1])
+  grad = jax.grad(lambda *a: jnp.sum(pallas_attention.pallas_attention(*a) ** 2), argnums=(0, 1, 5))
+  real = pallas_attention._interpret
+  pallas_attention._interpret = lambda: False   # what a GPU backend would choose
+  try:
+    for fn, kernels in ((pallas_attention.pallas_attention, 1), (grad, 2)):
+      text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+      assert text.count("__gpu$xla.gpu.triton") == kernels
+  finally:
+    pallas_attention._interpret = real
 
 
 def test_normalizer_matches_numpy():

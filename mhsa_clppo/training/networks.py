@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from mhsa_clppo.training import pallas_attention
+
 
 def _logits(s: jax.Array, p1, p2, p3, p4) -> jax.Array:
   """s [B, n], p* [h, n, n] -> logits [B, h, n(query i), n(key j)] of the factored form."""
@@ -125,12 +127,14 @@ class MHSA(nn.Module):
 
   fused_grad: the per-sample part (logits -> softmax -> y) gets its gradients from
   `fused_attention`'s hand-written VJP; False: plain autodiff of `factored_attention` (same
-  values; the reference the tests hold it to). Parameter-only products (P*, a, b, c) stay under
-  autodiff either way. The attention weights are computed only when `intermediates` is mutable.
+  values; the reference the tests hold it to). pallas: the core forward and backward from the
+  Pallas kernels of `pallas_attention` instead (same values; wins over fused_grad). Parameter-only
+  products (P*, a, b, c) stay under autodiff either way. The attention weights are computed only when `intermediates` is mutable.
   """
   num_heads: int = 3
   head_dim: int = 16
   fused_grad: bool = True
+  pallas: bool = False
 
   @nn.compact
   def __call__(self, s: jax.Array) -> jax.Array:
@@ -168,7 +172,10 @@ class MHSA(nn.Module):
     pairs = jnp.einsum("xihd,yjhd->xyhij", jnp.stack([aq, bq]), jnp.stack([ak, bk]),
                        precision=hi) / jnp.sqrt(d)                     # [2, 2, h, n, n]
     args = (s.reshape(-1, n), pairs[0, 0], pairs[0, 1], pairs[1, 0], pairs[1, 1], a_v, b_v)
-    y = fused_attention(*args) if self.fused_grad else factored_attention(*args)[0]
+    if self.pallas:
+      y = pallas_attention.pallas_attention(*args)
+    else:
+      y = fused_attention(*args) if self.fused_grad else factored_attention(*args)[0]
     if self.is_mutable_collection("intermediates"):   # analysis only: training never builds it
       alpha = factored_attention(*args)[1]
       self.sow("intermediates", "attention", alpha.reshape(s.shape[:-1] + alpha.shape[1:]))
@@ -188,10 +195,12 @@ class Actor(nn.Module):
   # is maximised by an ever wider Gaussian at no cost in the env (session 6: std -> about e^18).
   max_std: float = 0.0
   mhsa_fused_grad: bool = True    # MHSA.fused_grad: its hand-written VJP (False: plain autodiff)
+  mhsa_pallas: bool = False       # MHSA.pallas: its core as Pallas kernels
 
   @nn.compact
   def __call__(self, s: jax.Array) -> Tuple[jax.Array, jax.Array]:
-    x = (MHSA(self.num_heads, self.head_dim, fused_grad=self.mhsa_fused_grad, name="mhsa")(s)
+    x = (MHSA(self.num_heads, self.head_dim, fused_grad=self.mhsa_fused_grad,
+              pallas=self.mhsa_pallas, name="mhsa")(s)
          if self.use_mhsa else s)
     x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
     mean = jnp.tanh(nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(0.01),

@@ -70,6 +70,10 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # numbers as plain autodiff, without keeping [B, 3, 27, 27] tensors for the backward pass.
   # False = plain autodiff (the reference; benchmarks/steps_per_second.py --sgd-autodiff).
   c.mhsa_fused_grad = True
+  # The same layer's per-sample core as two Pallas kernels (training/pallas_attention.py: one
+  # pass forward, one backward, Triton on a GPU, Pallas's slow interpreter elsewhere). Off by
+  # default until a GPU measurement shows it faster (benchmarks/mhsa_layer.py, issue 13).
+  c.mhsa_pallas = False
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
   c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
@@ -156,7 +160,8 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
   actor = networks.Actor(action_size=base.action_size, hidden=cfg.hidden, use_mhsa=cfg.use_mhsa,
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std,
                          max_std=float(cfg.get("max_std", 0.0)),
-                         mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)))
+                         mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)),
+                         mhsa_pallas=bool(cfg.get("mhsa_pallas", False)))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")

@@ -23,9 +23,9 @@ from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_c
                                  trainer_module)
 
 # Config keys that may differ between a run and its resumption; all others must match.
-# mhsa_fused_grad changes how the gradients are computed, not what they are.
+# mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
-                  "mhsa_fused_grad")
+                  "mhsa_fused_grad", "mhsa_pallas")
 
 
 class ConfigMismatch(Exception):
