@@ -7,7 +7,8 @@
 #
 # Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
 #   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000; 0 skips
-#   the evaluations, e.g. to train in several short calls and evaluate in the last); a CPU
+#   the evaluations, e.g. to train in several short calls and evaluate in the last), TRAIN_ARGS
+#   (more train.py arguments for new runs, e.g. "--set mhsa_pallas=true"); a CPU
 #   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 fingers-easy-s0
 #   With $OUT set (the device tool's return folder) the results and a slim, backend-independent
 #   copy of each run's latest checkpoint (`scripts/grid.py export`) go into one $OUT/probe.tgz.
@@ -121,7 +122,7 @@ for r in "${runs[@]}"; do
     cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs "$num_envs" --num-minibatches "$minibatches"
          --total-steps 200000000 --updates-per-call 5
          --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out"
-         --env UnderactuatedHandCubeFlip $(args_of "$r"))   # named: on a CPU train.py's default differs
+         --env UnderactuatedHandCubeFlip $(args_of "$r") ${TRAIN_ARGS:-})   # named: on a CPU train.py's default differs
   fi
   # SIGTERM at the deadline: train.py saves the last whole update and exits (-k: kill if stuck).
   ( timeout -k 60 "$secs" "${cmd[@]}" > "runs/probe/$r.log" 2>&1 ) &
