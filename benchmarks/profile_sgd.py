@@ -40,6 +40,8 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
+import mhsa_layer  # noqa: E402  (the BLOCKxWARPS parser; imports no JAX)
+
 
 def _union_ns(intervals: List[Tuple[float, float]]) -> float:
   """Total length of the union of [start, end) intervals (ns)."""
@@ -163,12 +165,17 @@ def main(argv=None) -> int:
                  help="also MHSA under plain autodiff (mhsa_fused_grad false)")
   p.add_argument("--pallas", action="store_true",
                  help="also MHSA with its core as Pallas kernels (mhsa_pallas true)")
+  p.add_argument("--pallas-config", type=mhsa_layer.parse_config, default=None, metavar="BLOCKxWARPS",
+                 help="the kernels' samples per program x Triton warps (default: the module's, 32x1)")
   p.add_argument("--out", default=None, help="JSON file for all rows")
   args = p.parse_args(argv)
   if args.calls < 1 or (args.num_envs is not None and args.num_envs < 1):
     p.error("--calls and --num-envs must be positive")
   import jax  # pylint: disable=import-outside-toplevel
   num_envs = args.num_envs or (4096 if jax.default_backend() == "gpu" else 64)
+  from mhsa_clppo.training import pallas_attention  # pylint: disable=import-outside-toplevel
+  if args.pallas_config:
+    pallas_attention.BLOCK, pallas_attention.NUM_WARPS = args.pallas_config
   rows = []
   for algo in args.algos:
     variants = [(True, False)]
@@ -176,6 +183,8 @@ def main(argv=None) -> int:
       variants += [(False, False)] * args.autodiff + [(True, True)] * args.pallas
     for fused, pallas in variants:
       row = profile(algo, num_envs, args.calls, fused, args.env, pallas)
+      if pallas:
+        row.update(block=pallas_attention.BLOCK, num_warps=pallas_attention.NUM_WARPS)
       print(json.dumps(row), flush=True)
       rows.append(row)
   if args.out:
