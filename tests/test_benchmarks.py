@@ -329,15 +329,19 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
       mhsa_layer.parse_config(bad)
 
 
-def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path):
+def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
   prof = _load("profile_sgd")
+  from mhsa_clppo.training import pallas_attention
+  for name in ("BLOCK", "NUM_WARPS"):   # --pallas-config sets them; put them back afterwards
+    monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
   assert prof._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
   assert prof.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
-                    "--calls", "1", "--pallas", "--out", str(out)]) == 0
+                    "--calls", "1", "--pallas", "--pallas-config", "16x1", "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
   assert [(r["algo"], r["mhsa_pallas"]) for r in rows] == [
       ("mhsa-cl-ppo", False), ("mhsa-cl-ppo", True), ("ppo", False)]
+  assert (rows[1]["block"], rows[1]["num_warps"]) == (16, 1) and "block" not in rows[0]
   for r in rows:
     assert r["sgd_steps"] == 8 * sps.num_minibatches(8) and r["wall_ms"] > 0
     assert r["kernels_per_step"] > 0 and 0 < r["busy_ms_per_step"] <= 1.01 * r["wall_ms_per_step"]
