@@ -285,18 +285,18 @@ def test_mhsa_pallas_kernels_lower_for_triton():
     pallas_attention._interpret = real
 
 
-def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
-  # A run trained with mhsa_pallas: its saved config says so; acting from it must not need Pallas
-  # (its interpreter is slow on a CPU, and ONNX export cannot trace a pallas_call).
+def test_a_run_trains_with_the_pallas_core_and_its_checkpoint_acts_without_it(tmp_path):
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
-  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1, checkpoint_every=1)
+  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1, checkpoint_every=1, mhsa_pallas=True)
   state = run.train(cfg, tmp_path, log=lambda _: None, plot=False)["final_state"]
-  meta = next((tmp_path / "checkpoints").glob("[0-9]*")) / "config" / "metadata"
-  meta.write_text(json.dumps(dict(json.loads(meta.read_text()), mhsa_pallas=True)))
+  assert int(state.update) == 1 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.actor_params))
   loaded = loading.load(tmp_path)
   assert not loaded.config.mhsa_pallas and not loaded.agent.actor.mhsa_pallas
-  for x, y in zip(jax.tree.leaves(loaded.params.actor_params), jax.tree.leaves(state.actor_params)):
-    np.testing.assert_array_equal(x, y)
+  obs = jax.random.normal(jax.random.PRNGKey(3), (5, loaded.agent.env.observation_size))
+  trained = ppo.make_agent(cfg).actor   # the Pallas layer the run trained with
+  for got, want in zip(loaded.agent.actor.apply(loaded.params.actor_params, obs),
+                       trained.apply(state.actor_params, obs)):
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_normalizer_matches_numpy():
