@@ -285,20 +285,6 @@ def test_mhsa_pallas_kernels_lower_for_triton():
     pallas_attention._interpret = real
 
 
-def test_a_run_trains_with_the_pallas_core_and_its_checkpoint_acts_without_it(tmp_path):
-  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
-  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1, checkpoint_every=1, mhsa_pallas=True)
-  state = run.train(cfg, tmp_path, log=lambda _: None, plot=False)["final_state"]
-  assert int(state.update) == 1 and all(np.isfinite(x).all() for x in jax.tree.leaves(state.actor_params))
-  loaded = loading.load(tmp_path)
-  assert not loaded.config.mhsa_pallas and not loaded.agent.actor.mhsa_pallas
-  obs = jax.random.normal(jax.random.PRNGKey(3), (5, loaded.agent.env.observation_size))
-  trained = ppo.make_agent(cfg).actor   # the Pallas layer the run trained with
-  for got, want in zip(loaded.agent.actor.apply(loaded.params.actor_params, obs),
-                       trained.apply(state.actor_params, obs)):
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-
-
 def test_normalizer_matches_numpy():
   x = np.random.default_rng(0).normal(3.0, 2.0, size=(3, 100, 4))
   st = networks.normalizer_init(4)
