@@ -267,6 +267,20 @@ def test_mhsa_pallas_kernels_equal_the_fused_layer():
   assert ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
 
 
+def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
+  # A run trained with mhsa_pallas: its saved config says so; acting from it must not need Pallas
+  # (its interpreter is slow on a CPU, and ONNX export cannot trace a pallas_call).
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
+  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1, checkpoint_every=1)
+  state = run.train(cfg, tmp_path, log=lambda _: None, plot=False)["final_state"]
+  meta = next((tmp_path / "checkpoints").glob("[0-9]*")) / "config" / "metadata"
+  meta.write_text(json.dumps(dict(json.loads(meta.read_text()), mhsa_pallas=True)))
+  loaded = loading.load(tmp_path)
+  assert not loaded.config.mhsa_pallas and not loaded.agent.actor.mhsa_pallas
+  for x, y in zip(jax.tree.leaves(loaded.params.actor_params), jax.tree.leaves(state.actor_params)):
+    np.testing.assert_array_equal(x, y)
+
+
 def test_normalizer_matches_numpy():
   x = np.random.default_rng(0).normal(3.0, 2.0, size=(3, 100, 4))
   st = networks.normalizer_init(4)

@@ -135,6 +135,10 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
     cfg = config_from_saved(saved)
     if impl is not None and "impl" in cfg.env:
       cfg.env.impl = impl
+    if cfg.get("mhsa_pallas"):
+      # The Pallas kernels pay only in a GPU's SGD phase; acting from a checkpoint (evaluation,
+      # ONNX export, the MuJoCo twin) uses the XLA layer: the same values on every backend.
+      cfg.mhsa_pallas = False
     module = training.trainer_module(cfg.algo)
     agent = module.make_agent(cfg)
   except (LoadError, ValueError, KeyError, TypeError) as e:

@@ -129,7 +129,8 @@ class MHSA(nn.Module):
   `fused_attention`'s hand-written VJP; False: plain autodiff of `factored_attention` (same
   values; the reference the tests hold it to). pallas: the core forward and backward from the
   Pallas kernels of `pallas_attention` instead (same values; wins over fused_grad). Parameter-only
-  products (P*, a, b, c) stay under autodiff either way. The attention weights are computed only when `intermediates` is mutable.
+  products (P*, a, b, c) stay under autodiff either way. The attention weights are computed only
+  when `intermediates` is mutable.
   """
   num_heads: int = 3
   head_dim: int = 16
