@@ -267,6 +267,24 @@ def test_mhsa_pallas_kernels_equal_the_fused_layer():
   assert ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
 
 
+def test_mhsa_pallas_kernels_lower_for_triton():
+  # CI has no GPU, but Pallas's Triton lowering runs in Python: lowering the forward and the
+  # gradient for CUDA catches what Triton refuses (e.g. a load or store whose size is not a power
+  # of two) before a device call does. Compiling to GPU code is not done here.
+  k = jax.random.split(jax.random.PRNGKey(0), 2)
+  s, p = jax.random.normal(k[0], (100, 27)), jax.random.normal(k[1], (3, 27, 27))
+  args = (s, p, p, p, p, p[:, 0], p[:, 1])
+  grad = jax.grad(lambda *a: jnp.sum(pallas_attention.pallas_attention(*a) ** 2), argnums=(0, 1, 5))
+  real = pallas_attention._interpret
+  pallas_attention._interpret = lambda: False   # what a GPU backend would choose
+  try:
+    for fn, kernels in ((pallas_attention.pallas_attention, 1), (grad, 2)):
+      text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+      assert text.count("__gpu$xla.gpu.triton") == kernels
+  finally:
+    pallas_attention._interpret = real
+
+
 def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
   # A run trained with mhsa_pallas: its saved config says so; acting from it must not need Pallas
   # (its interpreter is slow on a CPU, and ONNX export cannot trace a pallas_call).
