@@ -82,7 +82,7 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
   L = loaded.episode_length
   n_obs = loaded.env.observation_size
 
-  target = jnp.full((B,), loaded.env.final_target, jnp.float32)
+  target = jnp.full((B,), loaded.env.final_target, hand_cube.real_dtype())
   attention = loaded.attention_fn() if with_attention else None
 
   def chunk_fn(params, root, e0, n_total):
@@ -113,7 +113,7 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
       slot, out = dict(slot), dict(out)
       active = slot["active"]
       if attn is not None:
-        w = active.astype(jnp.float32)
+        w = active.astype(hand_cube.real_dtype())
         out["attn_sum"] = out["attn_sum"] + jnp.einsum("b,bhqk->hqk", w, attn(s.obs))
         out["attn_n"] = out["attn_n"] + w.sum()
       act_keys = episode_keys(root, slot["idx"])[1]

@@ -13,6 +13,11 @@ timeout / blow-up) and the agreement among episodes where either succeeded.
 instead runs MJX twice, the second time with another batch size (--other-num-envs): the same
 physics with floating-point sums in another order. How often those agree is the ceiling that
 chaos alone puts on the MJX vs MuJoCo agreement.
+
+  python scripts/paired_check.py --checkpoint runs/x --episodes 500 --x64
+
+runs MJX in float64 (jax_enable_x64; the policy's weights stay float32), as plain MuJoCo does:
+if the agreement stays put, float32 rounding is not what separates the two simulators.
 """
 
 from __future__ import annotations
@@ -38,11 +43,16 @@ def main(argv=None) -> int:
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
                  help="both runs in an env whose config differs from the checkpoint's by a "
                       "dotted key, as in train.py (repeatable)")
+  p.add_argument("--x64", action="store_true",
+                 help="run MJX (and the policy's inputs) in float64, like plain MuJoCo")
   args = p.parse_args(argv)
   if args.episodes <= 0 or args.other_num_envs <= 0:
     print("error: --episodes and --other-num-envs must be positive", file=sys.stderr)
     return 2
   sys.path.insert(0, str(ROOT))
+  if args.x64:
+    import jax  # pylint: disable=import-outside-toplevel
+    jax.config.update("jax_enable_x64", True)
   import numpy as np  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
@@ -60,7 +70,7 @@ def main(argv=None) -> int:
   either = (a == ev.SUCCESS) | (b == ev.SUCCESS)
   other = "mujoco" if args.against == "mujoco" else "other"   # the JSON keys of the second run
   res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
-         "episodes": args.episodes, "seed": args.seed,
+         "episodes": args.episodes, "seed": args.seed, "mjx_float": "float64" if args.x64 else "float32",
          "mjx_success_rate": runs["mjx"]["success_rate"],
          "against": ("plain MuJoCo" if args.against == "mujoco" else
                      f"MJX with {args.other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),

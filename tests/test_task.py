@@ -217,6 +217,20 @@ def test_twin_applies_the_same_randomised_physics(dr_mjx):
   assert obs.shape == (27,) and np.isfinite(obs).all()
 
 
+def test_a_float64_step_keeps_every_dtype():
+  """Under jax.enable_x64 (the paired check's --x64, MJX in float64 like plain MuJoCo) a step
+  returns each state leaf in the dtype it came in, as an episode loop's carry needs."""
+  with jax.enable_x64(True):
+    bench = envs.load("UnderactuatedHandCubeFlip")   # its MJX model in float64 too
+    s0 = jax.jit(bench.reset)(jax.random.PRNGKey(0))
+    s1 = jax.jit(bench.step)(s0, jnp.full((bench.action_size,), 0.3))
+    assert s0.pipeline_state.qpos.dtype == jnp.float64
+    assert np.isfinite(np.asarray(s1.obs)).all()
+    before = {jax.tree_util.keystr(k): v.dtype for k, v in jax.tree_util.tree_leaves_with_path(s0)}
+    after = {jax.tree_util.keystr(k): v.dtype for k, v in jax.tree_util.tree_leaves_with_path(s1)}
+    assert after == before, {k: (before[k], after.get(k)) for k in before if before[k] != after.get(k)}
+
+
 def test_baseline_script_runs(tmp_path):
   out = tmp_path / "b.json"
   proc = subprocess.run([sys.executable, "scripts/baselines.py", "--env", "UnderactuatedHandCubeFlipEasy",

@@ -111,6 +111,12 @@ NOISE_SLICES = {"joint_pos": slice(2, 8), "joint_vel": slice(8, 14), "torque": s
                 "cube_pos": slice(20, 23), "cube_quat": slice(23, 27)}
 
 
+def real_dtype():
+  """float32, or float64 inside `jax.enable_x64` (the paired check's --x64): the dtype of the
+  state's float scalars and flags, so that a float64 episode's loop carry keeps one dtype."""
+  return jnp.result_type(float)
+
+
 def legacy_config() -> ml_collections.ConfigDict:
   """UnderactuatedHandCubeFlipLegacy: the project's first hand (xml/hand_cube.xml) and its
   knuckle-line start, where a constant action solves most starts. Kept so that the results and
@@ -419,7 +425,7 @@ class HandCubeFlip(Env):
     sticky until reset), else 0.0 (always with impl="jax", which never drops them)."""
     if self.impl != "warp":
       return jnp.zeros(())
-    return ((data._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0).astype(jnp.float32)  # pylint: disable=protected-access
+    return ((data._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0).astype(real_dtype())  # pylint: disable=protected-access
 
   @property
   def n_substeps(self) -> int:
@@ -445,7 +451,7 @@ class HandCubeFlip(Env):
 
   def nominal_dr(self, xp=jnp) -> Dict[str, Any]:
     """The physics parameters of the XML (and config.latency_steps): no randomisation."""
-    f = lambda v: xp.asarray(v, xp.float32 if xp is jnp else xp.float64)
+    f = lambda v: xp.asarray(v, real_dtype() if xp is jnp else xp.float64)
     return {"friction": f(1.0), "cube_mass": f(1.0), "cube_edge": f(NOMINAL_EDGE),
             "actuator_gain": f(1.0), "damping": f(1.0),
             "latency": xp.asarray(int(self._config.latency_steps), xp.int32)}
@@ -557,7 +563,7 @@ class HandCubeFlip(Env):
 
   def reward_terms(self, align, align_prev, success, dropped, xp=jnp) -> Dict[str, Any]:
     """The paper's reward terms (section 2.2), each times its scale from config; sum = reward."""
-    flt = (lambda x: xp.asarray(x, xp.float32)) if xp is jnp else (lambda x: np.asarray(x, np.float64))
+    flt = (lambda x: xp.asarray(x, real_dtype())) if xp is jnp else (lambda x: np.asarray(x, np.float64))
     terms = {
         "align": xp.where(align > self._config.align_min, align, 0.0),
         "potential": align - align_prev,
@@ -599,7 +605,7 @@ class HandCubeFlip(Env):
     # mjx.forward on state.pipeline_state before reading derived fields such as xpos.
     data = self._make_data().replace(qpos=qpos, ctrl=ctrl)
     z = jnp.zeros(())
-    info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, jnp.float32),
+    info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, real_dtype()),
             "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE)), "dr": dr}
     metrics = {f"reward/{k}": z for k in self._config.reward_config.scales}
     metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS) + self.failure_modes},
@@ -633,7 +639,7 @@ class HandCubeFlip(Env):
     scaled = self.reward_terms(out["align"], align_prev, out["success"], out["dropped"])
     scaled = {k: jnp.where(unstable, 0.0, v) for k, v in scaled.items()}
     reward = sum(scaled.values())
-    done = (out["success"] | out["dropped"] | unstable).astype(jnp.float32)
+    done = (out["success"] | out["dropped"] | unstable).astype(real_dtype())
 
     rng, noise = state.info["rng"], None
     if self.has_obs_noise:
@@ -642,7 +648,7 @@ class HandCubeFlip(Env):
     obs = self.observation(data.qpos, data.qvel, data.qfrc_actuator, out["dropped"], noise)
     flags = {contract.SUCCESS: out["success"], contract.FINAL_SUCCESS: out["final_success"],
              "dropped": out["dropped"], "unstable": unstable}
-    flags = {k: v.astype(jnp.float32) for k, v in flags.items()}
+    flags = {k: v.astype(real_dtype()) for k, v in flags.items()}
     metrics = dict(state.metrics, delta_align=out["align"], overflow=self._overflow(data), **flags)
     metrics.update({f"reward/{k}": v for k, v in scaled.items()})
     info = dict(state.info, ctrl_queue=queue, rng=rng)
