@@ -71,6 +71,7 @@ def main(argv=None) -> int:
   other = "mujoco" if args.against == "mujoco" else "other"   # the JSON keys of the second run
   res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
          "episodes": args.episodes, "seed": args.seed, "mjx_float": "float64" if args.x64 else "float32",
+         "mjx_impl": str(loaded.env.impl),
          "mjx_success_rate": runs["mjx"]["success_rate"],
          "against": ("plain MuJoCo" if args.against == "mujoco" else
                      f"MJX with {args.other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),
