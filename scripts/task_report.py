@@ -156,11 +156,15 @@ def main(argv=None) -> int:
   for f in paired:
     d = json.loads(f.read_text())
     either = d["same_outcome_where_either_succeeded"]
+    # Files written before session 16 name neither: MJX-JAX in float32.
+    extras = [x for x in (d.get("mjx_impl", "jax"), d.get("mjx_float", "float32"))
+              if x not in ("jax", "float32")]
+    mjx = "MJX" + (f" ({', '.join(extras)})" if extras else "")
     lines += [f"{f.stem}: {d['episodes']} episodes of `{d['env']}`"
               f"{' (' + start_text(d) + ')' if 'start' in d else ''} ({d['checkpoint']}): success "
-              f"{100 * d['mjx_success_rate']:.1f}% with MJX, "
+              f"{100 * d['mjx_success_rate']:.1f}% with {mjx}, "
               f"{100 * d.get('mujoco_success_rate', d.get('other_success_rate')):.1f}% with "
-              f"{d.get('against', 'plain MuJoCo')}; **{100 * d['same_outcome']:.0f}% of episodes end "
+              f"{d.get('against', 'plain MuJoCo')}; **{100 * d['same_outcome']:.1f}% of episodes end "
               f"the same way**; of the "
               f"{d['episodes_with_a_success']} episodes where either simulator succeeded, "
               f"{'n/a' if either is None else f'{100 * either:.0f}%'} succeeded on both.", ""]
