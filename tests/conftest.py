@@ -8,9 +8,9 @@ about 20,000 in one test module), and Linux allows a process 65,530 by default
 compilation error: Cannot allocate memory") and XLA aborts the whole process (SIGABRT, "Fatal
 Python error: Aborted"): on the project's 2-core development machine (where .ci/run runs), at the
 same late test in most full runs, while every file passed alone. So after a test that leaves the
-process above half the limit, the jit caches are cleared; programs needed again are recompiled or read from the persistent compilation
-cache that tests/test_evaluate.py turns on. Clearing after every module instead made the suite
-much slower (more recompiles).
+process above half the limit, the jit caches are cleared; programs needed again are recompiled
+or read from the persistent compilation cache that tests/test_evaluate.py turns on. Clearing
+after every module instead made the suite much slower (more recompiles).
 """
 
 import jax

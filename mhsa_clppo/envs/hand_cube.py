@@ -111,10 +111,11 @@ NOISE_SLICES = {"joint_pos": slice(2, 8), "joint_vel": slice(8, 14), "torque": s
                 "cube_pos": slice(20, 23), "cube_quat": slice(23, 27)}
 
 
-def real_dtype():
-  """float32, or float64 inside `jax.enable_x64` (the paired check's --x64): the dtype of the
-  state's float scalars and flags, so that a float64 episode's loop carry keeps one dtype."""
-  return jnp.result_type(float)
+def real_dtype(xp=jnp):
+  """The dtype of the state's float scalars and flags. JAX: float32, or float64 inside
+  `jax.enable_x64` (the paired check's --x64), so that a float64 episode's loop carry keeps one
+  dtype. numpy (the plain-MuJoCo twin): float64, as MuJoCo computes."""
+  return jnp.result_type(float) if xp is jnp else np.float64
 
 
 def legacy_config() -> ml_collections.ConfigDict:
@@ -451,7 +452,7 @@ class HandCubeFlip(Env):
 
   def nominal_dr(self, xp=jnp) -> Dict[str, Any]:
     """The physics parameters of the XML (and config.latency_steps): no randomisation."""
-    f = lambda v: xp.asarray(v, real_dtype() if xp is jnp else xp.float64)
+    f = lambda v: xp.asarray(v, real_dtype(xp))
     return {"friction": f(1.0), "cube_mass": f(1.0), "cube_edge": f(NOMINAL_EDGE),
             "actuator_gain": f(1.0), "damping": f(1.0),
             "latency": xp.asarray(int(self._config.latency_steps), xp.int32)}
@@ -563,7 +564,7 @@ class HandCubeFlip(Env):
 
   def reward_terms(self, align, align_prev, success, dropped, xp=jnp) -> Dict[str, Any]:
     """The paper's reward terms (section 2.2), each times its scale from config; sum = reward."""
-    flt = (lambda x: xp.asarray(x, real_dtype())) if xp is jnp else (lambda x: np.asarray(x, np.float64))
+    flt = lambda x: xp.asarray(x, real_dtype(xp))
     terms = {
         "align": xp.where(align > self._config.align_min, align, 0.0),
         "potential": align - align_prev,
