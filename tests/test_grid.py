@@ -34,11 +34,12 @@ def test_report_tables_come_from_the_json(tmp_path):
   doc = tmp_path / "r.md"
   assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
   md = doc.read_text()
-  assert "| PPO (Baseline) | 98.50 ± 0.50 | 99.00, 98.00 | 40.57 |" in md
-  assert "| MHSA-CL-PPO (Proposed) | 60.00 ± 10.00 | 50.00, 70.00 | 82.31 |" in md
+  assert "| PPO (Baseline) | 98.50 ± 0.50 | 99.00, 98.00 | 0.00 ± 0.00 | 1.50 ± 0.50 | 40.57 |" in md
+  assert "| MHSA-CL-PPO (Proposed) | 60.00 ± 10.00 | 50.00, 70.00 | 0.00 ± 0.00 | 40.00 ± 10.00 | 82.31 |" in md
   assert "| MHSA-CL-PPO (Proposed) | 25.0 ± 5.0 | 17 | 40.8 | 20 |" in md
   assert "DDPG" not in md.split("## Training budget")[0]       # rows only for algos that ran
-  assert "| PPO (Baseline) < MHSA-CL-PPO (Proposed) |" not in md  # not one of the paper's pairs
+  assert "| PPO (Baseline) < MHSA-CL-PPO (Proposed) | -38.50 | separated, in the opposite order |" in md
+  assert "| PPO (Baseline) < CL-PPO |" not in md                  # CL-PPO did not run
   # With intervals: per-seed CIs in Table 4 and the ordering verdicts.
   cl = _record("cl-ppo", [0.40, 0.42], [30.0, 20.0])
   ppo = _record("ppo", [0.20, 0.41], [30.0, 20.0])
@@ -49,7 +50,7 @@ def test_report_tables_come_from_the_json(tmp_path):
   (res / "ppo.json").write_text(json.dumps(ppo))
   assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
   md = doc.read_text()
-  assert "| CL-PPO | 41.00 ± 1.00 | 40.00 (39.00-41.00), 42.00 (41.00-43.00) | 45.01 |" in md
+  assert "| CL-PPO | 41.00 ± 1.00 | 40.00 (39.00-41.00), 42.00 (41.00-43.00) | 0.00 ± 0.00 | 59.00 ± 1.00 | 45.01 |" in md
   assert "| PPO (Baseline) < CL-PPO | +10.50 | not separated (intervals overlap) |" in md
   # MHSA-CL-PPO's record has no intervals: its point estimates (50, 70) stand in for them.
   assert "| CL-PPO < MHSA-CL-PPO (Proposed) | +19.00 | separated, as the paper orders them |" in md
@@ -59,6 +60,29 @@ def test_report_tables_come_from_the_json(tmp_path):
   assert "| PPO (Baseline) < CL-PPO | +16.00 | separated, as the paper orders them |" in doc.read_text()
   assert f"--doc {doc}" in md and "## analysis here" in md
   assert (tmp_path / "r_curves.png").stat().st_size > 1000
+
+
+def test_report_puts_budgets_side_by_side(tmp_path, capsys):
+  small, big = tmp_path / "10m", tmp_path / "20m"
+  for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo",))):
+    folder.mkdir()
+    for algo in rows:
+      rec = _record(algo, [0.2, 0.4] if steps == 4000 else [0.6, 0.8], [20.0, 30.0])
+      rec.update(env_steps=steps, resumed_at_env_steps=steps // 2 if steps == 8000 else 0)
+      (folder / f"{algo}.json").write_text(json.dumps(rec))
+  doc = tmp_path / "r.md"
+  # Given largest first: the report still goes smallest budget first.
+  assert grid.main(["report", "--results", str(big), str(small), "--doc", str(doc),
+                    "--appendix", ""]) == 0
+  md = doc.read_text()
+  assert "| Algorithm | 0.0M env steps | 0.0M env steps | paper |" in md
+  assert "| PPO (Baseline) | 30.00 ± 10.00 | 70.00 ± 10.00 | 40.57 |" in md
+  assert "| CL-PPO | 30.00 ± 10.00 | not run | 45.01 |" in md
+  assert md.index("4,000 |") < md.index("8,000 |")
+  assert "(resumed at 4,000: the last part's)" in md
+  assert "Appendix" not in md
+  assert grid.main(["report", "--results", str(small), str(tmp_path / "none"), "--doc", str(doc)]) == 2
+  assert "none" in capsys.readouterr().err
 
 
 def test_report_and_export_fail_clearly_without_results(tmp_path, capsys):

@@ -495,6 +495,14 @@ def test_resume_equals_uninterrupted(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
   rows = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
   assert [r["update"] for r in rows] == [10, 20]
+  assert resumed["resumed_at_env_steps"] == resumed["trained_env_steps"] == 10 * 32 * 8
+  # The learning curve has one point per update (two chunks of 10 here), the same either way.
+  curve = lambda d: [json.loads(l) for l in (tmp_path / d / run.CURVE_FILE).read_text().splitlines()]
+  assert [r["update"] for r in curve("part")] == list(range(1, 21))
+  assert [r["env_steps"] for r in curve("part")] == [256 * u for u in range(1, 21)]
+  for a, b in zip(curve("full"), curve("part")):
+    assert a.keys() == b.keys() and a["episodes"] == b["episodes"]
+    np.testing.assert_allclose(a["episode_reward"], b["episode_reward"], rtol=1e-4, atol=1e-5)
 
 
 def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):

@@ -24,6 +24,20 @@ from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_c
 
 # Config keys that may differ between a run and its resumption; all others must match.
 # mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
+# One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
+# learning curves of the grid, fine enough to show the first 10% of a run.
+CURVE_FILE = "curve.jsonl"
+CURVE_KEYS = ("episode_reward", "success_rate", "final_success_rate", "timeout_rate", "dropped_rate")
+
+
+def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],
+              summarize: Callable) -> Dict[str, Any]:
+  """One update's learning-curve point from its (unstacked) metrics."""
+  s = summarize(metrics)
+  return {"update": update, "env_steps": update * steps_per_update, "episodes": s["episodes"],
+          **{k: s[k] for k in CURVE_KEYS if k in s}}
+
+
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
                   "mhsa_fused_grad", "mhsa_pallas")
 
@@ -182,6 +196,12 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       if (d / "metrics.jsonl").exists():
         rows[k] = [r for r in plotting.read_jsonl(d / "metrics.jsonl") if r["update"] <= update0]
         (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[k]))
+      if (d / CURVE_FILE).exists():   # updates after the checkpoint are trained again
+        kept = [r for r in plotting.read_jsonl(d / CURVE_FILE) if r["update"] <= update0]
+        (d / CURVE_FILE).write_text("".join(json.dumps(r) + "\n" for r in kept))
+  else:
+    for d in dirs:
+      (d / CURVE_FILE).unlink(missing_ok=True)
   first_update_s = None
   last_ckpt = update0
   u = update0
@@ -210,6 +230,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
                "wall_s": time.time() - t_start, **mod.summarize(m)}
         rows[k].append(row)
         loggers[k].write(row)
+        with open(dirs[k] / CURVE_FILE, "a") as f:
+          for j in range(per_call):
+            f.write(json.dumps(curve_row(u - per_call + j + 1, agent.steps_per_update,
+                                         jax.tree.map(lambda x: x[j], m), mod.summarize)) + "\n")
       log(format_line(rows[0][-1], total_updates, agent.final_target))
       if rows[0][-1].get("overflow_steps", 0) > 0:
         log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
@@ -242,5 +266,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     mgr.close()
   result = dict(rows[0][-1]) if rows[0] else {}
   result.update(first_update_s=first_update_s, total_wall_s=time.time() - t_start,
-                final_state=state, interrupted=interrupted)
+                final_state=state, interrupted=interrupted,
+                resumed_at_env_steps=update0 * agent.steps_per_update,
+                trained_env_steps=(u - update0) * agent.steps_per_update)
   return result
