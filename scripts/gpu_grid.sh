@@ -41,7 +41,8 @@ for algo in $algos; do
   if done_for_budget "$algo"; then echo "$algo: $results/$algo.json done, skipped"; continue; fi
   extra=()
   # DDPG on thousands of envs: a 1M-transition buffer and 128 gradient steps per update
-  # (batch 256: each transition is sampled ~0.5 times); see mhsa_clppo/training/ddpg.py.
+  # (batch 256: each transition is sampled ~0.5 times at 2,048 envs, ~0.25 at 4,096); see
+  # mhsa_clppo/training/ddpg.py.
   [ "$algo" = ddpg ] && extra=(--set buffer_size=1048576 --set grad_steps=128)
   resume=()
   ls "$runs/$algo"/seed0/checkpoints/[0-9]* > /dev/null 2>&1 && resume=(--resume)
