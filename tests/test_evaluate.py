@@ -431,12 +431,14 @@ def test_committed_pretrained_policy_evaluates():
 @pytest.mark.slow
 @pytest.mark.parametrize("name,steps,least", [("benchmark-cpu-4m", 4014080, 0.2),
                                               ("benchmark-gpu-98m", 97648640, 0.4),
-                                              ("benchmark-gpu-183m", 182845440, 0.42)])
+                                              ("benchmark-gpu-183m", 182845440, 0.42),
+                                              ("benchmark-grid21m", 20971520, 0.55)])
 def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least):
-  """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps) load
-  from their slim exports and flip far more often than the best constant action does (9.8% of
-  1,000 starts; they flip 40%, 60% and 62.5% of 10,000). The bars sit about 3 standard errors
-  of 64 episodes below those rates."""
+  """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps, the
+  grid's 21M H100 one) load from their slim exports and flip far more often than the best
+  constant action does (9.8% of 1,000 starts of the region they were trained on, 20.6% for
+  the grid's; they flip 40%, 60%, 62.5% and 75% of 10,000). The bars sit about 3 standard
+  errors of 64 episodes below those rates."""
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
   assert res["env"] == "UnderactuatedHandCubeFlip" and res["env_steps_trained"] == steps
   assert res["success_rate"] >= least, res
