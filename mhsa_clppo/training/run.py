@@ -22,8 +22,6 @@ from mhsa_clppo import plotting
 from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, loading,
                                  trainer_module)
 
-# Config keys that may differ between a run and its resumption; all others must match.
-# mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
 # One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
 # learning curves of the grid, fine enough to show the first 10% of a run.
 CURVE_FILE = "curve.jsonl"
@@ -38,6 +36,8 @@ def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],
           **{k: s[k] for k in CURVE_KEYS if k in s}}
 
 
+# Config keys that may differ between a run and its resumption; all others must match.
+# mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
                   "mhsa_fused_grad", "mhsa_pallas")
 
