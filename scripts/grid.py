@@ -101,15 +101,15 @@ def _run_algos(args, defaults, results, should_stop) -> int:
             f"and the same arguments", flush=True)
       return 130
     train_wall = time.time() - t0
-    if one_by_one:   # the seeds trained in turn: their steps add up
-      res = dict(res, trained_env_steps=sum(r["trained_env_steps"] for r in done) / args.seeds)
+    # Env steps trained by this process, all seeds (a resumed run: from where it resumed).
+    trained = (sum(r["trained_env_steps"] for r in done) if one_by_one
+               else res["trained_env_steps"] * args.seeds)
     seeds = []
     for k, d in enumerate(run.seed_dirs(out, args.seeds)):
       e = ev.evaluate(str(d), episodes=args.episodes, seed=1000 + k)
       # One point per update where the run wrote them (run.CURVE_FILE), else one per chunk.
       fine = d / run.CURVE_FILE
-      curve = [{k: r[k] for k in ("env_steps", "episode_reward", "success_rate",
-                                  "final_success_rate") if k in r}
+      curve = [{k: r[k] for k in ("env_steps", "episode_reward", "success_rate", "final_success_rate")}
                for r in read_jsonl(fine if fine.exists() else d / "metrics.jsonl")]
       seeds.append({"seed": cfg.seed + k, "eval": e, "curve": curve,
                     "final_train": {kk: curve[-1][kk] for kk in ("success_rate", "final_success_rate")}})
@@ -119,7 +119,7 @@ def _run_algos(args, defaults, results, should_stop) -> int:
               "num_seeds": args.seeds, "train_wall_s": train_wall,
               # A resumed run: wall time and rate are this process's part, from where it resumed.
               "resumed_at_env_steps": res["resumed_at_env_steps"],
-              "train_steps_per_second": res["trained_env_steps"] * args.seeds / max(train_wall, 1e-9),
+              "train_steps_per_second": trained / max(train_wall, 1e-9),
               "device": jax.devices()[0].device_kind, "episodes": args.episodes,
               "config": cfg.to_dict()}
     (results / f"{algo}.json").write_text(json.dumps(record, indent=1))
@@ -298,8 +298,7 @@ def plot_curves(budgets, path: pathlib.Path, eps: str) -> None:
     curves = [x["curve"] for x in r["seeds"]]
     n = min(len(c) for c in curves)
     steps = np.array([c["env_steps"] for c in curves[0][:n]])
-    key = "final_success_rate" if "final_success_rate" in curves[0][0] else "episode_reward"
-    y = 100 * np.array([[c[key] for c in cur[:n]] for cur in curves])
+    y = 100 * np.array([[c["final_success_rate"] for c in cur[:n]] for cur in curves])
     ax.plot(steps, y.mean(0), color=color, label=LABELS[algo])
     ax.fill_between(steps, np.clip(y.mean(0) - y.std(0), 0, 100),
                     np.clip(y.mean(0) + y.std(0), 0, 100), color=color, alpha=0.2)
@@ -341,9 +340,8 @@ def appendix_lines(folder: pathlib.Path) -> list:
 
 
 def default_results() -> list:
-  """Every budget folder of the benchmark grid (results/grid_bench/<budget>/), smallest first."""
-  found = [d for d in sorted((ROOT / "results" / "grid_bench").glob("*")) if _load(d)]
-  return [str(d) for d in sorted(found, key=lambda d: _budget(_load(d)))]
+  """Every budget folder of the benchmark grid (results/grid_bench/<budget>/ with results)."""
+  return [str(d) for d in sorted((ROOT / "results" / "grid_bench").glob("*")) if _load(d)]
 
 
 def cmd_report(args) -> int:

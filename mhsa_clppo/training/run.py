@@ -36,6 +36,15 @@ def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],
           **{k: s[k] for k in CURVE_KEYS if k in s}}
 
 
+def _keep_until(path: pathlib.Path, update: int) -> List[Dict[str, Any]]:
+  """Rewrites a jsonl log (if there is one) without its rows after `update`; returns the rest."""
+  if not path.exists():
+    return []
+  kept = [r for r in plotting.read_jsonl(path) if r["update"] <= update]
+  path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+  return kept
+
+
 # Config keys that may differ between a run and its resumption; all others must match.
 # mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
 RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
@@ -191,14 +200,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   for w in config_warnings(cfg):
     log(f"warning: {w}")
   rows: List[List[Dict[str, Any]]] = [[] for _ in dirs]
-  if resume:
+  if resume:   # rows after the checkpoint's update are trained again: drop them
     for k, d in enumerate(dirs):
-      if (d / "metrics.jsonl").exists():
-        rows[k] = [r for r in plotting.read_jsonl(d / "metrics.jsonl") if r["update"] <= update0]
-        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[k]))
-      if (d / CURVE_FILE).exists():   # updates after the checkpoint are trained again
-        kept = [r for r in plotting.read_jsonl(d / CURVE_FILE) if r["update"] <= update0]
-        (d / CURVE_FILE).write_text("".join(json.dumps(r) + "\n" for r in kept))
+      rows[k] = _keep_until(d / "metrics.jsonl", update0)
+      _keep_until(d / CURVE_FILE, update0)
   else:
     for d in dirs:
       (d / CURVE_FILE).unlink(missing_ok=True)
