@@ -7,6 +7,8 @@ Examples:
   python train.py --algo ppo --num-envs 4096 --total-steps 50_000_000 --out runs/ppo
   python train.py --out runs/x --resume             # continue the latest checkpoint in runs/x
   python train.py --set lr_actor=1e-4 --env-set init.cube_yaw_noise=0.1
+  python train.py --init-from checkpoints/benchmark-gpu-183m --env UnderactuatedHandCubeFlipDR
+                                                    # fine-tune a policy on another env
 
 Writes to --out: config.json, metrics.jsonl, TensorBoard events (tb/), learning_curve.png and
 orbax checkpoints (checkpoints/<update>/) of the whole learner state.
@@ -66,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--resume", action="store_true",
                  help="continue from the latest checkpoint in --out, with the settings it was "
                       "started with unless flags here override them (error if there is none)")
+  p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                 help="start a new run from what another run learned (networks, optimisers, "
+                      "observation normaliser, curriculum phase; a run folder or an export in "
+                      "checkpoints/), e.g. to fine-tune on another env; counters, RNG and envs "
+                      "start fresh. --algo and --env default to the checkpoint's")
   p.add_argument("--unroll-length", type=int, help="rollout length T per update (default 32)")
   p.add_argument("--num-minibatches", type=int, help="minibatches per epoch (default 64 CPU, 16 GPU)")
   p.add_argument("--epochs", type=int, help="PPO epochs K per update (default 8)")
@@ -88,6 +95,13 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
   through the one override path (unknown keys and wrong types are ValueErrors)."""
   from mhsa_clppo import config as config_lib, training  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import checkpoint, loading  # pylint: disable=import-outside-toplevel
+  if args.init_from is not None and not args.resume:   # the source's algo and env by default
+    try:
+      src = loading.as_trained(checkpoint.read_config(checkpoint.find_step_dir(args.init_from)))
+    except checkpoint.CheckpointError as e:
+      raise ValueError(f"--init-from: {e}") from None
+    args.algo = args.algo or src.get("algo")
+    args.env = args.env or src.get("env_name")
   out = args.out or default_out(args.algo or "mhsa-cl-ppo", args.seed or 0, args.resume)
   if os.path.exists(out) and not os.path.isdir(out):
     raise ValueError(f"--out {out} is a file, not a run folder")
@@ -167,6 +181,10 @@ def main(argv=None) -> int:
     if v is not None and v <= 0:
       print(f"error: --{name.replace('_', '-')} must be positive, got {v}", file=sys.stderr)
       return 2
+  if args.init_from is not None and args.resume:
+    print("error: --init-from starts a new run; --resume continues one from its own checkpoint",
+          file=sys.stderr)
+    return 2
   if os.environ.get("JAX_PLATFORMS", "") != "cpu":
     os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
 
@@ -185,7 +203,8 @@ def main(argv=None) -> int:
     cfg, out = make_config(args, jax.default_backend(), jax.device_count())
     with stop_signals() as should_stop:
       result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds,
-                         plot=not args.no_plot, should_stop=should_stop)
+                         plot=not args.no_plot, should_stop=should_stop,
+                         init_from=args.init_from)
   except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
           loading.LoadError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e

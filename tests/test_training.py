@@ -531,6 +531,47 @@ def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
               log=lambda _: None, plot=False)
 
 
+def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
+  """--init-from: networks, optimisers, normaliser and curriculum from the source; counter, RNG
+  and env batch as a fresh run of this seed has them. The source is recorded, across a resume."""
+  src = run.train(toy_cfg(), tmp_path / "src", log=lambda _: None, plot=False)["final_state"]
+  agent = ppo.make_agent(toy_cfg(seed=3))
+  fresh = ppo.init_state(agent, jax.random.PRNGKey(3))
+  got, record = run.warm_start(fresh, ppo, agent, tmp_path / "src", num_seeds=1)
+  for f in ("actor_params", "critic_params", "actor_opt", "critic_opt", "normalizer", "curriculum"):
+    for x, y in zip(jax.tree.leaves(getattr(got, f)), jax.tree.leaves(getattr(src, f))):
+      np.testing.assert_array_equal(x, y)
+  for f in ("rng", "update", "env_state", "episode"):
+    for x, y in zip(jax.tree.leaves(getattr(got, f)), jax.tree.leaves(getattr(fresh, f))):
+      np.testing.assert_array_equal(x, y)
+  assert int(got.update) == 0 and int(src.update) == 10
+  assert record["env_name"] == "ToyReach" and record["env_steps_trained"] == 10 * 32 * 8
+  # Vmapped seeds all start from the one source.
+  seeds = ppo.init_state_seeds(agent, jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)]))
+  got2, _ = run.warm_start(seeds, ppo, agent, tmp_path / "src", num_seeds=2)
+  w = jax.tree.leaves(got2.actor_params)[0]
+  np.testing.assert_array_equal(w[0], w[1])
+  np.testing.assert_array_equal(w[0], jax.tree.leaves(src.actor_params)[0])
+
+  lines = []
+  out = run.train(toy_cfg(seed=3, total_steps=32 * 8 * 2, updates_per_call=1), tmp_path / "ft",
+                  init_from=tmp_path / "src", log=lines.append, plot=False)
+  assert out["update"] == 2 and any(l.startswith("warm start from") for l in lines)
+  assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_from"] == record
+  run.train(toy_cfg(seed=3, total_steps=32 * 8 * 3, updates_per_call=1), tmp_path / "ft",
+            resume=True, log=lambda _: None, plot=False)
+  assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_from"] == record
+  with pytest.raises(ValueError, match="new run"):
+    run.train(toy_cfg(seed=3), tmp_path / "ft", resume=True, init_from=tmp_path / "src",
+              log=lambda _: None, plot=False)
+  plain = ppo.make_agent(toy_cfg(algo="ppo", use_mhsa=False, use_cl=False))
+  with pytest.raises(run.ConfigMismatch, match="mhsa-cl-ppo checkpoint"):
+    run.warm_start(ppo.init_state(plain, jax.random.PRNGKey(0)), ppo, plain, tmp_path / "src", 1)
+  small = ppo.make_agent(toy_cfg(hidden=16))
+  with pytest.raises(checkpoint.CheckpointError, match="init-from.*sizes"):
+    run.warm_start(ppo.init_state(small, jax.random.PRNGKey(0)), ppo, small, tmp_path / "src", 1)
+
+
 def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):
   lines = []
 
@@ -636,3 +677,5 @@ def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
   assert steps[-3:] == [4, 6, 8]            # every 2 updates after the resume too (3 kept)
   log = capsys.readouterr().out
   assert "resumed from" in log and log.count("update ") >= 4
+  assert train.main(["--out", str(out), "--resume", "--init-from", str(out)]) == 2
+  assert "--init-from starts a new run" in capsys.readouterr().err

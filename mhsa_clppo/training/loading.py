@@ -19,9 +19,9 @@ from mhsa_clppo.training import checkpoint, networks
 
 
 # Written beside the trainer settings: by `scripts/grid.py export` (what was trained, on which
-# backend), and the physics backend the saved env batch ran on (run.train).
+# backend), the physics backend the saved env batch ran on and a warm start's source (run.train).
 METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "trained_num_minibatches",
-                 "trained_physics", "physics")
+                 "trained_physics", "physics", "init_from")
 # Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
 LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
 
@@ -45,7 +45,7 @@ def as_trained(saved: Dict[str, Any]) -> Dict[str, Any]:
   if "num_minibatches" in saved and "trained_num_minibatches" not in saved:
     raise LoadError("this slim export does not record the number of minibatches it trained "
                     "with (exported before session 8): resume from the full run instead")
-  out = {k: v for k, v in saved.items() if k not in METADATA_KEYS}
+  out = {k: v for k, v in saved.items() if k not in METADATA_KEYS or k == "init_from"}
   out["num_envs"] = saved["trained_num_envs"]
   if "num_minibatches" in saved:
     out["num_minibatches"] = saved["trained_num_minibatches"]

@@ -55,6 +55,48 @@ class ConfigMismatch(Exception):
   pass
 
 
+# A warm start (`init_from`) takes what another run learned: its networks, optimiser moments,
+# observation normaliser and curriculum phase. It starts afresh what belongs to where that run
+# was: the update counter, the RNG (this run's seed), the env batch, and DDPG's replay (another
+# env's transitions).
+WARM_START_FRESH = ("rng", "update", "replay") + checkpoint.ENV_BATCH_FIELDS
+
+
+def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
+               num_seeds: int) -> tuple[Any, Dict[str, Any]]:
+  """(state with the learned fields of `source`'s latest checkpoint, a provenance record for the
+  run's config). Every vmapped seed starts from the same learner. Raises ConfigMismatch for
+  another algorithm, CheckpointError for networks of other shapes (one line each)."""
+  step_dir = checkpoint.find_step_dir(source)
+  raw = checkpoint.read_config(step_dir)
+  saved = loading.as_trained(raw)
+  algo = agent.cfg.algo
+  if saved.get("algo") != algo:
+    raise ConfigMismatch(f"--init-from: {step_dir} is a {saved.get('algo')} checkpoint; this run "
+                         f"trains {algo} (pass --algo {saved.get('algo')})")
+  one = jax.tree.map(lambda x: x[0], state) if num_seeds > 1 else state
+  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  template = {f: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
+                              getattr(one, f))
+              for f in one.__dataclass_fields__ if f not in WARM_START_FRESH}
+  try:
+    got = checkpoint.restore(step_dir, template, partial=True)
+  except checkpoint.CheckpointError as e:
+    raise checkpoint.CheckpointError(f"--init-from: {e} (a warm start needs this run's networks "
+                                     f"to have the checkpoint's sizes)") from None
+  if num_seeds > 1:
+    got = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), got)
+  # Each leaf keeps the placement (device, sharding) of the fresh state it replaces.
+  got = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), got,
+                     {f: getattr(state, f) for f in got})
+  steps = raw.get("env_steps_trained")   # a slim export records it; a run's step folder is
+  if steps is None and step_dir.name.isdigit() and "unroll_length" in saved:   # its update
+    steps = int(step_dir.name) * int(saved["num_envs"]) * int(saved["unroll_length"])
+  record = {"checkpoint": str(step_dir), "env_name": saved.get("env_name"),
+            "env_steps_trained": steps}
+  return state.replace(**got), record
+
+
 def seed_dirs(out: pathlib.Path, num_seeds: int) -> List[pathlib.Path]:
   return [out] if num_seeds == 1 else [out / f"seed{k}" for k in range(num_seeds)]
 
@@ -123,8 +165,12 @@ def config_warnings(cfg: ml_collections.ConfigDict) -> List[str]:
 
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
           num_seeds: int = 1, log: Callable[[str], None] = print,
-          plot: bool = True, should_stop: Callable[[], bool] = lambda: False) -> Dict[str, Any]:
+          plot: bool = True, should_stop: Callable[[], bool] = lambda: False,
+          init_from: Optional[str | pathlib.Path] = None) -> Dict[str, Any]:
   """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings).
+
+  init_from: a checkpoint to warm-start a fresh run from (`warm_start`), e.g. a nominal policy
+  fine-tuned on the domain-randomised env; its record is saved in the run's config.
 
   should_stop: polled after every call of `updates_per_call` updates; True saves that update
   and returns early (`interrupted`), as train.py's SIGINT/SIGTERM handler asks. A
@@ -151,6 +197,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   # resolves per machine), so that a resume elsewhere knows whether it can keep that batch.
   physics = getattr(agent.env, "impl", None)
   seed_cfgs = [dict(cfg_dict, seed=s, **({"physics": physics} if physics else {})) for s in seeds]
+  if resume and init_from is not None:
+    raise ValueError("--init-from starts a new run; --resume continues one from its own checkpoint")
   if resume and checkpoint.latest(dirs[0]) is None:
     raise checkpoint.CheckpointError(f"--resume: no checkpoint to resume in {dirs[0]} "
                                      f"(drop --resume to start a fresh run there)")
@@ -164,6 +212,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       raw = checkpoint.read_config(found[1])
       slim = loading.is_slim_export(raw)
       saved = loading.as_trained(raw)
+      if "init_from" in saved:   # a warm-started run keeps its provenance across resumes
+        seed_cfgs[len(states)]["init_from"] = saved["init_from"]
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
       if not slim and saved.get("physics", physics) == physics:
         states.append(checkpoint.restore(found[1], template))
@@ -183,6 +233,14 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   else:
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     state = mod.init_state(agent, keys[0]) if num_seeds == 1 else mod.init_state_seeds(agent, keys)
+    if init_from is not None:
+      state, source = warm_start(state, mod, agent, init_from, num_seeds)
+      for c in seed_cfgs:
+        c["init_from"] = source
+      steps = source["env_steps_trained"]
+      log(f"warm start from {source['checkpoint']} ({source['env_name']}"
+          f"{'' if steps is None else f', {steps:,} env steps'}): its networks, optimisers, "
+          f"normaliser and curriculum; fresh update counter, RNG and env batch")
   for d, c in zip(dirs, seed_cfgs):
     d.mkdir(parents=True, exist_ok=True)
     (d / "config.json").write_text(json.dumps(c, indent=2))
