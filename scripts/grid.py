@@ -192,6 +192,17 @@ def env_set_note(recs) -> str:
           "names --env-set overrides")
 
 
+def _trained(d) -> str:
+  """A robustness record's training, both stages for a warm-started policy (train.py --init-from)."""
+  own = f"{d['env_steps_trained'] / 1e6:.1f}M steps"
+  src = d.get("init_from")
+  if not src:
+    return own
+  short = lambda e: e.replace("UnderactuatedHandCube", "")
+  return (f"{src['env_steps_trained'] / 1e6:.1f}M steps on {short(src['env_name'])}, then {own} "
+          f"on {short(d['env'])}")
+
+
 def robustness_lines(files) -> list:
   """Issue 14's one-factor table from `scripts/robustness.py` JSON files: one column pair (MJX,
   plain MuJoCo) per policy, success % with its 95% interval."""
@@ -201,8 +212,8 @@ def robustness_lines(files) -> list:
   cell = lambda r, b: ("n/a" if b not in r else f"{100 * r[b]['success_rate']:.1f} "
                        f"({100 * r[b]['success_ci95'][0]:.1f}-{100 * r[b]['success_ci95'][1]:.1f})")
   sets = lambda d: "".join(f"; --env-set {kv}" for kv in d.get("env_set") or [])
-  head = " | ".join(f"{pathlib.Path(f).stem} ({d['env_steps_trained'] / 1e6:.1f}M steps{sets(d)}): "
-                    "MJX | plain MuJoCo" for f, d in zip(files, recs))
+  head = " | ".join(f"{pathlib.Path(f).stem} ({_trained(d)}{sets(d)}): MJX | plain MuJoCo"
+                    for f, d in zip(files, recs))
   lines = ["", "## Robustness: one factor at a time (`scripts/robustness.py`)", "",
            f"Success % (95% interval), {', '.join(sorted({str(d['episodes']) for d in recs}))} "
            f"episodes per cell, the same episode seeds in every row, on "
@@ -430,6 +441,8 @@ def cmd_export(args) -> int:
   if "num_minibatches" in cfg:   # PPO-family: SGD over the one env's batch in one minibatch
     slim_cfg.update(num_minibatches=1, trained_num_minibatches=saved.get(
         "trained_num_minibatches", cfg.num_minibatches))
+  if "init_from" in saved:   # a warm-started run's source (train.py --init-from)
+    slim_cfg["init_from"] = saved["init_from"]
   if "impl" in saved.get("env", {}):
     # The backend asked for in training (the one slim env above is JAX's): a resume trains on it.
     slim_cfg["env"]["impl"] = saved["env"]["impl"]

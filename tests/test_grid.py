@@ -219,4 +219,11 @@ def test_report_robustness_table_from_json(tmp_path):
   text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "benchmark-d (4.0M steps; --env-set init.cube_yaw_gap=0.8): MJX" in text
   assert "unless its heading names --env-set overrides" in text
+  # A warm-started DR policy (train.py --init-from): both stages of its training.
+  (tmp_path / "benchmark-e.json").write_text(json.dumps(
+      {"env": "UnderactuatedHandCubeFlipDR", "env_steps_trained": 3_000_000, "episodes": 1000,
+       "init_from": {"checkpoint": "checkpoints/x/checkpoints/9", "env_steps_trained": 182_845_440,
+                     "env_name": "UnderactuatedHandCubeFlip"}, "rows": [row("nominal", 0.7)]}))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert "benchmark-e (182.8M steps on Flip, then 3.0M steps on FlipDR): MJX" in text
   assert grid.robustness_lines([]) == []
