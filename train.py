@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                  help="start a new run from what another run learned (networks, optimisers, "
                       "observation normaliser, curriculum phase; a run folder or an export in "
                       "checkpoints/), e.g. to fine-tune on another env; counters, RNG and envs "
-                      "start fresh. --algo and --env default to the checkpoint's")
+                      "start fresh. --algo and --env default to the checkpoint's (the env's config "
+                      "as registered today; --env-set as usual)")
   p.add_argument("--unroll-length", type=int, help="rollout length T per update (default 32)")
   p.add_argument("--num-minibatches", type=int, help="minibatches per epoch (default 64 CPU, 16 GPU)")
   p.add_argument("--epochs", type=int, help="PPO epochs K per update (default 8)")

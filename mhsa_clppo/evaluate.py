@@ -129,7 +129,11 @@ def format_table(res: Dict[str, Any]) -> str:
   trained = f"{res['env_steps_trained']:,}" if res.get("env_steps_trained") is not None else "?"
   lines = [
       f"{res['algo']} checkpoint {res['checkpoint']} (step {res['checkpoint_step']}, "
-      f"{trained} env steps trained)",
+      f"{trained} env steps trained"
+      + ("" if not res.get("init_from") else
+         f", warm-started from {res['init_from']['checkpoint']}: "
+         f"{res['init_from']['env_steps_trained'] or 0:,} env steps on {res['init_from']['env_name']}")
+      + ")",
       f"env {res['env']}: {res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
       f"delta_align > {res['align_target']} and not dropped, time limit {res['episode_length']} steps",
       f"backend {res['backend']} on {res['device']}",
@@ -236,6 +240,9 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              policy="deterministic" if deterministic else "stochastic", backend=backend,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],
              rollout_s=out["run_s"])
+  source = checkpoint.read_config(loaded.step_dir).get("init_from")
+  if source:   # trained in two stages (train.py --init-from): say where the first one ran
+    res["init_from"] = source
   # Render first (the step that can fail), then write every output.
   save_video = None
   if video is not None:

@@ -158,6 +158,15 @@ def test_same_seed_same_numbers_and_episodes_independent_of_n(loaded, result, tm
   assert other["per_episode"]["ret"] != result["per_episode"]["ret"]
 
 
+def test_table_names_a_warm_starts_first_stage():
+  res = json.loads((ROOT / "results" / "task" / "eval_benchmark-cpu-4m_10k.json").read_text())
+  assert "warm-started" not in ev.format_table(res)
+  res["init_from"] = {"checkpoint": "checkpoints/x/checkpoints/9", "env_steps_trained": 182_845_440,
+                      "env_name": "UnderactuatedHandCubeFlip"}
+  assert ("4,014,080 env steps trained, warm-started from checkpoints/x/checkpoints/9: "
+          "182,845,440 env steps on UnderactuatedHandCubeFlip)") in ev.format_table(res)
+
+
 def test_wilson_interval():
   lo, hi = ev.wilson_interval(8231, 10_000)
   assert lo == pytest.approx(0.8155, abs=5e-4) and hi == pytest.approx(0.8305, abs=5e-4)
@@ -429,16 +438,19 @@ def test_committed_pretrained_policy_evaluates():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,steps,least", [("benchmark-cpu-4m", 4014080, 0.2),
-                                              ("benchmark-gpu-98m", 97648640, 0.4),
-                                              ("benchmark-gpu-183m", 182845440, 0.42),
-                                              ("benchmark-grid21m", 20971520, 0.55)])
-def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least):
+@pytest.mark.parametrize("name,steps,least,env", [
+    ("benchmark-cpu-4m", 4014080, 0.2, "UnderactuatedHandCubeFlip"),
+    ("benchmark-gpu-98m", 97648640, 0.4, "UnderactuatedHandCubeFlip"),
+    ("benchmark-gpu-183m", 182845440, 0.42, "UnderactuatedHandCubeFlip"),
+    ("benchmark-grid21m", 20971520, 0.55, "UnderactuatedHandCubeFlip"),
+    ("benchmark-dr-ft3m", 3014656, 0.5, "UnderactuatedHandCubeFlipDR")])
+def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least, env):
   """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps, the
-  grid's 21M H100 one) load from their slim exports and flip far more often than the best
-  constant action does (9.8% of 1,000 starts of the region they were trained on, 20.6% for
-  the grid's; they flip 40%, 60%, 62.5% and 75% of 10,000). The bars sit about 3 standard
+  grid's 21M H100 one, the 183M one fine-tuned 3M steps on the DR env) load from their slim
+  exports and flip far more often than the best constant action does (9.8% of 1,000 starts of
+  the region they were trained on, 20.6% for the grid's; they flip 40%, 60%, 62.5% and 75% of
+  10,000, the DR one 67.6% of 1,000 of its randomised episodes). The bars sit about 3 standard
   errors of 64 episodes below those rates."""
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
-  assert res["env"] == "UnderactuatedHandCubeFlip" and res["env_steps_trained"] == steps
+  assert res["env"] == env and res["env_steps_trained"] == steps
   assert res["success_rate"] >= least, res
