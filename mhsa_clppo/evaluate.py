@@ -240,9 +240,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              policy="deterministic" if deterministic else "stochastic", backend=backend,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],
              rollout_s=out["run_s"])
-  source = checkpoint.read_config(loaded.step_dir).get("init_from")
-  if source:   # trained in two stages (train.py --init-from): say where the first one ran
-    res["init_from"] = source
+  if loaded.init_from:   # trained in two stages (train.py --init-from): where the first one ran
+    res["init_from"] = loaded.init_from
   # Render first (the step that can fail), then write every output.
   save_video = None
   if video is not None:

@@ -441,8 +441,8 @@ def cmd_export(args) -> int:
   if "num_minibatches" in cfg:   # PPO-family: SGD over the one env's batch in one minibatch
     slim_cfg.update(num_minibatches=1, trained_num_minibatches=saved.get(
         "trained_num_minibatches", cfg.num_minibatches))
-  if "init_from" in saved:   # a warm-started run's source (train.py --init-from)
-    slim_cfg["init_from"] = saved["init_from"]
+  if loaded.init_from:   # a warm-started run's source (train.py --init-from)
+    slim_cfg["init_from"] = loaded.init_from
   if "impl" in saved.get("env", {}):
     # The backend asked for in training (the one slim env above is JAX's): a resume trains on it.
     slim_cfg["env"]["impl"] = saved["env"]["impl"]

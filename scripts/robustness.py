@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     return 2
   sys.path.insert(0, str(ROOT))
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.training import checkpoint, loading  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
   try:
     loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
   except ev.ERRORS as e:
@@ -121,9 +121,8 @@ def main(argv=None) -> int:
             "env_set": list(args.env_set or []),
             "env_steps_trained": loaded.env_steps, "episodes": args.episodes, "seed": args.seed,
             "backends": args.backends, "rows": []}
-  source = checkpoint.read_config(loaded.step_dir).get("init_from")
-  if source:   # a warm-started policy (train.py --init-from): what it was trained on before
-    result["init_from"] = source
+  if loaded.init_from:   # a warm-started policy (train.py --init-from): what it was trained on before
+    result["init_from"] = loaded.init_from
   t0 = time.time()
   for i, name in enumerate(names):
     row = {"name": name, "overrides": table[name]}

@@ -19,9 +19,12 @@ from mhsa_clppo.training import checkpoint, networks
 
 
 # Written beside the trainer settings: by `scripts/grid.py export` (what was trained, on which
-# backend), the physics backend the saved env batch ran on and a warm start's source (run.train).
+# backend), and the physics backend the saved env batch ran on (run.train).
 METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "trained_num_minibatches",
-                 "trained_physics", "physics", "init_from")
+                 "trained_physics", "physics")
+# Provenance beside the trainer settings that a resume carries on: a warm start's source
+# (run.warm_start, train.py --init-from).
+RECORD_KEYS = ("init_from",)
 # Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
 LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
 
@@ -45,7 +48,7 @@ def as_trained(saved: Dict[str, Any]) -> Dict[str, Any]:
   if "num_minibatches" in saved and "trained_num_minibatches" not in saved:
     raise LoadError("this slim export does not record the number of minibatches it trained "
                     "with (exported before session 8): resume from the full run instead")
-  out = {k: v for k, v in saved.items() if k not in METADATA_KEYS or k == "init_from"}
+  out = {k: v for k, v in saved.items() if k not in METADATA_KEYS}
   out["num_envs"] = saved["trained_num_envs"]
   if "num_minibatches" in saved:
     out["num_minibatches"] = saved["trained_num_minibatches"]
@@ -66,7 +69,7 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
     # Before the env config moved under `env`, the benchmark name meant the first hand.
     if saved.get("env_name") == "UnderactuatedHandCubeFlip":
       saved["env_name"] = "UnderactuatedHandCubeFlipLegacy"
-  for k in METADATA_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
+  for k in METADATA_KEYS + RECORD_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
     saved.pop(k, None)
   init = saved.get("env", {}).get("init")
   if isinstance(init, dict):
@@ -95,6 +98,7 @@ class Loaded:
   params: networks.PolicyParams       # actor params + observation normaliser
   step: int                           # the checkpoint's step (updates done)
   env_steps: Optional[int]            # env steps trained
+  init_from: Optional[Dict[str, Any]] = None   # a warm start's source (train.py --init-from)
   cache: Dict = dataclasses.field(default_factory=dict)   # compiled runners, by their settings
 
   @property
@@ -157,7 +161,7 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
   step = int(step_dir.name) if step_dir.name.isdigit() else update
   # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
   env_steps = saved.get("env_steps_trained", update * int(agent.steps_per_update))
-  return Loaded(step_dir, cfg, module, agent, params, step, env_steps)
+  return Loaded(step_dir, cfg, module, agent, params, step, env_steps, saved.get("init_from"))
 
 
 def load_with_env_set(path, env_set: Optional[Iterable[str]]) -> Loaded:
