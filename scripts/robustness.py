@@ -104,7 +104,7 @@ def main(argv=None) -> int:
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
   try:
-    loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
+    loaded = loading.load_with_env_set(args.checkpoint, args.env_set)
   except ev.ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
