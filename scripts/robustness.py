@@ -4,6 +4,8 @@
   python scripts/robustness.py --checkpoint runs/x --episodes 1000 \
       --out results/robustness/x.json --plot docs/robustness_x.png
   python scripts/robustness.py --checkpoint runs/x --rows nominal "friction x0.5" --backends mjx
+  python scripts/robustness.py --checkpoint runs/x --rows "cube edge 2.2 cm" --backends mujoco \
+      --out results/robustness/x.json --update     # rerun one cell of an existing table
 
 Every row evaluates the checkpoint's deterministic policy on the same episode seeds in the env
 it was trained on, with every domain-randomisation range pinned at its nominal value (so that a
@@ -56,6 +58,27 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
   return {name: {**base, **over} for name, over in rows.items()}
 
 
+def merge(old: Dict[str, Any], new: Dict[str, Any]) -> Dict[str, Any]:
+  """`old` with `new`'s cells (row x backend) put in: a rerun of some cells of a saved table.
+  Raises ValueError where the two are not the same policy, env and episodes."""
+  for k in ("checkpoint", "env", "episodes", "seed"):
+    if old.get(k) != new[k]:
+      raise ValueError(f"{k} differs: {old.get(k)!r} in the file, {new[k]!r} now")
+  if list(old.get("env_set") or []) != new["env_set"]:
+    raise ValueError(f"env_set differs: {old.get('env_set')!r} in the file, {new['env_set']!r} now")
+  out = dict(old, rows=[dict(r) for r in old["rows"]])
+  by_name = {r["name"]: r for r in out["rows"]}
+  for row in new["rows"]:
+    if row["name"] in by_name:
+      by_name[row["name"]].update(row)
+    else:
+      out["rows"].append(row)
+  out["backends"] = list(dict.fromkeys(list(old.get("backends", [])) + new["backends"]))
+  out["updates"] = list(old.get("updates", [])) + [
+      {"rows": [r["name"] for r in new["rows"]], "backends": new["backends"], "wall_s": new["wall_s"]}]
+  return out
+
+
 def plot(result: Dict[str, Any], path: pathlib.Path) -> None:
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
@@ -66,9 +89,10 @@ def plot(result: Dict[str, Any], path: pathlib.Path) -> None:
   width = 0.8 / len(backends)
   fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(rows)), 4))
   for i, b in enumerate(backends):
-    rate = np.array([100 * r[b]["success_rate"] for r in rows])
-    lo = np.array([100 * r[b]["success_ci95"][0] for r in rows])
-    hi = np.array([100 * r[b]["success_ci95"][1] for r in rows])
+    nan = {"success_rate": np.nan, "success_ci95": (np.nan, np.nan)}   # a cell not run
+    rate = np.array([100 * r.get(b, nan)["success_rate"] for r in rows])
+    lo = np.array([100 * r.get(b, nan)["success_ci95"][0] for r in rows])
+    hi = np.array([100 * r.get(b, nan)["success_ci95"][1] for r in rows])
     ax.bar(x + (i - (len(backends) - 1) / 2) * width, rate, width, yerr=[rate - lo, hi - rate],
            capsize=2, label={"mjx": "MJX", "mujoco": "plain MuJoCo"}.get(b, b))
   ax.set_xticks(x, [r["name"] for r in rows], rotation=35, ha="right", fontsize=8)
@@ -92,6 +116,10 @@ def main(argv=None) -> int:
   p.add_argument("--seed", type=int, default=0, help="evaluation seed (the same for every row)")
   p.add_argument("--out", default=None, help="write the result JSON here")
   p.add_argument("--plot", default=None, help="write a bar chart (PNG) here")
+  p.add_argument("--update", action="store_true",
+                 help="merge these rows and backends into the existing --out JSON (same checkpoint, "
+                      "env, episodes and seed), keep its other cells and record the rerun under "
+                      "\"updates\"; the printed table and --plot show the merged result")
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
                  help="the nominal env differs from the checkpoint's by a dotted key, as in "
                       "train.py (repeatable), e.g. init.cube_yaw_gap=0.8: a policy trained on "
@@ -100,6 +128,12 @@ def main(argv=None) -> int:
   if args.episodes <= 0:
     print("error: --episodes must be positive", file=sys.stderr)
     return 2
+  old = None
+  if args.update:
+    if not args.out or not pathlib.Path(args.out).is_file():
+      print("error: --update needs --out naming an existing result JSON", file=sys.stderr)
+      return 2
+    old = json.loads(pathlib.Path(args.out).read_text())
   sys.path.insert(0, str(ROOT))
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
@@ -139,13 +173,20 @@ def main(argv=None) -> int:
     print(f"[{i + 1}/{len(names)}, {time.time() - t0:.0f} s] {name}: " + ", ".join(
         f"{b} {100 * row[b]['success_rate']:.1f}%" for b in args.backends), file=sys.stderr, flush=True)
   result["wall_s"] = time.time() - t0
-  head = "| perturbation | " + " | ".join(f"{b} success (95% CI) | {b} drop" for b in args.backends) + " |"
+  if old is not None:
+    try:
+      result = merge(old, result)
+    except ValueError as e:
+      print(f"error: --update: {e}", file=sys.stderr)
+      return 2
+  head = "| perturbation | " + " | ".join(f"{b} success (95% CI) | {b} drop" for b in result["backends"]) + " |"
   print(head)
-  print("|---|" + "---:|---:|" * len(args.backends))
+  print("|---|" + "---:|---:|" * len(result["backends"]))
+  cell = lambda r, b: (f"{100 * r[b]['success_rate']:.1f}% ({100 * r[b]['success_ci95'][0]:.1f}-"
+                       f"{100 * r[b]['success_ci95'][1]:.1f}) | {100 * r[b]['drop_rate']:.1f}%"
+                       if b in r else "- | -")
   for r in result["rows"]:
-    print(f"| {r['name']} | " + " | ".join(
-        f"{100 * r[b]['success_rate']:.1f}% ({100 * r[b]['success_ci95'][0]:.1f}-"
-        f"{100 * r[b]['success_ci95'][1]:.1f}) | {100 * r[b]['drop_rate']:.1f}%" for b in args.backends) + " |")
+    print(f"| {r['name']} | " + " | ".join(cell(r, b) for b in result["backends"]) + " |")
   if args.out:
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(args.out).write_text(json.dumps(result, indent=1))

@@ -302,6 +302,20 @@ def test_robustness_script_evaluates_rows_in_both_simulators(run_dir, tmp_path, 
   assert row["name"] == "friction x0.5" and row["overrides"]["randomize.friction"] == [0.5, 0.5]
   assert "MuJoCo" in row["mujoco"]["device"] and 0 <= row["mjx"]["success_rate"] <= 1
   assert png.stat().st_size > 1000 and "| friction x0.5 |" in capsys.readouterr().out
+  # --update reruns cells of a saved table: the row's mjx cell and the other row are new, the
+  # mujoco cell is kept, and the rerun is recorded.
+  kept = row["mujoco"]
+  args = ["--checkpoint", str(run_dir), "--episodes", "2", "--backends", "mjx", "--out", str(out),
+          "--env-set", "init.finger_noise=0.02", "--update", "--rows"]
+  assert mod.main(args + ["friction x0.5", "nominal"]) == 0
+  d = json.loads(out.read_text())
+  assert [r["name"] for r in d["rows"]] == ["friction x0.5", "nominal"]
+  assert d["rows"][0]["mujoco"] == kept and "mujoco" not in d["rows"][1]
+  assert d["updates"][-1]["rows"] == ["friction x0.5", "nominal"] and d["backends"] == ["mjx", "mujoco"]
+  assert "| nominal |" in capsys.readouterr().out
+  assert mod.main(args[:3] + ["3"] + args[4:] + ["nominal"]) == 2   # other episodes: refused
+  assert "episodes differs" in capsys.readouterr().err
+  assert json.loads(out.read_text()) == d
   assert mod.main(["--checkpoint", str(run_dir), "--rows", "nope"]) == 2
   assert "unknown row 'nope'" in capsys.readouterr().err
   assert mod.main(["--checkpoint", str(run_dir), "--env-set", "init.nope=1"]) == 2

@@ -11,6 +11,7 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -215,6 +216,26 @@ def test_twin_applies_the_same_randomised_physics(dr_mjx):
   assert ep.model.body_mass[cube] == pytest.approx(0.010 * ep.dr["cube_mass"])
   assert env.mj_model.body_mass[cube] == pytest.approx(0.010)          # the env's model untouched
   assert obs.shape == (27,) and np.isfinite(obs).all()
+
+
+def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):
+  """The edge reaches the collision filters too (geom_aabb): plain MuJoCo tests a geom's local
+  bounding box before the narrow phase, so with the XML's 2 cm box a 2.2 cm cube sank ~1 mm
+  further into the palm before it touched it (session 20's robustness row)."""
+  env = dr_mjx[0]
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
+  u = np.full(hand_cube.NUM_START_UNIFORMS, 0.5)
+  sink = {}
+  for edge in (0.020, 0.022):
+    dr = {**env.nominal_dr(xp=np), "cube_edge": np.float64(edge)}
+    qpos, ctrl = env.start_state(u, xp=np, cube_edge=edge)
+    ep, _ = sim.start(qpos, ctrl, dr)
+    aabb = ep.model.geom_aabb[env.mj_model.geom("cube").id]
+    np.testing.assert_allclose(aabb, [0, 0, 0, edge / 2, edge / 2, edge / 2], atol=1e-12)
+    for _ in range(300):   # 0.6 s holding the start pose: the cube settles
+      mujoco.mj_step(ep.model, ep.data)
+    sink[edge] = qpos[env.cube_qadr + 2] - ep.data.qpos[env.cube_qadr + 2]
+  assert abs(sink[0.022] - sink[0.020]) < 3e-4, sink
 
 
 def test_a_float64_step_keeps_every_dtype():

@@ -62,8 +62,10 @@ OBS_NAMES = (["delta_align", "drop_flag"]
              + ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz"])
 OBS_SIZE = 27
 # Model fields that domain randomisation changes (model_fields).
-DR_FIELDS = ("geom_friction", "body_mass", "body_inertia", "geom_size", "geom_rbound",
+DR_FIELDS = ("geom_friction", "body_mass", "body_inertia", "geom_size", "geom_rbound", "geom_aabb",
              "actuator_gainprm", "actuator_biasprm", "dof_damping")
+# geom_aabb's 6 numbers per geom: the box's centre (unchanged by the edge) and half-sizes.
+AABB_HALF_SIZES = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
 ACTION_SIZE = 12
 # Face E is the cube's local +x face (see the XML). A is +z.
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
@@ -471,6 +473,10 @@ class HandCubeFlip(Env):
         "body_inertia": n["body_inertia"] * one(self._cube_body, dr["cube_mass"] * edge ** 2)[:, None],
         "geom_size": n["geom_size"] * one(self._cube_geom, edge)[:, None],
         "geom_rbound": n["geom_rbound"] * one(self._cube_geom, edge),
+        # The local bounding box plain MuJoCo's and MuJoCo Warp's collision filters test before
+        # the narrow phase ([ngeom, 6]; MJX-JAX does not read it). Left at 2 cm, a 2.2 cm cube
+        # sank ~1 mm further into the palm before any contact was made (session 20).
+        "geom_aabb": n["geom_aabb"] * one(self._cube_geom[:, None] * AABB_HALF_SIZES, edge),
         # Position servos: force = kp q* - kp q (gain kp, bias -kp).
         "actuator_gainprm": n["actuator_gainprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
         "actuator_biasprm": n["actuator_biasprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
@@ -623,7 +629,10 @@ class HandCubeFlip(Env):
     data0 = data0.replace(ctrl=ctrl)
     model = self.mjx_model
     if self._config.randomize.enabled:   # static: the nominal env keeps the constant model
-      model = model.replace(**self.model_fields(dr))
+      fields = self.model_fields(dr)
+      # MJX's Warp model keeps geom_aabb as [ngeom, 2, 3] (centre, half-sizes), MuJoCo [ngeom, 6].
+      fields["geom_aabb"] = fields["geom_aabb"].reshape(model.geom_aabb.shape)
+      model = model.replace(**fields)
     data = jax.lax.fori_loop(0, self._n_substeps, lambda _, d: mjx.step(model, d), data0)
 
     # A blown-up env keeps its previous (finite) state and ends its episode; the batch is safe.
