@@ -227,6 +227,12 @@ def robustness_lines(files) -> list:
     cells = " | ".join(f"{cell(rows.get(name, {}), 'mjx')} | {cell(rows.get(name, {}), 'mujoco')}"
                        for rows in by_name)
     lines.append(f"| {name} | {cells} |")
+  # Cells rerun later (robustness.py --update, e.g. after a physics fix): say which.
+  reruns = [f"{pathlib.Path(f).stem}: {', '.join(u['rows'])} ({', '.join(u['backends'])})"
+            for f, d in zip(files, recs) for u in d.get("updates", [])]
+  if reruns:
+    lines += ["", "Cells rerun after the table was first written (`scripts/robustness.py --update`): "
+              + "; ".join(reruns) + "."]
   return lines + [""]
 
 

@@ -226,4 +226,11 @@ def test_report_robustness_table_from_json(tmp_path):
                      "env_name": "UnderactuatedHandCubeFlip"}, "rows": [row("nominal", 0.7)]}))
   text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "benchmark-e (182.8M steps on Flip, then 3.0M steps on FlipDR): MJX" in text
+  assert "rerun" not in text
+  # Cells rerun with robustness.py --update are listed under the table.
+  d = json.loads((tmp_path / "benchmark-a.json").read_text())
+  d["updates"] = [{"rows": ["friction x0.5"], "backends": ["mujoco"], "wall_s": 9.0}]
+  (tmp_path / "benchmark-a.json").write_text(json.dumps(d))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert "(`scripts/robustness.py --update`): benchmark-a: friction x0.5 (mujoco)." in text
   assert grid.robustness_lines([]) == []
