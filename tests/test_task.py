@@ -218,6 +218,19 @@ def test_twin_applies_the_same_randomised_physics(dr_mjx):
   assert obs.shape == (27,) and np.isfinite(obs).all()
 
 
+def test_randomised_model_matches_what_mujoco_derives_from_it(dr_mjx):
+  """model_fields keeps the compiler's derived constants in step with the mass and edge it
+  changes: the inverse weights (contact softness) as mj_setConst recomputes them."""
+  env = dr_mjx[0]
+  for u in np.random.default_rng(7).random((3, len(hand_cube.DR_NAMES))):
+    dr = env.sample_dr(u, xp=np)
+    f = env.model_fields(dr, xp=np)
+    m = hand_cube_mujoco.HandCubeMujoco(env)._model(dr)
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    for k in ("body_invweight0", "dof_invweight0"):
+      np.testing.assert_allclose(f[k], getattr(m, k), rtol=1e-6, err_msg=k)
+
+
 def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):
   """The edge reaches the collision filters too (geom_aabb): plain MuJoCo tests a geom's local
   bounding box before the narrow phase, so with the XML's 2 cm box a 2.2 cm cube sank ~1 mm

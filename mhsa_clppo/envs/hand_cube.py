@@ -62,8 +62,9 @@ OBS_NAMES = (["delta_align", "drop_flag"]
              + ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz"])
 OBS_SIZE = 27
 # Model fields that domain randomisation changes (model_fields).
-DR_FIELDS = ("geom_friction", "body_mass", "body_inertia", "geom_size", "geom_rbound", "geom_aabb",
-             "actuator_gainprm", "actuator_biasprm", "dof_damping")
+DR_FIELDS = ("geom_friction", "body_mass", "body_inertia", "body_invweight0", "dof_invweight0",
+             "geom_size", "geom_rbound", "geom_aabb", "actuator_gainprm", "actuator_biasprm",
+             "dof_damping")
 # geom_aabb's 6 numbers per geom: the box's centre (unchanged by the edge) and half-sizes.
 AABB_HALF_SIZES = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
 ACTION_SIZE = 12
@@ -354,6 +355,9 @@ class HandCubeFlip(Env):
     self._nominal = {f: np.array(getattr(m, f), np.float64) for f in DR_FIELDS}
     self._cube_body = np.eye(m.nbody)[m.body("cube").id]
     self._cube_geom = np.eye(m.ngeom)[m.geom("cube").id]
+    cube_dof = m.jnt_dofadr[m.joint("cube").id]
+    self._cube_dof_lin = np.isin(np.arange(m.nv), cube_dof + np.arange(3)) * 1.0
+    self._cube_dof_rot = np.isin(np.arange(m.nv), cube_dof + 3 + np.arange(3)) * 1.0
     self._position_servo = (np.arange(m.nu) < len(ACTUATED_JOINTS)) * 1.0
     # The palm is fixed to the world: its frame is a constant, read once on the host.
     d = mujoco.MjData(m)
@@ -471,6 +475,13 @@ class HandCubeFlip(Env):
         "body_mass": n["body_mass"] * one(self._cube_body, dr["cube_mass"]),
         # A cube's inertia is mass * edge^2 / 6 about every axis.
         "body_inertia": n["body_inertia"] * one(self._cube_body, dr["cube_mass"] * edge ** 2)[:, None],
+        # The inverse weights MuJoCo's compiler derives from them (mj_setConst): every engine
+        # scales a contact's softness by the bodies' weights, and the free cube's are exactly
+        # 1 / mass and 1 / inertia (the hand's do not depend on the cube).
+        "body_invweight0": n["body_invweight0"] / xp.stack(
+            [one(self._cube_body, dr["cube_mass"]), one(self._cube_body, dr["cube_mass"] * edge ** 2)], -1),
+        "dof_invweight0": n["dof_invweight0"] / (one(self._cube_dof_lin, dr["cube_mass"])
+                                                 * one(self._cube_dof_rot, dr["cube_mass"] * edge ** 2)),
         "geom_size": n["geom_size"] * one(self._cube_geom, edge)[:, None],
         "geom_rbound": n["geom_rbound"] * one(self._cube_geom, edge),
         # The local bounding box plain MuJoCo's and MuJoCo Warp's collision filters test before
