@@ -4,6 +4,7 @@ one jitted MJX reset/step of the DR variant checks the same on the device path."
 
 from __future__ import annotations
 
+import copy
 import json
 import subprocess
 import sys
@@ -219,16 +220,27 @@ def test_twin_applies_the_same_randomised_physics(dr_mjx):
 
 
 def test_randomised_model_matches_what_mujoco_derives_from_it(dr_mjx):
-  """model_fields keeps the compiler's derived constants in step with the mass and edge it
-  changes: the inverse weights (contact softness) as mj_setConst recomputes them."""
+  """A randomised cube is the cube in every engine: model_fields keeps the inverse weights
+  (contact softness; MJX reads them) as MuJoCo's mj_setConst derives them, and the twin's
+  model moves the constants plain MuJoCo reads, e.g. dof_M0, its mass matrix for a free body."""
   env = dr_mjx[0]
+  sim = hand_cube_mujoco.HandCubeMujoco(env)
+  lin = env.mj_model.jnt_dofadr[env.mj_model.joint("cube").id] + np.arange(3)
   for u in np.random.default_rng(7).random((3, len(hand_cube.DR_NAMES))):
     dr = env.sample_dr(u, xp=np)
     f = env.model_fields(dr, xp=np)
-    m = hand_cube_mujoco.HandCubeMujoco(env)._model(dr)
+    m = copy.copy(env.mj_model)
+    for k, v in f.items():
+      getattr(m, k)[...] = v
     mujoco.mj_setConst(m, mujoco.MjData(m))
     for k in ("body_invweight0", "dof_invweight0"):
       np.testing.assert_allclose(f[k], getattr(m, k), rtol=1e-6, err_msg=k)
+    start = env.start_state(np.full(hand_cube.NUM_START_UNIFORMS, 0.5), xp=np, cube_edge=dr["cube_edge"])
+    ep, _ = sim.start(*start, dr)
+    mujoco.mj_forward(ep.model, ep.data)
+    full = np.zeros((ep.model.nv, ep.model.nv))
+    mujoco.mj_fullM(ep.model, ep.data, full)
+    np.testing.assert_allclose(np.diag(full)[lin], 0.010 * dr["cube_mass"], rtol=1e-6)
 
 
 def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):

@@ -53,6 +53,10 @@ class HandCubeMujoco:
     m = copy.copy(self.model)
     for field, value in self.env.model_fields(dr, xp=np).items():
       getattr(m, field)[...] = value
+    # And the constants MuJoCo's compiler derives from masses and sizes, as MuJoCo recomputes
+    # them. Plain MuJoCo takes a free body's mass-matrix diagonal from dof_M0 (MJX computes it
+    # from body_mass / body_inertia): without this a lighter cube kept the nominal inertia.
+    mujoco.mj_setConst(m, mujoco.MjData(m))
     return m
 
   def start(self, qpos: np.ndarray, ctrl: np.ndarray, dr: Optional[Dict[str, Any]] = None,
