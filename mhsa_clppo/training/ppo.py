@@ -71,8 +71,9 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # False = plain autodiff (the reference; benchmarks/steps_per_second.py --sgd-autodiff).
   c.mhsa_fused_grad = True
   # The same layer's per-sample core as two Pallas kernels (training/pallas_attention.py: one
-  # pass forward, one backward, Triton on a GPU, Pallas's slow interpreter elsewhere). Off by
-  # default until a GPU measurement shows it faster (benchmarks/mhsa_layer.py, issue 13).
+  # pass forward, one backward, Triton on a GPU, Pallas's slow interpreter elsewhere). Off: on
+  # an H200 it made the SGD phase 1.24x slower than XLA's fusions
+  # (benchmarks/results/gpu_h200_profile_sgd_pallas.json).
   c.mhsa_pallas = False
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
