@@ -228,8 +228,21 @@ def robustness_lines(files) -> list:
                        for rows in by_name)
     lines.append(f"| {name} | {cells} |")
   # Cells rerun later (robustness.py --update, e.g. after a physics fix): say which.
-  reruns = [f"{pathlib.Path(f).stem}: {', '.join(u['rows'])} ({', '.join(u['backends'])})"
-            for f, d in zip(files, recs) for u in d.get("updates", [])]
+  reruns = []
+  for f, d in zip(files, recs):
+    cells = {}                    # row -> engines rerun, in order
+    for u in d.get("updates", []):
+      for r in u["rows"]:
+        cells[r] = list(dict.fromkeys(cells.get(r, []) + u["backends"]))
+    groups: list = []             # runs of rows rerun in the same engines
+    for r, b in cells.items():
+      if groups and groups[-1][1] == b:
+        groups[-1][0].append(r)
+      else:
+        groups.append(([r], b))
+    if groups:
+      reruns.append(f"{pathlib.Path(f).stem}: " + ", ".join(
+          f"{', '.join(rs)} ({', '.join(b)})" for rs, b in groups))
   if reruns:
     lines += ["", "Cells rerun after the table was first written (`scripts/robustness.py --update`): "
               + "; ".join(reruns) + "."]

@@ -233,4 +233,11 @@ def test_report_robustness_table_from_json(tmp_path):
   (tmp_path / "benchmark-a.json").write_text(json.dumps(d))
   text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "(`scripts/robustness.py --update`): benchmark-a: friction x0.5 (mujoco)." in text
+  # Several reruns of one file: one entry, a cell's engines merged, rows grouped by engines.
+  d["updates"] += [{"rows": ["nominal", "friction x0.5"], "backends": ["mjx"], "wall_s": 9.0},
+                   {"rows": ["latency +1 step"], "backends": ["mujoco"], "wall_s": 9.0}]
+  (tmp_path / "benchmark-a.json").write_text(json.dumps(d))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert ("benchmark-a: friction x0.5 (mujoco, mjx), nominal (mjx), latency +1 step (mujoco)."
+          in text), text
   assert grid.robustness_lines([]) == []
