@@ -58,14 +58,20 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
   return {name: {**base, **over} for name, over in rows.items()}
 
 
-def merge(old: Dict[str, Any], new: Dict[str, Any]) -> Dict[str, Any]:
-  """`old` with `new`'s cells (row x backend) put in: a rerun of some cells of a saved table.
-  Raises ValueError where the two are not the same policy, env and episodes."""
+def mismatch(old: Dict[str, Any], new: Dict[str, Any]) -> str:
+  """Why a saved table `old` cannot take cells of the run `new` (another policy, env, episode
+  count or seed), or "" where it can."""
   for k in ("checkpoint", "env", "episodes", "seed"):
     if old.get(k) != new[k]:
-      raise ValueError(f"{k} differs: {old.get(k)!r} in the file, {new[k]!r} now")
+      return f"{k} differs: {old.get(k)!r} in the file, {new[k]!r} now"
   if list(old.get("env_set") or []) != new["env_set"]:
-    raise ValueError(f"env_set differs: {old.get('env_set')!r} in the file, {new['env_set']!r} now")
+    return f"env_set differs: {old.get('env_set')!r} in the file, {new['env_set']!r} now"
+  return ""
+
+
+def merge(old: Dict[str, Any], new: Dict[str, Any]) -> Dict[str, Any]:
+  """`old` with `new`'s cells (row x backend) put in: a rerun of some cells of a saved table
+  (`mismatch` says whether it may), recorded under "updates"."""
   out = dict(old, rows=[dict(r) for r in old["rows"]])
   by_name = {r["name"]: r for r in out["rows"]}
   for row in new["rows"]:
@@ -88,8 +94,8 @@ def plot(result: Dict[str, Any], path: pathlib.Path) -> None:
   x = np.arange(len(rows))
   width = 0.8 / len(backends)
   fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(rows)), 4))
+  nan = {"success_rate": np.nan, "success_ci95": (np.nan, np.nan)}   # a cell not run
   for i, b in enumerate(backends):
-    nan = {"success_rate": np.nan, "success_ci95": (np.nan, np.nan)}   # a cell not run
     rate = np.array([100 * r.get(b, nan)["success_rate"] for r in rows])
     lo = np.array([100 * r.get(b, nan)["success_ci95"][0] for r in rows])
     hi = np.array([100 * r.get(b, nan)["success_ci95"][1] for r in rows])
@@ -157,6 +163,9 @@ def main(argv=None) -> int:
             "backends": args.backends, "rows": []}
   if loaded.init_from:   # a warm-started policy (train.py --init-from): what it was trained on before
     result["init_from"] = loaded.init_from
+  if old is not None and mismatch(old, result):   # before any episode is run
+    print(f"error: --update: {mismatch(old, result)}", file=sys.stderr)
+    return 2
   t0 = time.time()
   for i, name in enumerate(names):
     row = {"name": name, "overrides": table[name]}
@@ -174,11 +183,7 @@ def main(argv=None) -> int:
         f"{b} {100 * row[b]['success_rate']:.1f}%" for b in args.backends), file=sys.stderr, flush=True)
   result["wall_s"] = time.time() - t0
   if old is not None:
-    try:
-      result = merge(old, result)
-    except ValueError as e:
-      print(f"error: --update: {e}", file=sys.stderr)
-      return 2
+    result = merge(old, result)
   head = "| perturbation | " + " | ".join(f"{b} success (95% CI) | {b} drop" for b in result["backends"]) + " |"
   print(head)
   print("|---|" + "---:|---:|" * len(result["backends"]))
