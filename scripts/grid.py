@@ -203,6 +203,22 @@ def _trained(d) -> str:
           f"on {short(d['env'])}")
 
 
+def _reruns(record) -> str:
+  """The cells a robustness.py JSON had rerun ("updates"), rows that share their engines
+  together: "nominal, friction x0.5 (mjx), latency +1 step (mujoco)"."""
+  cells = {}   # row -> engines rerun, in order
+  for u in record["updates"]:
+    for r in u["rows"]:
+      cells[r] = list(dict.fromkeys(cells.get(r, []) + u["backends"]))
+  groups = []  # ([rows], engines), consecutive rows with the same engines merged
+  for r, b in cells.items():
+    if groups and groups[-1][1] == b:
+      groups[-1][0].append(r)
+    else:
+      groups.append(([r], b))
+  return ", ".join(f"{', '.join(rs)} ({', '.join(b)})" for rs, b in groups)
+
+
 def robustness_lines(files) -> list:
   """Issue 14's one-factor table from `scripts/robustness.py` JSON files: one column pair (MJX,
   plain MuJoCo) per policy, success % with its 95% interval."""
@@ -228,21 +244,7 @@ def robustness_lines(files) -> list:
                        for rows in by_name)
     lines.append(f"| {name} | {cells} |")
   # Cells rerun later (robustness.py --update, e.g. after a physics fix): say which.
-  reruns = []
-  for f, d in zip(files, recs):
-    cells = {}                    # row -> engines rerun, in order
-    for u in d.get("updates", []):
-      for r in u["rows"]:
-        cells[r] = list(dict.fromkeys(cells.get(r, []) + u["backends"]))
-    groups: list = []             # runs of rows rerun in the same engines
-    for r, b in cells.items():
-      if groups and groups[-1][1] == b:
-        groups[-1][0].append(r)
-      else:
-        groups.append(([r], b))
-    if groups:
-      reruns.append(f"{pathlib.Path(f).stem}: " + ", ".join(
-          f"{', '.join(rs)} ({', '.join(b)})" for rs, b in groups))
+  reruns = [f"{pathlib.Path(f).stem}: {_reruns(d)}" for f, d in zip(files, recs) if d.get("updates")]
   if reruns:
     lines += ["", "Cells rerun after the table was first written (`scripts/robustness.py --update`): "
               + "; ".join(reruns) + "."]

@@ -163,8 +163,9 @@ def main(argv=None) -> int:
             "backends": args.backends, "rows": []}
   if loaded.init_from:   # a warm-started policy (train.py --init-from): what it was trained on before
     result["init_from"] = loaded.init_from
-  if old is not None and mismatch(old, result):   # before any episode is run
-    print(f"error: --update: {mismatch(old, result)}", file=sys.stderr)
+  why = mismatch(old, result) if old is not None else ""
+  if why:   # before any episode is run
+    print(f"error: --update: {why}", file=sys.stderr)
     return 2
   t0 = time.time()
   for i, name in enumerate(names):
