@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import pathlib
+import re
 
 import pytest
 
@@ -241,3 +242,27 @@ def test_report_robustness_table_from_json(tmp_path):
   assert ("benchmark-a: friction x0.5 (mujoco, mjx), nominal (mjx), latency +1 step (mujoco)."
           in text), text
   assert grid.robustness_lines([]) == []
+
+
+_MACHINE_PATH = re.compile(r'(^|[\s"\'=:(])(/(tmp|work|home|root|Users|mnt|var|opt|data)/|[A-Za-z]:\\)')
+
+
+def _strings(x):
+  if isinstance(x, dict):
+    for v in x.values():
+      yield from _strings(v)
+  elif isinstance(x, list):
+    for v in x:
+      yield from _strings(v)
+  elif isinstance(x, str):
+    yield x
+
+
+def test_committed_json_holds_no_machine_paths():
+  """Result and checkpoint JSON must be shareable: no absolute path of the machine that made it."""
+  files = [f for d in ("results", "checkpoints", "benchmarks") for f in (ROOT / d).rglob("*.json")]
+  assert len(files) > 50  # the committed results are there to check
+  bad = [(str(f.relative_to(ROOT)), s) for f in files
+         for s in _strings(json.loads(f.read_text())) if _MACHINE_PATH.search(s)]
+  assert not bad, bad[:5]
+  assert _MACHINE_PATH.search("/tmp/grid_cpu/ppo/seed0") and not _MACHINE_PATH.search("runs/x")
