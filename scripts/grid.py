@@ -251,6 +251,66 @@ def robustness_lines(files) -> list:
   return lines + [""]
 
 
+# What must agree for files to be seeds of one recipe (a wrong file in a group is an error).
+_RECIPE_KEYS = ("algo", "env", "env_set", "env_steps_trained", "episodes", "seed")
+
+
+def seed_spread_lines(folder: pathlib.Path) -> list:
+  """A table per group of `seed_groups.json` in `folder`: the robustness rows of one training
+  recipe's seeds side by side, with mean ± std and the range (max - min) over seeds per engine.
+
+  seed_groups.json: {"<recipe, in words>": {"<seed label>": "<robustness JSON in folder>", ..}}.
+  The files must share algo, env, env_set, training steps, its warm start, episodes and the
+  evaluation seed (so every row holds the same episodes); else ValueError names the field.
+  """
+  import numpy as np
+  spec = folder / "seed_groups.json"
+  if not spec.exists():
+    return []
+  lines = []
+  for recipe, members in json.loads(spec.read_text()).items():
+    recs = {label: json.loads((folder / f).read_text()) for label, f in members.items()}
+    if len(recs) < 2:
+      raise ValueError(f"{spec}: group {recipe!r} needs two or more seeds")
+    first_label, first = next(iter(recs.items()))
+    # An empty --env-set list and none are the same recipe.
+    key = lambda d: ([d.get(k) if k != "env_set" else list(d.get(k) or []) for k in _RECIPE_KEYS]
+                     + [(d.get("init_from") or {}).get("checkpoint")])
+    for label, d in recs.items():
+      for name, a, b in zip(_RECIPE_KEYS + ("init_from",), key(d), key(first)):
+        if a != b:
+          raise ValueError(f"{spec}: {recipe!r}: {members[label]} has {name}={a!r}, "
+                           f"{members[first_label]} {b!r}: not seeds of one recipe")
+    by_name = {label: {r["name"]: r for r in d["rows"]} for label, d in recs.items()}
+    names = [n for n in dict.fromkeys(r["name"] for d in recs.values() for r in d["rows"])
+             if all(n in rows for rows in by_name.values())]
+    labels = list(recs)
+    lines += [f"### Seed spread: {recipe}", "",
+              f"Success % of each seed ({', '.join(f'{l}: `{members[l]}`' for l in labels)}), "
+              f"{first['episodes']:,} episodes per cell, the same episodes in every column; mean ± "
+              "std and range (max - min) over the seeds. Rows that some seed lacks are left out.", "",
+              "| perturbation | " + " | ".join(f"{e} {l}" for e in ("MJX", "MuJoCo") for l in labels)
+              + " | MJX mean ± std | MJX range | MuJoCo mean ± std | MuJoCo range |",
+              "|---|" + "---:|" * (2 * len(labels) + 4)]
+    spread = {}
+    for n in names:
+      cells, stats = [], []
+      for eng in ("mjx", "mujoco"):
+        v = [by_name[l][n].get(eng, {}).get("success_rate") for l in labels]
+        cells += ["n/a" if x is None else f"{100 * x:.1f}" for x in v]
+        v = [100 * x for x in v if x is not None]
+        if len(v) == len(labels):
+          stats += [f"{np.mean(v):.1f} ± {np.std(v):.1f}", f"{max(v) - min(v):.1f}"]
+          spread.setdefault(eng, []).append(max(v) - min(v))
+        else:
+          stats += ["n/a", "n/a"]
+      lines.append(f"| {n} | " + " | ".join(cells + stats) + " |")
+    lines += ["", "Largest range over the seeds in a row: " + ", ".join(
+        f"{'MJX' if e == 'mjx' else 'plain MuJoCo'} {max(r):.1f} points (median {np.median(r):.1f})"
+        for e, r in spread.items()) + ".", ""]
+  return lines
+
+
 def _budget(recs) -> int:
   """A results folder's env-step budget per seed (its rows' largest)."""
   return max(r["env_steps"] for r in recs.values())
@@ -417,6 +477,7 @@ def cmd_report(args) -> int:
     lines += table_lines(recs, heading)
   if args.robustness:
     lines += robustness_lines(sorted(pathlib.Path(args.robustness).glob("benchmark-*.json")))
+    lines += seed_spread_lines(pathlib.Path(args.robustness))
   # The analysis: --notes, else each folder's NOTES.md and the one above them (all budgets').
   notes = [pathlib.Path(args.notes)] if args.notes else [f / "NOTES.md" for f in folders + [folders[0].parent]]
   for f in notes:
@@ -506,8 +567,8 @@ def main(argv=None) -> int:
                  help="an older grid's folder to summarise at the end ('' for none)")
   g.add_argument("--doc", default=str(ROOT / "docs" / "results.md"), help="markdown to write")
   g.add_argument("--robustness", default=str(ROOT / "results" / "robustness"),
-                 help="folder of scripts/robustness.py JSON: benchmark-*.json become a table "
-                      "('' for none)")
+                 help="folder of scripts/robustness.py JSON: benchmark-*.json become a table, "
+                      "seed_groups.json's groups a seed-spread table each ('' for none)")
   g.add_argument("--notes", default=None,
                  help="markdown appended to the report (the analysis)")
   e = sub.add_parser("export", help="slim, committable copy of a run's latest checkpoint")

@@ -244,6 +244,36 @@ def test_report_robustness_table_from_json(tmp_path):
   assert grid.robustness_lines([]) == []
 
 
+def test_seed_spread_table_from_seed_groups(tmp_path):
+  def rec(nominal, edge, **kw):
+    rows = [{"name": "nominal", "mjx": {"success_rate": nominal}, "mujoco": {"success_rate": nominal - 0.02}},
+            {"name": "cube edge 2.2 cm", "mjx": {"success_rate": edge}}]
+    return {"algo": "mhsa-cl-ppo", "env": "E", "env_set": [], "env_steps_trained": 3_000_000,
+            "episodes": 1000, "seed": 0, "init_from": {"checkpoint": "c/9"}, "rows": rows, **kw}
+  (tmp_path / "a.json").write_text(json.dumps(rec(0.80, 0.70)))
+  (tmp_path / "b.json").write_text(json.dumps(rec(0.76, 0.64, env_set=None)))
+  (tmp_path / "c.json").write_text(json.dumps({**rec(0.5, 0.5), "rows": rec(0.5, 0.5)["rows"][:1]}))
+  assert grid.seed_spread_lines(tmp_path) == []          # no seed_groups.json: no table
+  (tmp_path / "seed_groups.json").write_text(json.dumps({"recipe R": {"s0": "a.json", "s1": "b.json"}}))
+  lines = grid.seed_spread_lines(tmp_path)
+  table = [l for l in lines if l.startswith("| ")]
+  assert table[0].startswith("| perturbation | MJX s0 | MJX s1 | MuJoCo s0 | MuJoCo s1 | MJX mean")
+  assert table[1] == "| nominal | 80.0 | 76.0 | 78.0 | 74.0 | 78.0 ± 2.0 | 4.0 | 76.0 ± 2.0 | 4.0 |"
+  assert table[2] == "| cube edge 2.2 cm | 70.0 | 64.0 | n/a | n/a | 67.0 ± 3.0 | 6.0 | n/a | n/a |"
+  assert "### Seed spread: recipe R" in lines
+  assert "Largest range over the seeds in a row: MJX 6.0 points (median 5.0), plain MuJoCo 4.0" in "".join(lines)
+  # A row one seed lacks is left out; files of different recipes are refused, naming the field.
+  (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s2": "c.json"}}))
+  assert [l.split(" |")[0] for l in grid.seed_spread_lines(tmp_path) if l.startswith("| ")][1:] == ["| nominal"]
+  (tmp_path / "d.json").write_text(json.dumps(rec(0.8, 0.7, env_steps_trained=4_000_000)))
+  (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s3": "d.json"}}))
+  with pytest.raises(ValueError, match="env_steps_trained=4000000.*not seeds of one recipe"):
+    grid.seed_spread_lines(tmp_path)
+  (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json"}}))
+  with pytest.raises(ValueError, match="two or more seeds"):
+    grid.seed_spread_lines(tmp_path)
+
+
 _MACHINE_PATH = re.compile(r'(^|[\s"\'=:(])(/(tmp|work|home|root|Users|mnt|var|opt|data)/|[A-Za-z]:\\)')
 
 
