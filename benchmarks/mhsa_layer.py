@@ -6,8 +6,9 @@ On an H100 (session 6) one SGD step of MHSA-CL-PPO on a minibatch of 8,192 sampl
 (`mhsa_fused_grad`) cut only 6% of it. This script splits that time so the next optimisation
 is aimed, not guessed. Per variant (the actor without attention = PPO's; MHSA with the fused
 VJP; MHSA under plain autodiff; MHSA with its core as the Pallas kernels of
-`training/pallas_attention.py`, once per --pallas-configs entry) it times, on random inputs of
---batch samples:
+`training/pallas_attention.py`, once per --pallas-configs entry; MHSA with `saved_attention`'s
+core, which stores alpha and dL/dlogits instead of recomputing them) it times, on random inputs
+of --batch samples:
 
   actor_fwd   the actor's forward pass (mean, std)                      [B, 27] -> [B, 12] x 2
   actor_grad  value_and_grad of a PPO-like actor loss w.r.t. all actor params (one SGD step's
@@ -20,7 +21,7 @@ median in microseconds, nanoseconds per sample, the number of kernels (fusions a
 calls) in the compiled program and of matrix products (dot_general) in its jaxpr: many small
 kernels, not the [B, 3, 27, 27] arithmetic, are the suspect. Pallas rows also give max_err, the
 largest absolute difference from the fused variant's outputs (core_fwd: y; core_vjp: every
-cotangent), so a kernel that is fast but wrong shows.
+cotangent), so a kernel that is fast but wrong shows; so do mhsa_saved rows.
 
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
@@ -44,7 +45,45 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
   sys.path.insert(0, str(REPO))
 
-VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff", "mhsa_pallas")
+VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
+
+
+def saved_attention():
+  """An experiment, not the training path: `networks.fused_attention`'s values and cotangents,
+  but the forward pass keeps alpha [h, n, n, B] (72 MB at B = 8,192) and the backward pass
+  writes dl = dL/dlogits once (behind an optimisation barrier), so its reductions over i, over j
+  and over the batch each read one buffer instead of recomputing exp(logits) inside their own
+  fusions. On an H200 the XLA fusions holding the core took 0.28 ms of the 0.56 ms SGD step
+  (session 20); at ~4 TB/s, one write and ~6 reads of 72 MB is ~0.1 ms. This variant tells
+  whether that trade wins before the training path changes (issue 13's 0.7x target).
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
+
+  def fwd(s, p1, p2, p3, p4, a_v, b_v):
+    st = s.T
+    alpha = jax.nn.softmax(networks._logits_t(st, p1, p2, p3, p4), axis=2)   # [h, i, j, B]
+    vals = st[None] * a_v[..., None] + b_v[..., None]                        # [h, j, B]
+    z = jnp.sum(alpha * vals[:, None], axis=2)                               # [h, i, B]
+    return jnp.sum(z, axis=0).T, (st, p1, p2, p3, a_v, vals, alpha, z)
+
+  def bwd(res, g):
+    st, p1, p2, p3, a_v, vals, alpha, z = res
+    si, sj = st[None, :, None, :], st[None, None, :, :]
+    col = lambda p: p[..., None]
+    ga = alpha * g.T[None, :, None, :]
+    dvals = jnp.sum(ga, axis=1)                                              # [h, j, B]
+    dl = jax.lax.optimization_barrier(ga * (vals[:, None] - z[:, :, None]))  # [h, i, j, B]
+    ds = (jnp.sum(dl * (sj * col(p1) + col(p2)), axis=(0, 2))
+          + jnp.sum(dl * (si * col(p1) + col(p3)), axis=(0, 1)) + jnp.sum(dvals * col(a_v), axis=0))
+    dls = dl * si
+    return (ds.T, jnp.sum(dls * sj, axis=-1), jnp.sum(dls, axis=-1), jnp.sum(dl * sj, axis=-1),
+            jnp.sum(dl, axis=-1), jnp.sum(dvals * st[None], axis=-1), jnp.sum(dvals, axis=-1))
+
+  core = jax.custom_vjp(lambda *x: fwd(*x)[0])
+  core.defvjp(fwd, bwd)
+  return core
 
 
 def kernel_count(compiled) -> int:
@@ -82,19 +121,32 @@ def parse_config(text: str) -> tuple:
 def measure(variant: str, batch: int, repeats: int, seed: int = 0,
             pallas_config: tuple = (32, 1)) -> List[Dict[str, Any]]:
   """Rows for one variant: actor_fwd, actor_grad and (MHSA variants) core_fwd, core_vjp."""
+  from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import pallas_attention as pa  # pylint: disable=import-outside-toplevel
+
+  if variant == "mhsa_pallas":   # read when the kernels are traced, i.e. by every jit below
+    pa.BLOCK, pa.NUM_WARPS = pallas_config
+  reference = networks.fused_attention   # what the Pallas and saved rows' max_err compare with
+  if variant == "mhsa_saved":   # the actor rows too: MHSA looks fused_attention up when traced
+    networks.fused_attention = saved_attention()
+    try:
+      return _measure(variant, batch, repeats, seed, reference)
+    finally:
+      networks.fused_attention = reference
+  return _measure(variant, batch, repeats, seed, reference)
+
+
+def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> List[Dict[str, Any]]:
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import losses, networks  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import pallas_attention as pa  # pylint: disable=import-outside-toplevel
 
   pallas = variant == "mhsa_pallas"
-  if pallas:   # read when the kernels are traced, i.e. by every jit below
-    pa.BLOCK, pa.NUM_WARPS = pallas_config
-
   k = jax.random.split(jax.random.PRNGKey(seed), 6)
   n, a = 27, 12
   actor = networks.Actor(action_size=a, use_mhsa=variant != "mlp",
-                         mhsa_fused_grad=variant == "mhsa_fused", mhsa_pallas=pallas)
+                         mhsa_fused_grad=variant in ("mhsa_fused", "mhsa_saved"), mhsa_pallas=pallas)
   obs = jax.random.normal(k[0], (batch, n))
   params = actor.init(k[1], obs[:1])
   # Random, non-zero parameters: the zero-initialised to_state would make the layer trivial.
@@ -114,7 +166,9 @@ def measure(variant: str, batch: int, repeats: int, seed: int = 0,
           "actor_grad": (jax.value_and_grad(loss), (params, obs))}
   if variant != "mlp":
     h = 3
-    core = {"mhsa_fused": networks.fused_attention, "mhsa_pallas": pa.pallas_attention}.get(
+    # mhsa_saved: networks.fused_attention is saved_attention's core while this runs.
+    core = {"mhsa_fused": networks.fused_attention, "mhsa_saved": networks.fused_attention,
+            "mhsa_pallas": pa.pallas_attention}.get(
         variant, lambda *x: networks.factored_attention(*x)[0])
     kc = jax.random.split(k[2], 6)
     pn = [jax.random.normal(kc[i], (h, n, n)) for i in range(4)]
@@ -136,9 +190,9 @@ def measure(variant: str, batch: int, repeats: int, seed: int = 0,
     row = {"variant": variant, "measure": name, "batch": batch, **r,
            "ns_per_sample": 1e3 * r["median_us"] / batch}
     if pallas:
-      row.update(block=pallas_config[0], num_warps=pallas_config[1])
-      ref = {"core_fwd": networks.fused_attention,
-             "core_vjp": vjp_of(networks.fused_attention)}.get(name)
+      row.update(block=pa.BLOCK, num_warps=pa.NUM_WARPS)
+    if variant in ("mhsa_pallas", "mhsa_saved"):
+      ref = {"core_fwd": reference, "core_vjp": vjp_of(reference)}.get(name)
       if ref is not None:
         got, want = jax.jit(fn)(*args), jax.jit(ref)(*args)
         row["max_err"] = max(float(jnp.max(jnp.abs(a - b))) for a, b in

@@ -314,7 +314,8 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   rows = json.loads(out.read_text())["results"]
   got = {(r["variant"], r["measure"]) for r in rows}
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
-      (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas") for m in ("core_fwd", "core_vjp")}
+      (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
+      for m in ("core_fwd", "core_vjp")}
   assert all(r["median_us"] > 0 and r["kernels"] >= 1 for r in rows)
   assert all(r["dot_generals"] >= 1 for r in rows if r["measure"].startswith("actor"))
   # The Pallas rows (the interpreter here) say which kernel shape they ran and how far their
@@ -322,6 +323,12 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   pallas = [r for r in rows if r["variant"] == "mhsa_pallas"]
   assert all((r["block"], r["num_warps"]) == (32, 1) for r in pallas)
   assert [r["measure"] for r in pallas if r.get("max_err", 1.0) < 1e-4] == ["core_fwd", "core_vjp"]
+  # The saved-alpha experiment gives the fused layer's values and cotangents, and the training
+  # path's core is put back after it.
+  saved = [r for r in rows if r["variant"] == "mhsa_saved"]
+  assert [r["measure"] for r in saved if r.get("max_err", 1.0) < 1e-4] == ["core_fwd", "core_vjp"]
+  from mhsa_clppo.training import networks
+  assert networks.fused_attention.__name__ == "fused_attention"
   assert mhsa_layer.main(["--batch", "0"]) == 2
   assert mhsa_layer.parse_config("64x2") == (64, 2)
   for bad in ("24x1", "32", "axb"):
