@@ -69,17 +69,7 @@ def saved_attention():
     return jnp.sum(z, axis=0).T, (st, p1, p2, p3, a_v, vals, alpha, z)
 
   def bwd(res, g):
-    st, p1, p2, p3, a_v, vals, alpha, z = res
-    si, sj = st[None, :, None, :], st[None, None, :, :]
-    col = lambda p: p[..., None]
-    ga = alpha * g.T[None, :, None, :]
-    dvals = jnp.sum(ga, axis=1)                                              # [h, j, B]
-    dl = jax.lax.optimization_barrier(ga * (vals[:, None] - z[:, :, None]))  # [h, i, j, B]
-    ds = (jnp.sum(dl * (sj * col(p1) + col(p2)), axis=(0, 2))
-          + jnp.sum(dl * (si * col(p1) + col(p3)), axis=(0, 1)) + jnp.sum(dvals * col(a_v), axis=0))
-    dls = dl * si
-    return (ds.T, jnp.sum(dls * sj, axis=-1), jnp.sum(dls, axis=-1), jnp.sum(dl * sj, axis=-1),
-            jnp.sum(dl, axis=-1), jnp.sum(dvals * st[None], axis=-1), jnp.sum(dvals, axis=-1))
+    return networks.core_cotangents(*res, g, hold_dl=True)
 
   core = jax.custom_vjp(lambda *x: fwd(*x)[0])
   core.defvjp(fwd, bwd)

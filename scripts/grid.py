@@ -305,9 +305,11 @@ def seed_spread_lines(folder: pathlib.Path) -> list:
         else:
           stats += ["n/a", "n/a"]
       lines.append(f"| {n} | " + " | ".join(cells + stats) + " |")
-    lines += ["", "Largest range over the seeds in a row: " + ", ".join(
-        f"{'MJX' if e == 'mjx' else 'plain MuJoCo'} {max(r):.1f} points (median {np.median(r):.1f})"
-        for e, r in spread.items()) + ".", ""]
+    if spread:   # no row has every seed in either engine: no largest range to give
+      lines += ["", "Largest range over the seeds in a row: " + ", ".join(
+          f"{'MJX' if e == 'mjx' else 'plain MuJoCo'} {max(r):.1f} points (median {np.median(r):.1f})"
+          for e, r in spread.items()) + "."]
+    lines += [""]
   return lines
 
 

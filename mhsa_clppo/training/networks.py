@@ -73,20 +73,30 @@ def _fused_fwd(s, p1, p2, p3, p4, a_v, b_v):
 
 
 def _fused_bwd(res, g):
-  """Cotangents of (s, p1..p4, a_v, b_v) from g = dL/dy [B, n], alpha recomputed elementwise.
+  """Cotangents of (s, p1..p4, a_v, b_v) from g = dL/dy [B, n], alpha recomputed elementwise."""
+  st, p1, p2, p3, p4, a_v, b_v, lse, z = res
+  alpha = jnp.exp(_logits_t(st, p1, p2, p3, p4) - lse[:, :, None])  # [h, i, j, B]
+  vals = st[None] * a_v[..., None] + b_v[..., None]                  # [h, j, B]
+  return core_cotangents(st, p1, p2, p3, a_v, vals, alpha, z, g)
+
+
+def core_cotangents(st, p1, p2, p3, a_v, vals, alpha, z, g, hold_dl: bool = False):
+  """The core's cotangents (s, p1..p4, a_v, b_v) from alpha [h, i, j, B], vals [h, j, B],
+  z [h, i, B] and g = dL/dy [B, n].
 
   With ga = g_i alpha[h, i, j]: dvals[h, j] = sum_i ga; the softmax's backward gives
   dlogits = ga (vals_j - z_i) (as sum_j alpha vals = z); the logits' partial derivatives are
   s_j p1 + p2 (by s_i), s_i p1 + p3 (by s_j) and s_i s_j, s_i, s_j, 1 (by p1..p4).
+  hold_dl: write dlogits to memory once (an optimisation barrier) so that XLA cannot fuse its
+  recomputation into each reduction; only `benchmarks/mhsa_layer.py`'s mhsa_saved experiment.
   """
-  st, p1, p2, p3, p4, a_v, b_v, lse, z = res
   si, sj = st[None, :, None, :], st[None, None, :, :]
   col = lambda p: p[..., None]
-  alpha = jnp.exp(_logits_t(st, p1, p2, p3, p4) - lse[:, :, None])  # [h, i, j, B]
   ga = alpha * g.T[None, :, None, :]
-  vals = st[None] * col(a_v) + col(b_v)                              # [h, j, B]
   dvals = jnp.sum(ga, axis=1)                                        # [h, j, B]
   dl = ga * (vals[:, None] - z[:, :, None])                          # [h, i, j, B]
+  if hold_dl:
+    dl = jax.lax.optimization_barrier(dl)
   ds = (jnp.sum(dl * (sj * col(p1) + col(p2)), axis=(0, 2)) + jnp.sum(dl * (si * col(p1) + col(p3)), axis=(0, 1))
         + jnp.sum(dvals * col(a_v), axis=0))                         # [n, B]
   dls = dl * si
