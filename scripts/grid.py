@@ -288,7 +288,8 @@ def seed_spread_lines(folder: pathlib.Path) -> list:
     lines += [f"### Seed spread: {recipe}", "",
               f"Success % of each seed ({', '.join(f'{l}: `{members[l]}`' for l in labels)}), "
               f"{first['episodes']:,} episodes per cell, the same episodes in every column; mean ± "
-              "std and range (max - min) over the seeds. Rows that some seed lacks are left out.", "",
+              "std (population, as everywhere here) and range (max - min) over the seeds. Rows that "
+              "some seed lacks are left out.", "",
               "| perturbation | " + " | ".join(f"{e} {l}" for e in ("MJX", "MuJoCo") for l in labels)
               + " | MJX mean ± std | MJX range | MuJoCo mean ± std | MuJoCo range |",
               "|---|" + "---:|" * (2 * len(labels) + 4)]
@@ -361,10 +362,17 @@ def table_lines(recs, heading: str) -> list:
   return lines + [""]
 
 
+# Said once in the report because a reader cannot tell from "± std" alone, and with 2-3 seeds
+# the two conventions differ by 22-41%.
+STD_NOTE = ("Every \"± std\" over seeds in this report is the population std (`np.std`, ddof=0); "
+            "the sample std (ddof=1) is sqrt(n/(n-1)) larger: 1.22x with 3 seeds, 1.41x with 2.")
+
+
 def summary_lines(budgets, eps: str) -> list:
   """Success % (mean ± std over seeds) of every row at every budget: sample efficiency at a glance."""
   head = " | ".join(f"{_budget(recs) / 1e6:.1f}M env steps" for recs in budgets)
   lines = [f"## Success at each budget (mean ± std over seeds, {eps}-episode evaluations)", "",
+           STD_NOTE, "",
            f"| Algorithm | {head} | paper |", "|---|" + "---:|" * (len(budgets) + 1)]
   for algo in ORDER:
     if not any(algo in recs for recs in budgets):
