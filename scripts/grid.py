@@ -289,23 +289,40 @@ def seed_spread_lines(folder: pathlib.Path) -> list:
               f"Success % of each seed ({', '.join(f'{l}: `{members[l]}`' for l in labels)}), "
               f"{first['episodes']:,} episodes per cell, the same episodes in every column; mean ± "
               "std (population, as everywhere here) and range (max - min) over the seeds. Rows that "
-              "some seed lacks are left out.", "",
+              "some seed lacks are left out; the last row is each seed's mean over the rows above.",
+              "",
               "| perturbation | " + " | ".join(f"{e} {l}" for e in ("MJX", "MuJoCo") for l in labels)
               + " | MJX mean ± std | MJX range | MuJoCo mean ± std | MuJoCo range |",
               "|---|" + "---:|" * (2 * len(labels) + 4)]
-    spread = {}
-    for n in names:
+    spread, complete = {}, {"mjx": [], "mujoco": []}   # complete: [row][seed] where every seed has it
+
+    def row(name, per_engine):
       cells, stats = [], []
       for eng in ("mjx", "mujoco"):
-        v = [by_name[l][n].get(eng, {}).get("success_rate") for l in labels]
-        cells += ["n/a" if x is None else f"{100 * x:.1f}" for x in v]
-        v = [100 * x for x in v if x is not None]
-        if len(v) == len(labels):
+        v = per_engine[eng]
+        cells += ["n/a" if x is None else f"{x:.1f}" for x in v]
+        if None not in v:
           stats += [f"{np.mean(v):.1f} ± {np.std(v):.1f}", f"{max(v) - min(v):.1f}"]
-          spread.setdefault(eng, []).append(max(v) - min(v))
         else:
           stats += ["n/a", "n/a"]
-      lines.append(f"| {n} | " + " | ".join(cells + stats) + " |")
+      return f"| {name} | " + " | ".join(cells + stats) + " |"
+
+    for n in names:
+      per_engine = {}
+      for eng in ("mjx", "mujoco"):
+        v = [by_name[l][n].get(eng, {}).get("success_rate") for l in labels]
+        per_engine[eng] = v = [None if x is None else 100 * x for x in v]
+        if None not in v:
+          spread.setdefault(eng, []).append(max(v) - min(v))
+          complete[eng].append(v)
+      lines.append(row(n, per_engine))
+    if spread:
+      # A seed's mean over the rows is one number per policy, so seeds compare without the
+      # row-to-row noise of single cells; rows some seed lacks in an engine are left out of it.
+      lines.append(row(f"mean of the rows (MJX {len(complete['mjx'])}, MuJoCo "
+                       f"{len(complete['mujoco'])})",
+                       {e: list(np.mean(c, 0)) if c else [None] * len(labels)
+                        for e, c in complete.items()}))
     if spread:   # no row has every seed in either engine: no largest range to give
       lines += ["", "Largest range over the seeds in a row: " + ", ".join(
           f"{'MJX' if e == 'mjx' else 'plain MuJoCo'} {max(r):.1f} points (median {np.median(r):.1f})"

@@ -260,11 +260,15 @@ def test_seed_spread_table_from_seed_groups(tmp_path):
   assert table[0].startswith("| perturbation | MJX s0 | MJX s1 | MuJoCo s0 | MuJoCo s1 | MJX mean")
   assert table[1] == "| nominal | 80.0 | 76.0 | 78.0 | 74.0 | 78.0 ± 2.0 | 4.0 | 76.0 ± 2.0 | 4.0 |"
   assert table[2] == "| cube edge 2.2 cm | 70.0 | 64.0 | n/a | n/a | 67.0 ± 3.0 | 6.0 | n/a | n/a |"
+  # Each seed's mean over the rows every seed has in that engine (MJX both rows, MuJoCo one).
+  assert table[3] == ("| mean of the rows (MJX 2, MuJoCo 1) | 75.0 | 70.0 | 78.0 | 74.0 | 72.5 ± 2.5 | 5.0 "
+                      "| 76.0 ± 2.0 | 4.0 |")
   assert "### Seed spread: recipe R" in lines
   assert "Largest range over the seeds in a row: MJX 6.0 points (median 5.0), plain MuJoCo 4.0" in "".join(lines)
   # A row one seed lacks is left out; files of different recipes are refused, naming the field.
   (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s2": "c.json"}}))
-  assert [l.split(" |")[0] for l in grid.seed_spread_lines(tmp_path) if l.startswith("| ")][1:] == ["| nominal"]
+  assert [l.split(" |")[0] for l in grid.seed_spread_lines(tmp_path) if l.startswith("| ")][1:] == [
+      "| nominal", "| mean of the rows (MJX 1, MuJoCo 1)"]
   (tmp_path / "d.json").write_text(json.dumps(rec(0.8, 0.7, env_steps_trained=4_000_000)))
   (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s3": "d.json"}}))
   with pytest.raises(ValueError, match="env_steps_trained=4000000.*not seeds of one recipe"):
