@@ -294,7 +294,7 @@ def seed_spread_lines(folder: pathlib.Path) -> list:
               "| perturbation | " + " | ".join(f"{e} {l}" for e in ("MJX", "MuJoCo") for l in labels)
               + " | MJX mean ± std | MJX range | MuJoCo mean ± std | MuJoCo range |",
               "|---|" + "---:|" * (2 * len(labels) + 4)]
-    spread, complete = {}, {"mjx": [], "mujoco": []}   # complete: [row][seed] where every seed has it
+    complete = {"mjx": [], "mujoco": []}   # [row][seed] success %, rows every seed has in it
 
     def row(name, per_engine):
       cells, stats = [], []
@@ -308,25 +308,24 @@ def seed_spread_lines(folder: pathlib.Path) -> list:
       return f"| {name} | " + " | ".join(cells + stats) + " |"
 
     for n in names:
-      per_engine = {}
-      for eng in ("mjx", "mujoco"):
-        v = [by_name[l][n].get(eng, {}).get("success_rate") for l in labels]
-        per_engine[eng] = v = [None if x is None else 100 * x for x in v]
+      per_engine = {eng: [None if r.get(eng, {}).get("success_rate") is None
+                          else 100 * r[eng]["success_rate"] for r in (by_name[l][n] for l in labels)]
+                    for eng in ("mjx", "mujoco")}
+      for eng, v in per_engine.items():
         if None not in v:
-          spread.setdefault(eng, []).append(max(v) - min(v))
           complete[eng].append(v)
       lines.append(row(n, per_engine))
-    if spread:
+    if any(complete.values()):   # else no row has every seed in either engine: no summary
       # A seed's mean over the rows is one number per policy, so seeds compare without the
       # row-to-row noise of single cells; rows some seed lacks in an engine are left out of it.
       lines.append(row(f"mean of the rows (MJX {len(complete['mjx'])}, MuJoCo "
                        f"{len(complete['mujoco'])})",
                        {e: list(np.mean(c, 0)) if c else [None] * len(labels)
                         for e, c in complete.items()}))
-    if spread:   # no row has every seed in either engine: no largest range to give
+      ranges = {e: [max(v) - min(v) for v in c] for e, c in complete.items() if c}
       lines += ["", "Largest range over the seeds in a row: " + ", ".join(
           f"{'MJX' if e == 'mjx' else 'plain MuJoCo'} {max(r):.1f} points (median {np.median(r):.1f})"
-          for e, r in spread.items()) + "."]
+          for e, r in ranges.items()) + "."]
     lines += [""]
   return lines
 
