@@ -120,6 +120,15 @@ def summarize(per_episode: Dict[str, np.ndarray]) -> Dict[str, Any]:
   }
 
 
+def warm_start_chain(src: Optional[Dict[str, Any]], word: str = "warm-started") -> str:
+  """", warm-started from A: N env steps on E[, itself warm-started from B: ...]" for a policy
+  trained with train.py --init-from (each source's own warm start nested under init_from)."""
+  if not src:
+    return ""
+  return (f", {word} from {src['checkpoint']}: {src.get('env_steps_trained') or 0:,} env steps on "
+          f"{src.get('env_name')}" + warm_start_chain(src.get("init_from"), "itself warm-started"))
+
+
 def format_table(res: Dict[str, Any]) -> str:
   """A readable table of one evaluation's result."""
   pct = lambda x: f"{100 * x:6.2f} %"
@@ -130,10 +139,7 @@ def format_table(res: Dict[str, Any]) -> str:
   lines = [
       f"{res['algo']} checkpoint {res['checkpoint']} (step {res['checkpoint_step']}, "
       f"{trained} env steps trained"
-      + ("" if not res.get("init_from") else
-         f", warm-started from {res['init_from']['checkpoint']}: "
-         f"{res['init_from']['env_steps_trained'] or 0:,} env steps on {res['init_from']['env_name']}")
-      + ")",
+      + warm_start_chain(res.get("init_from")) + ")",
       f"env {res['env']}: {res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
       f"delta_align > {res['align_target']} and not dropped, time limit {res['episode_length']} steps",
       f"backend {res['backend']} on {res['device']}",

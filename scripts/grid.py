@@ -195,12 +195,14 @@ def env_set_note(recs) -> str:
 def _trained(d) -> str:
   """A robustness record's training, both stages for a warm-started policy (train.py --init-from)."""
   own = f"{d['env_steps_trained'] / 1e6:.1f}M steps"
-  src = d.get("init_from")
-  if not src:
+  if not d.get("init_from"):
     return own
   short = lambda e: e.replace("UnderactuatedHandCube", "")
-  return (f"{src['env_steps_trained'] / 1e6:.1f}M steps on {short(src['env_name'])}, then {own} "
-          f"on {short(d['env'])}")
+  stages, src = [(own, d["env"])], d["init_from"]
+  while src:   # a warm start of a warm start: its source's own source is nested in it
+    stages.append((f"{(src.get('env_steps_trained') or 0) / 1e6:.1f}M steps", src.get("env_name")))
+    src = src.get("init_from")
+  return ", then ".join(f"{n} on {short(e or '?')}" for n, e in reversed(stages))
 
 
 def _reruns(record) -> str:

@@ -165,6 +165,12 @@ def test_table_names_a_warm_starts_first_stage():
                       "env_name": "UnderactuatedHandCubeFlip"}
   assert ("4,014,080 env steps trained, warm-started from checkpoints/x/checkpoints/9: "
           "182,845,440 env steps on UnderactuatedHandCubeFlip)") in ev.format_table(res)
+  # A warm start of a warm start names every stage.
+  res["init_from"] = {"checkpoint": "checkpoints/y/checkpoints/7", "env_steps_trained": 3_014_656,
+                      "env_name": "UnderactuatedHandCubeFlipDR", "init_from": res["init_from"]}
+  assert ("warm-started from checkpoints/y/checkpoints/7: 3,014,656 env steps on "
+          "UnderactuatedHandCubeFlipDR, itself warm-started from checkpoints/x/checkpoints/9: "
+          "182,845,440 env steps on UnderactuatedHandCubeFlip)") in ev.format_table(res)
 
 
 def test_wilson_interval():

@@ -227,6 +227,18 @@ def test_report_robustness_table_from_json(tmp_path):
                      "env_name": "UnderactuatedHandCubeFlip"}, "rows": [row("nominal", 0.7)]}))
   text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "benchmark-e (182.8M steps on Flip, then 3.0M steps on FlipDR): MJX" in text
+  # A warm start of a warm start: every stage, first to last.
+  (tmp_path / "benchmark-f.json").write_text(json.dumps(
+      {"env": "UnderactuatedHandCubeFlipDR", "env_steps_trained": 3_014_656, "episodes": 1000,
+       "init_from": {"checkpoint": "c/7", "env_steps_trained": 3_014_656,
+                     "env_name": "UnderactuatedHandCubeFlipDR",
+                     "init_from": {"checkpoint": "c/9", "env_steps_trained": 182_845_440,
+                                   "env_name": "UnderactuatedHandCubeFlip"}},
+       "rows": [row("nominal", 0.7)]}))
+  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  assert ("benchmark-f (182.8M steps on Flip, then 3.0M steps on FlipDR, then 3.0M steps on "
+          "FlipDR): MJX") in text
+  (tmp_path / "benchmark-f.json").unlink()
   assert "rerun" not in text
   # Cells rerun with robustness.py --update are listed under the table.
   d = json.loads((tmp_path / "benchmark-a.json").read_text())

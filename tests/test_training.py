@@ -561,6 +561,10 @@ def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
   run.train(toy_cfg(seed=3, total_steps=32 * 8 * 3, updates_per_call=1), tmp_path / "ft",
             resume=True, log=lambda _: None, plot=False)
   assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_from"] == record
+  # A warm start of that warm start keeps the whole chain: its source's own source nested.
+  _, record2 = run.warm_start(fresh, ppo, agent, tmp_path / "ft", num_seeds=1)
+  assert record2["env_steps_trained"] == 3 * 32 * 8 and record2["init_from"] == record
+  assert "init_from" not in record
   with pytest.raises(ValueError, match="new run"):
     run.train(toy_cfg(seed=3), tmp_path / "ft", resume=True, init_from=tmp_path / "src",
               log=lambda _: None, plot=False)

@@ -94,6 +94,8 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
     steps = int(step_dir.name) * int(saved["num_envs"]) * int(saved["unroll_length"])
   record = {"checkpoint": str(step_dir), "env_name": saved.get("env_name"),
             "env_steps_trained": steps}
+  if saved.get("init_from"):   # a warm start of a warm start keeps the whole chain
+    record["init_from"] = saved["init_from"]
   return state.replace(**got), record
 
 
