@@ -193,7 +193,8 @@ def env_set_note(recs) -> str:
 
 
 def _trained(d) -> str:
-  """A robustness record's training, both stages for a warm-started policy (train.py --init-from)."""
+  """A robustness record's training, every stage of a warm-started policy (train.py --init-from),
+  first to last: "182.8M steps on Flip, then 3.0M steps on FlipDR"."""
   own = f"{d['env_steps_trained'] / 1e6:.1f}M steps"
   if not d.get("init_from"):
     return own
