@@ -375,9 +375,13 @@ def table_lines(recs, heading: str) -> list:
   for algo, r in recs.items():
     resumed = r.get("resumed_at_env_steps", 0)
     part = f" (resumed at {resumed:,}: the last part's)" if resumed else ""
+    rate = f"{r['train_steps_per_second']:,.0f}"
+    if resumed >= r["env_steps"]:
+      # A process stopped between training and writing this file: the one that wrote it trained
+      # nothing, so its wall time is evaluation alone and no rate was measured.
+      part, rate = " (trained by an earlier, stopped process; this figure is evaluation only)", "n/a"
     lines.append(f"| {LABELS[algo]} | {r['num_seeds']} | {r['num_envs']} | {r['env_steps']:,} | "
-                 f"{r['train_wall_s']:.0f} s{part} | {r['train_steps_per_second']:,.0f} | "
-                 f"{r['device']} |")
+                 f"{r['train_wall_s']:.0f} s{part} | {rate} | {r['device']} |")
   return lines + [""]
 
 

@@ -65,11 +65,13 @@ def test_report_tables_come_from_the_json(tmp_path):
 
 def test_report_puts_budgets_side_by_side(tmp_path, capsys):
   small, big = tmp_path / "10m", tmp_path / "20m"
-  for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo",))):
+  for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo", "ddpg"))):
     folder.mkdir()
     for algo in rows:
       rec = _record(algo, [0.2, 0.4] if steps == 4000 else [0.6, 0.8], [20.0, 30.0])
-      rec.update(env_steps=steps, resumed_at_env_steps=steps // 2 if steps == 8000 else 0)
+      # ddpg at 8,000: resumed at its end, i.e. the writing process only evaluated.
+      resumed = {"ppo": steps // 2, "ddpg": steps}[algo] if steps == 8000 else 0
+      rec.update(env_steps=steps, resumed_at_env_steps=resumed)
       (folder / f"{algo}.json").write_text(json.dumps(rec))
   doc = tmp_path / "r.md"
   # Given largest first: the report still goes smallest budget first.
@@ -81,6 +83,7 @@ def test_report_puts_budgets_side_by_side(tmp_path, capsys):
   assert "| CL-PPO | 30.00 ± 10.00 | not run | 45.01 |" in md
   assert md.index("4,000 |") < md.index("8,000 |")
   assert "(resumed at 4,000: the last part's)" in md
+  assert "(trained by an earlier, stopped process; this figure is evaluation only) | n/a |" in md
   assert "Appendix" not in md
   assert grid.main(["report", "--results", str(small), str(tmp_path / "none"), "--doc", str(doc)]) == 2
   assert "none" in capsys.readouterr().err
