@@ -36,16 +36,32 @@ import time
 from typing import Any, Callable, Dict, List, Optional
 
 
-def _setup_xla() -> None:
+def _setup_xla() -> bool:
   """Deterministic GPU ops: MJX's scatter-adds are otherwise atomic, so their float sums (and
   then borderline episodes) change from run to run; measured on an H100, 6,171 vs 6,202
-  successes in 10,000 for the same seed. Only effective before JAX starts its backend."""
+  successes in 10,000 for the same seed. XLA reads the flag only when JAX starts its backends,
+  so it is in force only if they had not started when this module was imported (a trainer in
+  the same process, e.g. scripts/grid.py run, starts them first) or the caller had set it.
+  Returns whether it is in force."""
   flags = os.environ.get("XLA_FLAGS", "")
+  if "xla_gpu_deterministic_ops=true" in flags:
+    return True
   if "xla_gpu_deterministic_ops" not in flags:
     os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_deterministic_ops=true").strip()
+  return not _backends_started()
 
 
-_setup_xla()
+def _backends_started() -> bool:
+  if "jax" not in sys.modules:
+    return False
+  try:
+    from jax._src import xla_bridge  # pylint: disable=import-outside-toplevel
+    return bool(xla_bridge.backends_are_initialized())
+  except (ImportError, AttributeError):   # a JAX without it: assume started, i.e. not in force
+    return True
+
+
+DETERMINISTIC_GPU_OPS = _setup_xla()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -235,9 +251,11 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     import mujoco  # pylint: disable=import-outside-toplevel
     device = f"cpu (MuJoCo {mujoco.__version__}; policy on {device})"
   res = summarize(out["per_episode"])
-  if jax.default_backend() == "gpu" and "xla_gpu_deterministic_ops=true" not in os.environ.get("XLA_FLAGS", ""):
-    say("note: XLA_FLAGS lacks --xla_gpu_deterministic_ops=true (JAX started before evaluate was "
-        "imported?): GPU results may differ slightly between runs of the same seed")
+  gpu = jax.default_backend() == "gpu"
+  if gpu and not DETERMINISTIC_GPU_OPS:
+    say("note: --xla_gpu_deterministic_ops is not in force (JAX's backends started before "
+        "mhsa_clppo.evaluate was imported): GPU results may differ slightly between runs of the "
+        "same seed")
   res.update(algo=loaded.algo, checkpoint=str(loaded.step_dir), checkpoint_step=loaded.step,
              env_steps_trained=loaded.env_steps, env=str(loaded.config.env_name),
              episode_length=loaded.episode_length, align_target=loaded.env.final_target,
@@ -246,6 +264,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              policy="deterministic" if deterministic else "stochastic", backend=backend,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],
              rollout_s=out["run_s"])
+  if gpu:   # CPU runs are bitwise reproducible either way
+    res["deterministic_gpu_ops"] = DETERMINISTIC_GPU_OPS
   if loaded.init_from:   # trained in two stages (train.py --init-from): where the first one ran
     res["init_from"] = loaded.init_from
   # Render first (the step that can fail), then write every output.

@@ -476,3 +476,25 @@ def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps,
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
   assert res["env"] == env and res["env_steps_trained"] == steps
   assert res["success_rate"] >= least, res
+
+
+def test_evaluate_says_whether_deterministic_gpu_ops_are_in_force():
+  """XLA reads XLA_FLAGS once, when JAX starts its backends. Imported after that (as by
+  scripts/grid.py run, which trains first), evaluate cannot make GPU runs reproducible, and its
+  result must not imply it can; a flag the caller set before JAX started is in force."""
+  code = ("import sys, jax\n"
+          "if sys.argv[1] == 'late':\n"
+          "  jax.default_backend()\n"
+          "from mhsa_clppo import evaluate\n"
+          "print(evaluate.DETERMINISTIC_GPU_OPS)\n")
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+
+  def in_force(when, **extra):
+    out = subprocess.run([sys.executable, "-c", code, when], capture_output=True, text=True,
+                         cwd=ROOT, env={**env, **extra}, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.split()[-1]
+
+  assert in_force("early") == "True"
+  assert in_force("late") == "False"
+  assert in_force("late", XLA_FLAGS="--xla_gpu_deterministic_ops=true") == "True"
