@@ -88,7 +88,8 @@ def core_cotangents(st, p1, p2, p3, a_v, vals, alpha, z, g, hold_dl: bool = Fals
   dlogits = ga (vals_j - z_i) (as sum_j alpha vals = z); the logits' partial derivatives are
   s_j p1 + p2 (by s_i), s_i p1 + p3 (by s_j) and s_i s_j, s_i, s_j, 1 (by p1..p4).
   hold_dl: write dlogits to memory once (an optimisation barrier) so that XLA cannot fuse its
-  recomputation into each reduction; only `benchmarks/mhsa_layer.py`'s mhsa_saved experiment.
+  recomputation into each reduction; only `benchmarks/mhsa_layer.py`'s mhsa_saved experiment
+  (slower than without it: core VJP 1,060 vs 995 us on an H100, session 33).
   """
   si, sj = st[None, :, None, :], st[None, None, :, :]
   col = lambda p: p[..., None]
