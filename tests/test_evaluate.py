@@ -464,15 +464,16 @@ def test_committed_pretrained_policy_evaluates():
     ("benchmark-gpu-183m", 182845440, 0.42, "UnderactuatedHandCubeFlip"),
     ("benchmark-grid21m", 20971520, 0.55, "UnderactuatedHandCubeFlip"),
     ("benchmark-dr-ft3m", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
-    ("benchmark-dr-ft3m-fw", 3014656, 0.5, "UnderactuatedHandCubeFlipDR")])
+    ("benchmark-dr-ft3m-fw", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
+    ("benchmark-dr-gpu-ft21m", 20971520, 0.5, "UnderactuatedHandCubeFlipDR")])
 def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least, env):
   """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps, the
-  grid's 21M H100 one, the 183M one fine-tuned 3M steps on the DR env before and after its
-  inverse-weight fix) load from their slim exports and flip far more often than the best
-  constant action does (9.8% of 1,000 starts of the region they were trained on, 20.6% for the
-  grid's; they flip 40%, 60%, 62.5% and 75% of 10,000, the DR ones 67.8% and 69.0% of 1,000 of
-  their randomised episodes). The bars sit about 3 standard errors of 64 episodes below those
-  rates."""
+  grid's 21M H100 one, the 183M one fine-tuned on the DR env: 3M CPU steps before and after its
+  inverse-weight fix, 21M H100 steps) load from their slim exports and flip far more often
+  than the best constant action does (9.8% of 1,000 starts of the region they were trained on,
+  20.6% for the grid's; they flip 40%, 60%, 62.5% and 75% of 10,000, the DR ones 67.8%, 69.0%
+  and 69.8% of 1,000 of their randomised episodes). The bars sit about 3 standard errors of
+  64 episodes below those rates."""
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
   assert res["env"] == env and res["env_steps_trained"] == steps
   assert res["success_rate"] >= least, res
