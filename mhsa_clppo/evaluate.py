@@ -46,8 +46,9 @@ def _setup_xla() -> bool:
   flags = os.environ.get("XLA_FLAGS", "")
   if "xla_gpu_deterministic_ops=true" in flags:
     return True
-  if "xla_gpu_deterministic_ops" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_deterministic_ops=true").strip()
+  if "xla_gpu_deterministic_ops" in flags:   # the caller turned it off
+    return False
+  os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_deterministic_ops=true").strip()
   return not _backends_started()
 
 

@@ -479,6 +479,7 @@ def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps,
   assert res["success_rate"] >= least, res
 
 
+@pytest.mark.slow
 def test_evaluate_says_whether_deterministic_gpu_ops_are_in_force():
   """XLA reads XLA_FLAGS once, when JAX starts its backends. Imported after that (as by
   scripts/grid.py run, which trains first), evaluate cannot make GPU runs reproducible, and its
@@ -499,3 +500,4 @@ def test_evaluate_says_whether_deterministic_gpu_ops_are_in_force():
   assert in_force("early") == "True"
   assert in_force("late") == "False"
   assert in_force("late", XLA_FLAGS="--xla_gpu_deterministic_ops=true") == "True"
+  assert in_force("early", XLA_FLAGS="--xla_gpu_deterministic_ops=false") == "False"
