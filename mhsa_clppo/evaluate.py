@@ -31,6 +31,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import sys
 import time
 from typing import Any, Callable, Dict, List, Optional
@@ -44,10 +45,10 @@ def _setup_xla() -> bool:
   the same process, e.g. scripts/grid.py run, starts them first) or the caller had set it.
   Returns whether it is in force."""
   flags = os.environ.get("XLA_FLAGS", "")
-  if "xla_gpu_deterministic_ops=true" in flags:
-    return True
-  if "xla_gpu_deterministic_ops" in flags:   # the caller turned it off
-    return False
+  # XLA's boolean flags: bare (true) or =true/=false; the last occurrence wins.
+  given = re.findall(r"--xla_gpu_deterministic_ops(?:=(\w+))?(?!\w)", flags)
+  if given:   # the caller's choice stands
+    return given[-1] in ("", "true", "1")
   os.environ["XLA_FLAGS"] = (flags + " --xla_gpu_deterministic_ops=true").strip()
   return not _backends_started()
 
