@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import sys
 import time
 
@@ -530,6 +531,16 @@ def cmd_export(args) -> int:
   import jax
   from mhsa_clppo.training import checkpoint, loading, run
 
+  out = pathlib.Path(args.out)
+  if out.exists() and any(out.iterdir()):
+    # An earlier export there (e.g. scripts/gpu_grid.sh run again on a warm machine) is replaced;
+    # anything else (a training run, a typo) is left alone.
+    prev = out / "config.json"
+    if not (prev.exists() and "env_steps_trained" in json.loads(prev.read_text())):
+      print(f"error: {out} is not empty and holds no earlier export; choose another --out",
+            file=sys.stderr)
+      return 2
+    shutil.rmtree(out)
   if args.best:
     rec = _load(pathlib.Path(args.results)).get(args.best)
     if rec is None:
@@ -561,7 +572,6 @@ def cmd_export(args) -> int:
   if "impl" in saved.get("env", {}):
     # The backend asked for in training (the one slim env above is JAX's): a resume trains on it.
     slim_cfg["env"]["impl"] = saved["env"]["impl"]
-  out = pathlib.Path(args.out)
   mgr = checkpoint.manager(out, max_to_keep=1)
   checkpoint.save(mgr, loaded.step, slim, slim_cfg)
   mgr.close()

@@ -174,6 +174,12 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   assert saved["trained_physics"] == "warp" and saved["trained_num_envs"] == cfg.num_envs
   for x, y in zip(jax.tree.leaves(slim.params.actor_params), jax.tree.leaves(state.actor_params)):
     np.testing.assert_array_equal(x, y)
+  # Exporting again into the same folder replaces the earlier export (gpu_grid.sh reruns do);
+  # a folder that holds anything else is refused.
+  assert grid.main(["export", "--run", str(d), "--out", str(tmp_path / "slim")]) == 0
+  assert [p.name for p in (tmp_path / "slim" / "checkpoints").iterdir()] == ["7"]
+  assert grid.main(["export", "--run", str(d), "--out", str(d)]) == 2
+  assert (d / "checkpoints" / "7").exists()
 
 
 @pytest.mark.slow
