@@ -372,18 +372,33 @@ def table_lines(recs, heading: str) -> list:
     lines.append(f"| {LABELS[algo]} | {avg_s} | {mn_s} | {pa} | {pm} |")
   lines += ["", f"## Training budget{heading}", "",
             "| Algorithm | seeds | envs | env steps per seed | wall time (all seeds, incl. compile) | "
-            "env steps/s (all seeds) | device |", "|---|---:|---:|---:|---:|---:|---|"]
+            "env steps/s (all seeds) | training physics | device |",
+            "|---|---:|---:|---:|---:|---:|---|---|"]
   for algo, r in recs.items():
-    resumed = r.get("resumed_at_env_steps", 0)
-    part = f" (resumed at {resumed:,}: the last part's)" if resumed else ""
-    rate = f"{r['train_steps_per_second']:,.0f}"
-    if resumed >= r["env_steps"]:
+    # Env steps the process that wrote this file trained, all seeds (a resumed run: its part).
+    # Derived from the rate: resumed_at_env_steps is seed 0's alone where seeds ran one by one.
+    trained = round(r["train_steps_per_second"] * r["train_wall_s"])
+    total = r["env_steps"] * r["num_seeds"]
+    part, rate = "", f"{r['train_steps_per_second']:,.0f}"
+    if trained < r["num_envs"]:
       # A process stopped between training and writing this file: the one that wrote it trained
       # nothing, so its wall time is evaluation alone and no rate was measured.
       part, rate = " (trained by an earlier, stopped process; this figure is evaluation only)", "n/a"
+    elif trained < 0.999 * total:
+      part = (f" (resumed: the last process trained {trained:,} of the {total:,} env steps; "
+              "wall time and rate are its part's)")
     lines.append(f"| {LABELS[algo]} | {r['num_seeds']} | {r['num_envs']} | {r['env_steps']:,} | "
-                 f"{r['train_wall_s']:.0f} s{part} | {rate} | {r['device']} |")
+                 f"{r['train_wall_s']:.0f} s{part} | {rate} | {_physics(r)} | {r['device']} |")
   return lines + [""]
+
+
+PHYSICS = {"jax": "MJX-JAX", "warp": "MuJoCo Warp", "mujoco": "plain MuJoCo"}
+
+
+def _physics(rec) -> str:
+  """The physics a grid row trained on, as its config asked ("auto": whatever the machine had)."""
+  impl = rec.get("config", {}).get("env", {}).get("impl", "jax")
+  return PHYSICS.get(impl, impl)
 
 
 # Said once in the report because a reader cannot tell from "± std" alone, and with 2-3 seeds
@@ -404,6 +419,10 @@ def summary_lines(budgets, eps: str) -> list:
     cells = " | ".join(_mean_std([100 * x["eval"]["success_rate"] for x in recs[algo]["seeds"]])
                        if algo in recs else "not run" for recs in budgets)
     lines.append(f"| {LABELS[algo]} | {cells} | {PAPER_TABLE4[algo]:.2f} |")
+  trained_on = "; ".join(f"{_budget(recs) / 1e6:.1f}M: "
+                         + ", ".join(sorted({_physics(r) for r in recs.values()})) for recs in budgets)
+  lines += ["", f"Training physics by budget: {trained_on}. Every evaluation runs on MJX-JAX "
+            "(`scripts/grid.py run` evaluates there whatever the row trained on)."]
   return lines + [""]
 
 

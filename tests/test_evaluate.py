@@ -131,7 +131,7 @@ def test_counts_exactly_n_episodes(result):
   rates = result["success_rate"] + result["drop_rate"] + result["timeout_rate"] + result["unstable_rate"]
   assert rates == pytest.approx(1.0)
   assert result["successes"] == sum(o == ev.SUCCESS for o in pe["outcome"])
-  assert result["rounds"] == 1 and result["num_envs"] == NUM_ENVS
+  assert result["rounds"] == 1 and result["num_envs"] == NUM_ENVS and result["physics"] == "jax"
   assert 1 <= min(pe["length"]) and max(pe["length"]) <= result["episode_length"]
   lo, hi = result["success_ci95"]
   assert lo <= result["success_rate"] <= hi
@@ -263,7 +263,8 @@ def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
   run = lambda **kw: ev.evaluate(loaded, episodes=3, seed=SEED, num_envs=2, backend="mujoco",
                                  return_episodes=True, **kw)
   res = run()
-  assert res["backend"] == "mujoco" and res["episodes"] == 3 and res["rounds"] == 2
+  assert res["backend"] == "mujoco" and res["physics"] == "mujoco"
+  assert res["episodes"] == 3 and res["rounds"] == 2
   assert res["per_episode"]["index"] == [0, 1, 2]
   assert 0.0 <= res["success_rate"] <= 1.0 and "MuJoCo" in res["device"]
   stoch = run(deterministic=False)
@@ -463,19 +464,21 @@ def test_committed_pretrained_policy_evaluates():
     ("benchmark-gpu-98m", 97648640, 0.4, "UnderactuatedHandCubeFlip"),
     ("benchmark-gpu-183m", 182845440, 0.42, "UnderactuatedHandCubeFlip"),
     ("benchmark-grid21m", 20971520, 0.55, "UnderactuatedHandCubeFlip"),
+    ("benchmark-grid52m", 52428800, 0.7, "UnderactuatedHandCubeFlip"),
     ("benchmark-dr-ft3m", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
     ("benchmark-dr-ft3m-fw", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
     ("benchmark-dr-gpu-ft21m", 20971520, 0.5, "UnderactuatedHandCubeFlipDR")])
 def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least, env):
   """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps, the
-  grid's 21M H100 one, the 183M one fine-tuned on the DR env: 3M CPU steps before and after its
-  inverse-weight fix, 21M H100 steps) load from their slim exports and flip far more often
-  than the best constant action does (9.8% of 1,000 starts of the region they were trained on,
-  20.6% for the grid's; they flip 40%, 60%, 62.5% and 75% of 10,000, the DR ones 67.8%, 69.0%
-  and 69.8% of 1,000 of their randomised episodes). The bars sit about 3 standard errors of
-  64 episodes below those rates."""
+  grid's 21M H100 one and its 52M one trained on MuJoCo Warp, the 183M one fine-tuned on the DR
+  env: 3M CPU steps before and after its inverse-weight fix, 21M H100 steps) load from their
+  slim exports, act on MJX-JAX whatever they trained on, and flip far more often than the best
+  constant action does (9.8% of 1,000 starts of the region they were trained on, 20.6% for the
+  grid's; they flip 40%, 60%, 62.5%, 75% and 87% of 10,000, the DR ones 67.8%, 69.0% and 69.8%
+  of 1,000 of their randomised episodes). The bars sit about 3 standard errors of 64 episodes
+  below those rates."""
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
-  assert res["env"] == env and res["env_steps_trained"] == steps
+  assert res["env"] == env and res["env_steps_trained"] == steps and res["physics"] == "jax"
   assert res["success_rate"] >= least, res
 
 

@@ -65,13 +65,18 @@ def test_report_tables_come_from_the_json(tmp_path):
 
 def test_report_puts_budgets_side_by_side(tmp_path, capsys):
   small, big = tmp_path / "10m", tmp_path / "20m"
-  for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo", "ddpg"))):
+  for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo", "ddpg", "mhsa-ppo"))):
     folder.mkdir()
     for algo in rows:
       rec = _record(algo, [0.2, 0.4] if steps == 4000 else [0.6, 0.8], [20.0, 30.0])
-      # ddpg at 8,000: resumed at its end, i.e. the writing process only evaluated.
-      resumed = {"ppo": steps // 2, "ddpg": steps}[algo] if steps == 8000 else 0
-      rec.update(env_steps=steps, resumed_at_env_steps=resumed)
+      # At 8,000 (2 seeds): ppo resumed at 4,000 (vmapped); ddpg resumed at its end, i.e. the
+      # writing process only evaluated; mhsa-ppo on Warp (seeds one by one): seed 0's run was
+      # done (resumed_at is seed 0's), seed 1 had 2,000 steps left.
+      resumed, trained = {"ppo": (4000, 8000), "ddpg": (8000, 0), "mhsa-ppo": (8000, 2000)}.get(
+          algo, (0, 2 * steps)) if steps == 8000 else (0, 2 * steps)
+      rec.update(env_steps=steps, resumed_at_env_steps=resumed, train_steps_per_second=trained / 12.0)
+      if algo == "mhsa-ppo":
+        rec["config"] = {"env": {"impl": "warp"}}
       (folder / f"{algo}.json").write_text(json.dumps(rec))
   doc = tmp_path / "r.md"
   # Given largest first: the report still goes smallest budget first.
@@ -82,8 +87,10 @@ def test_report_puts_budgets_side_by_side(tmp_path, capsys):
   assert "| PPO (Baseline) | 30.00 ± 10.00 | 70.00 ± 10.00 | 40.57 |" in md
   assert "| CL-PPO | 30.00 ± 10.00 | not run | 45.01 |" in md
   assert md.index("4,000 |") < md.index("8,000 |")
-  assert "(resumed at 4,000: the last part's)" in md
-  assert "(trained by an earlier, stopped process; this figure is evaluation only) | n/a |" in md
+  assert "(resumed: the last process trained 8,000 of the 16,000 env steps; wall time and rate are its part's) | 667 | MJX-JAX |" in md
+  assert "(trained by an earlier, stopped process; this figure is evaluation only) | n/a | MJX-JAX |" in md
+  assert "(resumed: the last process trained 2,000 of the 16,000 env steps; wall time and rate are its part's) | 167 | MuJoCo Warp |" in md
+  assert "Training physics by budget: 0.0M: MJX-JAX; 0.0M: MJX-JAX, MuJoCo Warp." in md
   assert "Appendix" not in md
   assert grid.main(["report", "--results", str(small), str(tmp_path / "none"), "--doc", str(doc)]) == 2
   assert "none" in capsys.readouterr().err
