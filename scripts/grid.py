@@ -551,15 +551,14 @@ def cmd_export(args) -> int:
   from mhsa_clppo.training import checkpoint, loading, run
 
   out = pathlib.Path(args.out)
-  if out.exists() and any(out.iterdir()):
-    # An earlier export there (e.g. scripts/gpu_grid.sh run again on a warm machine) is replaced;
-    # anything else (a training run, a typo) is left alone.
-    prev = out / "config.json"
-    if not (prev.exists() and "env_steps_trained" in json.loads(prev.read_text())):
-      print(f"error: {out} is not empty and holds no earlier export; choose another --out",
-            file=sys.stderr)
-      return 2
-    shutil.rmtree(out)
+  # An earlier export in --out (e.g. scripts/gpu_grid.sh run again on a warm machine) is
+  # replaced once the new one has loaded; anything else there (a training run, a typo) is refused.
+  replace = out.exists() and any(out.iterdir())
+  prev = out / "config.json"
+  if replace and not (prev.exists() and "env_steps_trained" in json.loads(prev.read_text())):
+    print(f"error: {out} is not empty and holds no earlier export; choose another --out",
+          file=sys.stderr)
+    return 2
   if args.best:
     rec = _load(pathlib.Path(args.results)).get(args.best)
     if rec is None:
@@ -570,6 +569,10 @@ def cmd_export(args) -> int:
     args.run = str(run.seed_dirs(pathlib.Path(args.runs) / args.best, rec["num_seeds"])[k])
     print(f"best {args.best} seed: {rec['seeds'][k]['seed']} "
           f"({rec['seeds'][k]['eval']['success_rate']:.4f} success) in {args.run}")
+  src = pathlib.Path(args.run).resolve()
+  if replace and out.resolve() in (src, *src.parents):
+    print(f"error: --out {out} holds the run to export; choose another --out", file=sys.stderr)
+    return 2
   loaded = loading.load(args.run)    # agent rebuilt from the saved config, on MJX-JAX physics
   fresh = loaded.module.init_state(loaded.agent, jax.random.PRNGKey(0))
   # The learner only: the saved env batch's layout depends on the backend that simulated it
@@ -591,6 +594,8 @@ def cmd_export(args) -> int:
   if "impl" in saved.get("env", {}):
     # The backend asked for in training (the one slim env above is JAX's): a resume trains on it.
     slim_cfg["env"]["impl"] = saved["env"]["impl"]
+  if replace:
+    shutil.rmtree(out)
   mgr = checkpoint.manager(out, max_to_keep=1)
   checkpoint.save(mgr, loaded.step, slim, slim_cfg)
   mgr.close()

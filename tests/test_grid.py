@@ -187,6 +187,8 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   assert [p.name for p in (tmp_path / "slim" / "checkpoints").iterdir()] == ["7"]
   assert grid.main(["export", "--run", str(d), "--out", str(d)]) == 2
   assert (d / "checkpoints" / "7").exists()
+  assert grid.main(["export", "--run", str(tmp_path / "slim"), "--out", str(tmp_path / "slim")]) == 2
+  assert (tmp_path / "slim" / "checkpoints" / "7").exists()
 
 
 @pytest.mark.slow
