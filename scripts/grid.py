@@ -121,7 +121,8 @@ def _run_algos(args, defaults, results, should_stop) -> int:
               # A resumed run: wall time and rate are this process's part, from where it resumed.
               "resumed_at_env_steps": res["resumed_at_env_steps"],
               "train_steps_per_second": trained / max(train_wall, 1e-9),
-              "device": jax.devices()[0].device_kind, "episodes": args.episodes,
+              "device": jax.devices()[0].device_kind, "physics": physics,
+              "episodes": args.episodes,
               "config": cfg.to_dict()}
     (results / f"{algo}.json").write_text(json.dumps(record, indent=1))
     print(f"wrote {results / f'{algo}.json'}", flush=True)
@@ -392,12 +393,13 @@ def table_lines(recs, heading: str) -> list:
   return lines + [""]
 
 
-PHYSICS = {"jax": "MJX-JAX", "warp": "MuJoCo Warp", "mujoco": "plain MuJoCo"}
+PHYSICS = {"jax": "MJX-JAX", "warp": "MuJoCo Warp"}
 
 
 def _physics(rec) -> str:
-  """The physics a grid row trained on, as its config asked ("auto": whatever the machine had)."""
-  impl = rec.get("config", {}).get("env", {}).get("impl", "jax")
+  """The physics a grid row trained on: as `run` resolved it, or (records written before it
+  recorded that) as the config asked."""
+  impl = rec.get("physics") or rec.get("config", {}).get("env", {}).get("impl", "jax")
   return PHYSICS.get(impl, impl)
 
 
