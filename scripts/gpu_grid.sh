@@ -10,7 +10,9 @@
 #        ALGOS (default "ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo"), EPISODES (default 10000),
 #        LIMIT_S (default none: at this many seconds every process gets SIGTERM, saves its runs
 #        and exits; run the same command again on the warm machine to resume), ENV_SETS (extra
-#        --env-set KEY=VALUE words for every row, e.g. "impl=jax").
+#        --env-set KEY=VALUE words for every row, e.g. "impl=jax"), ENV_NAME (a registered env
+#        for every row instead of the benchmark, e.g. UnderactuatedHandCubeFlipDR; give it its own
+#        RESULTS and RUNS).
 #   A row whose $RESULTS/<algo>.json exists for this budget is skipped, so calls add up.
 #   With $OUT set (the device tool's return folder): $OUT/grid.tgz holds $RESULTS, the logs and
 #   the best MHSA-CL-PPO seed's slim export.
@@ -28,6 +30,8 @@ export PYTHONUNBUFFERED=1
 mkdir -p "$results" "$runs"
 env_sets=()
 for kv in ${ENV_SETS:-}; do env_sets+=(--env-set "$kv"); done
+env_name=()
+[ -n "${ENV_NAME:-}" ] && env_name=(--env "$ENV_NAME")
 limit=()
 [ -n "${LIMIT_S:-}" ] && limit=(timeout -k 60 "$LIMIT_S")
 
@@ -48,7 +52,7 @@ for algo in $algos; do
   ls "$runs/$algo"/seed0/checkpoints/[0-9]* > /dev/null 2>&1 && resume=(--resume)
   "${limit[@]}" python3 scripts/grid.py run --algos "$algo" --seeds 3 --total-steps "$steps" \
       --num-envs "$envs" --episodes "$episodes" --out "$runs" --results "$results" \
-      --set updates_per_call=8 "${extra[@]}" "${env_sets[@]}" "${resume[@]}" >> "$runs/$algo.log" 2>&1 &
+      --set updates_per_call=8 "${extra[@]}" "${env_name[@]}" "${env_sets[@]}" "${resume[@]}" >> "$runs/$algo.log" 2>&1 &
   pids+=($!)
 done
 rc=0
