@@ -1,7 +1,11 @@
 """The shell helpers under scripts/ stop with a clear message on bad input (no GPU needed)."""
+import hashlib
+import io
+import os
 import pathlib
 import shutil
 import subprocess
+import zipfile
 
 import pytest
 
@@ -9,16 +13,21 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _repo(tmp_path):
-  """A scratch git repo holding only scripts/pack_warp.sh (the script works in its repo root)."""
-  subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
-  (tmp_path / "scripts").mkdir()
-  shutil.copy(ROOT / "scripts" / "pack_warp.sh", tmp_path / "scripts")
-  return tmp_path
+  """A scratch git repo holding only scripts/pack_warp.sh (the script works in its repo root);
+  .warp/ and .whl/ are ignored there as in the project (the device tool would not carry it otherwise)."""
+  repo = tmp_path / "repo"
+  subprocess.run(["git", "init", "-q", str(repo)], check=True)
+  (repo / ".git" / "info" / "exclude").write_text("/.warp/\n/.whl/\n")
+  (repo / "scripts").mkdir()
+  shutil.copy(ROOT / "scripts" / "pack_warp.sh", repo / "scripts")
+  return repo
 
 
-def _pack(repo, *args):
-  return subprocess.run(["bash", "scripts/pack_warp.sh", *args], cwd=repo,
-                        capture_output=True, text=True, timeout=60)
+def _pack(repo, *args, **env):
+  env = dict(os.environ, WARP_STAGE=str(repo.parent / "stage"), WARP_SITE=str(repo.parent / "site"),
+             **{k: str(v) for k, v in env.items()})
+  return subprocess.run(["bash", "scripts/pack_warp.sh", *args], cwd=repo, env=env,
+                        capture_output=True, text=True, timeout=120)
 
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
@@ -42,9 +51,66 @@ def test_pack_warp_refuses_parts_whose_hash_does_not_match(tmp_path):
 
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
-def test_pack_warp_install_without_the_second_part_says_which_is_missing(tmp_path):
-  r = _pack(_repo(tmp_path), "--install")   # the scratch repo carries no .warp/slim/b
-  assert r.returncode == 2 and "missing" in r.stderr and "warp unpacked" not in r.stdout
+def test_pack_warp_install_without_the_last_part_says_so(tmp_path):
+  r = _pack(_repo(tmp_path), "--install")   # the scratch repo carries no .warp/slim
+  assert r.returncode == 2 and "not carried" in r.stderr and "warp unpacked" not in r.stdout
+
+
+@pytest.mark.skipif(shutil.which("git") is None or shutil.which("xz") is None,
+                    reason="needs git and xz")
+def test_pack_warp_cuts_parts_that_fit_and_joins_them_call_by_call(tmp_path):
+  """A stand-in wheel (incompressible, so xz keeps its size) cut for a 200 kB call limit: every
+  part fits beside the tree, the first also beside the wheels; staged one call at a time they
+  unpack into the site folder, without the parts CUDA runs do not need."""
+  repo = _repo(tmp_path)
+  payload = os.urandom(400_000)
+  buf = io.BytesIO()
+  with zipfile.ZipFile(buf, "w") as z:
+    z.writestr("warp/__init__.py", "x = 1\n")
+    z.writestr("warp/native.bin", payload)
+    z.writestr("warp/bin/warp-clang.so", os.urandom(1000))
+    z.writestr("warp/examples/demo.py", "print()\n")
+    z.writestr("warp_lang-9.9.dist-info/METADATA", "Name: warp-lang\n")
+  wheel = buf.getvalue()
+  for part, (a, b) in (("a/p1", (0, 1000)), ("b/p2", (1000, 2000)), ("c/p3", (2000, None))):
+    (repo / ".warp" / part).parent.mkdir(parents=True, exist_ok=True)
+    (repo / ".warp" / part).write_bytes(wheel[a:b])
+  (repo / ".warp" / "c" / "sha256").write_text(hashlib.sha256(wheel).hexdigest() + "\n")
+  (repo / ".whl").mkdir()
+  (repo / ".whl" / "w.whl").write_bytes(os.urandom(50_000))
+  limits = {"PACK_WARP_LIMIT": 200_000, "PACK_WARP_MARGIN": 1000}
+  r = _pack(repo, **limits)
+  assert r.returncode == 0, r.stderr
+  parts = sorted((repo / ".warp" / "slim").iterdir(), key=lambda d: int(d.name))
+  assert [d.name for d in parts] == ["1", "2", "3"]       # ~400 kB: ~142 kB, then ~192 kB a part
+  assert "call 3: carry [\".warp/slim/3\"]: bash scripts/pack_warp.sh --install" in r.stdout
+  tree = (repo / "scripts" / "pack_warp.sh").stat().st_size
+  sizes = [sum(f.stat().st_size for f in d.iterdir()) for d in parts]
+  assert sizes[0] + tree + 50_000 <= 200_000 and all(s + tree <= 200_000 for s in sizes[1:])
+  assert _pack(repo, "--check", **limits).returncode == 0
+  assert _pack(repo, "--check", PACK_WARP_LIMIT=150_000).returncode == 1   # the tree "grew"
+  # The device: each call carries one part folder (the rest stay here).
+  away = tmp_path / "away"
+  shutil.move(str(repo / ".warp" / "slim"), away)
+  (repo / ".warp" / "slim").mkdir()
+  def carry(k):
+    for d in (repo / ".warp" / "slim").iterdir():
+      shutil.rmtree(d)
+    shutil.copytree(away / str(k), repo / ".warp" / "slim" / str(k))
+  carry(3)   # the last part first: --install names the parts not staged yet
+  r = _pack(repo, "--install")
+  assert r.returncode == 2 and "x00 (.warp/slim/1)" in r.stderr and "x01 (.warp/slim/2)" in r.stderr
+  for k in (1, 2):
+    carry(k)
+    assert _pack(repo, "--stage").returncode == 0
+  carry(3)
+  r = _pack(repo, "--install")
+  assert r.returncode == 0 and "warp unpacked" in r.stdout, r.stderr
+  site = tmp_path / "site"
+  assert (site / "warp" / "native.bin").read_bytes() == payload
+  assert (site / "warp_lang-9.9.dist-info" / "METADATA").exists()
+  assert not (site / "warp" / "bin" / "warp-clang.so").exists()
+  assert not (site / "warp" / "examples").exists()
 
 
 @pytest.mark.parametrize("env_name", [None, "UnderactuatedHandCubeFlipDR"])
