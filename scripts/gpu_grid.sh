@@ -12,7 +12,8 @@
 #        and exits; run the same command again on the warm machine to resume), ENV_SETS (extra
 #        --env-set KEY=VALUE words for every row, e.g. "impl=jax"), ENV_NAME (a registered env
 #        for every row instead of the benchmark, e.g. UnderactuatedHandCubeFlipDR; give it its own
-#        RESULTS and RUNS).
+#        RUNS and a RESULTS outside results/grid_bench/, whose folders the report reads as
+#        budgets of the benchmark task).
 #   A row whose $RESULTS/<algo>.json exists for this budget is skipped, so calls add up.
 #   With $OUT set (the device tool's return folder): $OUT/grid.tgz holds $RESULTS, the logs and
 #   the best MHSA-CL-PPO seed's slim export.
