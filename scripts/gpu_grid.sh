@@ -36,9 +36,9 @@ env_name=()
 limit=()
 [ -n "${LIMIT_S:-}" ] && limit=(timeout -k 60 "$LIMIT_S")
 
-done_for_budget() {   # is $results/$1.json a finished row of this budget and batch?
-  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); sys.exit(not (d['config']['total_steps'] == int(sys.argv[2]) and d['num_envs'] == int(sys.argv[3])))" \
-      "$results/$1.json" "$steps" "$envs" 2>/dev/null
+done_for_budget() {   # is $results/$1.json a finished row of this budget and batch (and ENV_NAME)?
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); c=d['config']; sys.exit(not (c['total_steps'] == int(sys.argv[2]) and d['num_envs'] == int(sys.argv[3]) and sys.argv[4] in ('', c.get('env_name'))))" \
+      "$results/$1.json" "$steps" "$envs" "${ENV_NAME:-}" 2>/dev/null
 }
 
 pids=()

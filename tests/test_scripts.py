@@ -1,10 +1,12 @@
 """The shell helpers under scripts/ stop with a clear message on bad input (no GPU needed)."""
 import hashlib
 import io
+import json
 import os
 import pathlib
 import shutil
 import subprocess
+import sys
 import zipfile
 
 import pytest
@@ -116,22 +118,30 @@ def test_pack_warp_cuts_parts_that_fit_and_joins_them_call_by_call(tmp_path):
 @pytest.mark.parametrize("env_name", [None, "UnderactuatedHandCubeFlipDR"])
 def test_gpu_grid_passes_each_row_its_recipe(tmp_path, env_name):
   """gpu_grid.sh with a stand-in python3 that records its arguments: every row gets the budget,
-  batch, ENV_SETS and (only when set) ENV_NAME; DDPG alone gets its replay settings."""
+  batch, ENV_SETS and (only when set) ENV_NAME; DDPG alone gets its replay settings; a row
+  already done for this budget is skipped only if it was trained on ENV_NAME's env."""
   shim = tmp_path / "bin"
   shim.mkdir()
   log = tmp_path / "argv.txt"
-  # `python3 -c ...` is the done-for-budget check: answer "not done" so that every row runs.
-  (shim / "python3").write_text(f'#!/bin/sh\n[ "$1" = "-c" ] && exit 1\necho "$@" >> {log}\n')
+  # `python3 -c ...` is the done-for-budget check: the real interpreter answers it.
+  (shim / "python3").write_text(f'#!/bin/sh\n[ "$1" = "-c" ] && exec {sys.executable} "$@"\n'
+                                f'echo "$@" >> {log}\n')
   (shim / "python3").chmod(0o755)
-  env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ddpg ppo", "ENV_SETS": "impl=warp",
+  env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ddpg ppo cl-ppo", "ENV_SETS": "impl=warp",
          "RESULTS": str(tmp_path / "res"), "RUNS": str(tmp_path / "runs")}
+  # A finished CL-PPO row of this budget on the benchmark: skipped, unless ENV_NAME asks for
+  # another env (a DR row must not count a nominal one as done).
+  (tmp_path / "res").mkdir()
+  (tmp_path / "res" / "cl-ppo.json").write_text(json.dumps(
+      {"num_envs": 8, "config": {"total_steps": 1000, "env_name": "UnderactuatedHandCubeFlip"}}))
   if env_name:
     env["ENV_NAME"] = env_name
   r = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_grid.sh"), "1000", "8"], env=env,
                      capture_output=True, text=True, timeout=60)
   assert r.returncode == 0, r.stderr
   rows = {line.split("--algos ")[1].split()[0]: line for line in log.read_text().splitlines()}
-  assert set(rows) == {"ddpg", "ppo"}
+  assert set(rows) == ({"ddpg", "ppo", "cl-ppo"} if env_name else {"ddpg", "ppo"})
+  assert ("cl-ppo.json done, skipped" in r.stdout) == (not env_name)
   for algo, line in rows.items():
     assert line.startswith("scripts/grid.py run ") and "--total-steps 1000 --num-envs 8" in line
     assert "--env-set impl=warp" in line
