@@ -101,5 +101,5 @@ ls -l .warp/slim/*/
 echo "warp-lang in $k calls, back to back on one warm machine:"
 echo "  call 1: carry [\"$wheels\", \".warp/slim/1\"]: <the usual wheel install line>; bash scripts/pack_warp.sh $([ "$k" -eq 1 ] && echo --install || echo --stage)"
 for ((i = 2; i <= k; i++)); do
-  echo "  call $i: carry [\".warp/slim/$i\"]: bash scripts/pack_warp.sh $([ "$i" -eq "$k" ] && echo "--install && export PYTHONPATH=/tmp/site" || echo --stage)"
+  echo "  call $i: carry [\".warp/slim/$i\"]: bash scripts/pack_warp.sh $([ "$i" -eq "$k" ] && echo "--install && export PYTHONPATH=$site" || echo --stage)"
 done
