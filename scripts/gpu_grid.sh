@@ -8,6 +8,8 @@
 # Usage: bash scripts/gpu_grid.sh [TOTAL_STEPS_PER_SEED] [NUM_ENVS]
 #   env: RESULTS (default results/grid: one <algo>.json per row), RUNS (default runs/grid),
 #        ALGOS (default "ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo"), EPISODES (default 10000),
+#        SEEDS (default 3; e.g. 1 for a single DR policy for the robustness table, a third of the
+#        device time: the other rows' spreads need 3),
 #        LIMIT_S (default none: at this many seconds every process gets SIGTERM, saves its runs
 #        and exits; run the same command again on the warm machine to resume), ENV_SETS (extra
 #        --env-set KEY=VALUE words for every row, e.g. "impl=jax"), ENV_NAME (a registered env
@@ -26,6 +28,7 @@ results=${RESULTS:-results/grid}
 runs=${RUNS:-runs/grid}
 algos=${ALGOS:-ddpg ppo mhsa-ppo cl-ppo mhsa-cl-ppo}
 episodes=${EPISODES:-10000}
+seeds=${SEEDS:-3}
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} XLA_PYTHON_CLIENT_MEM_FRACTION=0.15
 export PYTHONUNBUFFERED=1
 mkdir -p "$results" "$runs"
@@ -36,9 +39,10 @@ env_name=()
 limit=()
 [ -n "${LIMIT_S:-}" ] && limit=(timeout -k 60 "$LIMIT_S")
 
-done_for_budget() {   # is $results/$1.json a finished row of this budget and batch (and ENV_NAME)?
-  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); c=d['config']; sys.exit(not (c['total_steps'] == int(sys.argv[2]) and d['num_envs'] == int(sys.argv[3]) and sys.argv[4] in ('', c.get('env_name'))))" \
-      "$results/$1.json" "$steps" "$envs" "${ENV_NAME:-}" 2>/dev/null
+done_for_budget() {   # is $results/$1.json a finished row of this budget and batch, with at least
+  # SEEDS seeds (and ENV_NAME's env)?
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); c=d['config']; sys.exit(not (c['total_steps'] == int(sys.argv[2]) and d['num_envs'] == int(sys.argv[3]) and d.get('num_seeds', 0) >= int(sys.argv[5]) and sys.argv[4] in ('', c.get('env_name'))))" \
+      "$results/$1.json" "$steps" "$envs" "${ENV_NAME:-}" "$seeds" 2>/dev/null
 }
 
 pids=()
@@ -50,8 +54,11 @@ for algo in $algos; do
   # mhsa_clppo/training/ddpg.py.
   [ "$algo" = ddpg ] && extra=(--set buffer_size=1048576 --set grad_steps=128)
   resume=()
-  ls "$runs/$algo"/seed0/checkpoints/[0-9]* > /dev/null 2>&1 && resume=(--resume)
-  "${limit[@]}" python3 scripts/grid.py run --algos "$algo" --seeds 3 --total-steps "$steps" \
+  # a saved run to continue (seed k's folder is seed<k>/, or the row's own with one seed)
+  for d in "$runs/$algo"/seed0 "$runs/$algo"; do
+    ls "$d"/checkpoints/[0-9]* > /dev/null 2>&1 && resume=(--resume)
+  done
+  "${limit[@]}" python3 scripts/grid.py run --algos "$algo" --seeds "$seeds" --total-steps "$steps" \
       --num-envs "$envs" --episodes "$episodes" --out "$runs" --results "$results" \
       --set updates_per_call=8 "${extra[@]}" "${env_name[@]}" "${env_sets[@]}" "${resume[@]}" >> "$runs/$algo.log" 2>&1 &
   pids+=($!)

@@ -115,25 +115,32 @@ def test_pack_warp_cuts_parts_that_fit_and_joins_them_call_by_call(tmp_path):
   assert not (site / "warp" / "examples").exists()
 
 
+def _recording_python3(tmp_path):
+  """A stand-in python3 in tmp_path/bin that appends its arguments to the returned log; a
+  `python3 -c ...` (gpu_grid.sh's done-for-budget check) goes to the real interpreter."""
+  shim = tmp_path / "bin"
+  shim.mkdir()
+  log = tmp_path / "argv.txt"
+  (shim / "python3").write_text(f'#!/bin/sh\n[ "$1" = "-c" ] && exec {sys.executable} "$@"\n'
+                                f'echo "$@" >> {log}\n')
+  (shim / "python3").chmod(0o755)
+  return shim, log
+
+
 @pytest.mark.parametrize("env_name", [None, "UnderactuatedHandCubeFlipDR"])
 def test_gpu_grid_passes_each_row_its_recipe(tmp_path, env_name):
   """gpu_grid.sh with a stand-in python3 that records its arguments: every row gets the budget,
   batch, ENV_SETS and (only when set) ENV_NAME; DDPG alone gets its replay settings; a row
   already done for this budget is skipped only if it was trained on ENV_NAME's env."""
-  shim = tmp_path / "bin"
-  shim.mkdir()
-  log = tmp_path / "argv.txt"
-  # `python3 -c ...` is the done-for-budget check: the real interpreter answers it.
-  (shim / "python3").write_text(f'#!/bin/sh\n[ "$1" = "-c" ] && exec {sys.executable} "$@"\n'
-                                f'echo "$@" >> {log}\n')
-  (shim / "python3").chmod(0o755)
+  shim, log = _recording_python3(tmp_path)
   env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ddpg ppo cl-ppo", "ENV_SETS": "impl=warp",
          "RESULTS": str(tmp_path / "res"), "RUNS": str(tmp_path / "runs")}
   # A finished CL-PPO row of this budget on the benchmark: skipped, unless ENV_NAME asks for
   # another env (a DR row must not count a nominal one as done).
   (tmp_path / "res").mkdir()
   (tmp_path / "res" / "cl-ppo.json").write_text(json.dumps(
-      {"num_envs": 8, "config": {"total_steps": 1000, "env_name": "UnderactuatedHandCubeFlip"}}))
+      {"num_envs": 8, "num_seeds": 3,
+       "config": {"total_steps": 1000, "env_name": "UnderactuatedHandCubeFlip"}}))
   if env_name:
     env["ENV_NAME"] = env_name
   r = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_grid.sh"), "1000", "8"], env=env,
@@ -147,3 +154,30 @@ def test_gpu_grid_passes_each_row_its_recipe(tmp_path, env_name):
     assert "--env-set impl=warp" in line
     assert ("--env " + env_name in line) if env_name else ("--env " not in line)
     assert ("buffer_size=1048576" in line) == (algo == "ddpg")
+    assert "--seeds 3 " in line
+
+
+def test_gpu_grid_seeds_sets_the_seed_count_and_a_smaller_row_is_not_done(tmp_path):
+  """SEEDS=1 trains one seed per row; a finished 1-seed row does not count as done for SEEDS=3
+  (the grid's rows need their spread), while a 3-seed row counts as done for SEEDS=1."""
+  shim, log = _recording_python3(tmp_path)
+  (tmp_path / "res").mkdir()
+  for algo, n in (("ppo", 1), ("cl-ppo", 3)):
+    (tmp_path / "res" / f"{algo}.json").write_text(json.dumps(
+        {"num_envs": 8, "num_seeds": n, "config": {"total_steps": 1000}}))
+  env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ppo cl-ppo mhsa-cl-ppo",
+         "RESULTS": str(tmp_path / "res"), "RUNS": str(tmp_path / "runs")}
+  # A one-seed run cut short keeps its checkpoints in the row's own folder (no seed0/).
+  (tmp_path / "runs" / "mhsa-cl-ppo" / "checkpoints" / "40").mkdir(parents=True)
+  ran = {}
+  for seeds in ("1", "3"):
+    log.unlink(missing_ok=True)
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_grid.sh"), "1000", "8"],
+                       env={**env, "SEEDS": seeds}, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    lines = log.read_text().splitlines() if log.exists() else []
+    ran[seeds] = {line.split("--algos ")[1].split()[0] for line in lines if "grid.py run" in line}
+    assert all(f"--seeds {seeds} " in line for line in lines if "grid.py run" in line)
+    assert all(line.endswith("--resume") == ("mhsa-cl-ppo" in line) for line in lines)
+  assert ran["1"] == {"mhsa-cl-ppo"}               # 1- and 3-seed rows both count for SEEDS=1
+  assert ran["3"] == {"ppo", "mhsa-cl-ppo"}        # the 1-seed PPO row is not a 3-seed row
