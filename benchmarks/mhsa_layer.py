@@ -222,8 +222,11 @@ def main(argv=None) -> int:
     print("error: --batch and --repeats must be positive", file=sys.stderr)
     return 2
   import jax  # pylint: disable=import-outside-toplevel
+  from benchmarks.steps_per_second import portable  # pylint: disable=import-outside-toplevel
+  # The JSON is committed: its recorded command must not name this machine's folders.
   meta = {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
-          "jax": jax.__version__, "argv": sys.argv[1:] if argv is None else list(argv)}
+          "jax": jax.__version__,
+          "argv": [portable(a) for a in (sys.argv[1:] if argv is None else list(argv))]}
   rows = []
   for v in args.variants:
     for cfg in (args.pallas_configs if v == "mhsa_pallas" else [None]):

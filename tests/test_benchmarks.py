@@ -312,6 +312,7 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   out = tmp_path / "m.json"
   assert mhsa_layer.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["results"]
+  assert str(tmp_path) not in json.dumps(json.loads(out.read_text())["meta"])  # committed JSON
   got = {(r["variant"], r["measure"]) for r in rows}
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
       (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
