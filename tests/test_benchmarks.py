@@ -311,8 +311,9 @@ mhsa_layer = _load("mhsa_layer")
 def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   out = tmp_path / "m.json"
   assert mhsa_layer.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
-  rows = json.loads(out.read_text())["results"]
-  assert str(tmp_path) not in json.dumps(json.loads(out.read_text())["meta"])  # committed JSON
+  data = json.loads(out.read_text())
+  rows = data["results"]
+  assert str(tmp_path) not in json.dumps(data["meta"])  # the JSON is committed
   got = {(r["variant"], r["measure"]) for r in rows}
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
       (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
