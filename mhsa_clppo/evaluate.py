@@ -158,7 +158,8 @@ def format_table(res: Dict[str, Any]) -> str:
       f"{res['algo']} checkpoint {res['checkpoint']} (step {res['checkpoint_step']}, "
       f"{trained} env steps trained"
       + warm_start_chain(res.get("init_from")) + ")",
-      f"env {res['env']}: {res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
+      f"env {res['env']}{''.join(' --env-set ' + kv for kv in res.get('env_set') or [])}: "
+      f"{res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
       f"delta_align > {res['align_target']} and not dropped, time limit {res['episode_length']} steps",
       f"backend {res['backend']} on {res['device']}",
       "",
@@ -374,6 +375,8 @@ def main(argv=None) -> int:
     print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
           file=sys.stderr)
     return 2
+  if args.env_set:   # "env" names the checkpoint's env; these made it another task
+    res["env_set"] = list(args.env_set)
   print(format_table(res))
   if args.json:
     print(json.dumps(res))

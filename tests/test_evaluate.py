@@ -419,7 +419,14 @@ def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
   rc, out, err = _cli(["--checkpoint", ppo_dir, "--episodes", "2", "--backend", "mujoco", "--json"],
                       capsys)
   assert rc == 0, err
-  assert json.loads(out.strip().splitlines()[-1])["algo"] == "ppo"
+  res = json.loads(out.strip().splitlines()[-1])
+  assert res["algo"] == "ppo" and "env_set" not in res
+  # --env-set overrides make it another task: the record and the table say which.
+  rc, out, err = _cli(["--checkpoint", ppo_dir, "--episodes", "2", "--backend", "mujoco", "--json",
+                       "--env-set", "init.finger_noise=0.02"], capsys)
+  assert rc == 0, err
+  assert json.loads(out.strip().splitlines()[-1])["env_set"] == ["init.finger_noise=0.02"]
+  assert " --env-set init.finger_noise=0.02: 2 episodes" in out
 
 
 def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):
