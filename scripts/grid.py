@@ -14,7 +14,7 @@ final checkpoint on 10,000 episodes, and regenerate docs/results.md and the lear
   python scripts/grid.py export --best mhsa-cl-ppo --out checkpoints/mhsa-cl-ppo  # best seed
 
 Everything in the report comes from the results JSON (the budgets' folders, results/robustness/,
-the appendix's results/grid/) and their NOTES.md: no number is typed in.
+results/grid_dr/, the appendix's results/grid/) and their NOTES.md: no number is typed in.
 """
 
 from __future__ import annotations
@@ -254,6 +254,53 @@ def robustness_lines(files) -> list:
     lines += ["", "Cells rerun after the table was first written (`scripts/robustness.py --update`): "
               + "; ".join(reruns) + "."]
   return lines + [""]
+
+
+def transfer_lines(folder: pathlib.Path) -> list:
+  """Policies trained on `...DR` and on the benchmark, each evaluated on both tasks: a table per
+  `<folder>/<budget>/transfer.json`.
+
+  transfer.json: {"about": "<how it ran>", "evals": [{"policy", "trained_on", "training_seed",
+  "evaluated_on", "env_set": [KEY=VALUE, ..], "command", and "eval" (evaluate --json's record) or
+  "record" (a `grid.py run` JSON beside it, whose single seed's evaluation it is)}, ..]}.
+  """
+  lines = []
+  for spec in sorted(pathlib.Path(folder).glob("*/transfer.json")):
+    t = json.loads(spec.read_text())
+    lines += [f"## Trained on the DR task, and across tasks (`{_rel(spec)}`)", "", t["about"], "",
+              "| policy | trained on (seed) | evaluated on | success % (95% interval) | drop % | "
+              "timeout % | average steps | episodes (eval seed) | device |",
+              "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    short = lambda e: f"`{e.replace('UnderactuatedHandCube', '...')}`"
+    trained = []   # how each policy trained here was trained
+    for x in t["evals"]:
+      if "record" in x:
+        rec = json.loads((spec.parent / x["record"]).read_text())
+        if rec["num_seeds"] != 1:
+          raise ValueError(f"{spec}: {x['record']} has {rec['num_seeds']} seeds; a row names one")
+        e = rec["seeds"][0]["eval"]
+        trained.append(f"seed {x['training_seed']} {rec['env_steps'] / 1e6:.1f}M env steps in "
+                       f"{rec['train_wall_s']:.0f} s, {rec['train_steps_per_second']:,.0f} env steps/s "
+                       f"({_physics(rec)}, {rec['device']})")
+      else:
+        e = x["eval"]
+        if "training" in x:
+          tr = x["training"]
+          trained.append(f"seed {x['training_seed']} in {tr['wall_s']:.0f} s, "
+                         f"{tr['env_steps_per_second']:,.0f} env steps/s (`{tr['command']}`)")
+      seed = "" if x.get("training_seed") is None else f" ({x['training_seed']})"
+      # The checkpoint's own env, made into the other task by --env-set overrides.
+      sets = f" (as {short(e['env'])} + {len(x['env_set'])} --env-set)" if x.get("env_set") else ""
+      det = {True: "yes", False: "no"}.get(e.get("deterministic_gpu_ops"), "n/a")
+      lines.append(f"| `{x['policy']}` | {short(x['trained_on'])}{seed} | {short(x['evaluated_on'])}"
+                   f"{sets} | {100 * e['success_rate']:.2f} ({100 * e['success_ci95'][0]:.2f}-"
+                   f"{100 * e['success_ci95'][1]:.2f}) | {100 * e['drop_rate']:.2f} | "
+                   f"{100 * e['timeout_rate']:.2f} | {e['avg_steps']:.1f} | {e['episodes']:,} "
+                   f"({e['seed']}) | {e['device']}, deterministic ops {det} |")
+    if trained:
+      lines += ["", "Training: " + "; ".join(trained) + "."]
+    lines += ["", "Commands, one per row: " + "; ".join(f"`{x['command']}`" for x in t["evals"]) + ".", ""]
+  return lines
 
 
 # What must agree for files to be seeds of one recipe (a wrong file in a group is an error).
@@ -508,6 +555,9 @@ def cmd_report(args) -> int:
   extra = (" --appendix ''" if app is None else "" if app.resolve() == ROOT / "results" / "grid"
              else f" --appendix {_rel(app)}")
   rob_default = str(ROOT / "results" / "robustness")
+  dr_default = str(ROOT / "results" / "grid_dr")
+  extra += ("" if args.transfer == dr_default else " --transfer ''" if not args.transfer
+              else f" --transfer {_rel(pathlib.Path(args.transfer))}")
   extra += ("" if args.robustness == rob_default else " --robustness ''" if not args.robustness
               else f" --robustness {_rel(pathlib.Path(args.robustness))}")
   sources = ", ".join(f"`{_rel(f)}/*.json`" for f in folders)
@@ -533,6 +583,8 @@ def cmd_report(args) -> int:
   if args.robustness:
     lines += robustness_lines(sorted(pathlib.Path(args.robustness).glob("benchmark-*.json")))
     lines += seed_spread_lines(pathlib.Path(args.robustness))
+  if args.transfer:
+    lines += transfer_lines(pathlib.Path(args.transfer))
   # The analysis: --notes, else each folder's NOTES.md and the one above them (all budgets').
   notes = [pathlib.Path(args.notes)] if args.notes else [f / "NOTES.md" for f in folders + [folders[0].parent]]
   for f in notes:
@@ -638,6 +690,9 @@ def main(argv=None) -> int:
   g.add_argument("--robustness", default=str(ROOT / "results" / "robustness"),
                  help="folder of scripts/robustness.py JSON: benchmark-*.json become a table, "
                       "seed_groups.json's groups a seed-spread table each ('' for none)")
+  g.add_argument("--transfer", default=str(ROOT / "results" / "grid_dr"),
+                 help="folder of <budget>/transfer.json (policies trained on ...DR and on the "
+                      "benchmark, evaluated on both) to tabulate ('' for none)")
   g.add_argument("--notes", default=None,
                  help="markdown appended to the report (the analysis)")
   e = sub.add_parser("export", help="slim, committable copy of a run's latest checkpoint")

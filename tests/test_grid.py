@@ -274,6 +274,41 @@ def test_report_robustness_table_from_json(tmp_path):
   assert grid.robustness_lines([]) == []
 
 
+def test_transfer_table_from_json(tmp_path):
+  ev = lambda p, env, det: {"success_rate": p, "success_ci95": [p - 0.01, p + 0.01], "drop_rate": 0.02,
+                            "timeout_rate": 1 - p - 0.02, "avg_steps": 30.0, "episodes": 10000,
+                            "seed": 0, "device": "gpu (X)", "env": env, "deterministic_gpu_ops": det}
+  assert grid.transfer_lines(tmp_path) == []              # no <budget>/transfer.json: no table
+  b = tmp_path / "50m"
+  b.mkdir()
+  rec = _record("mhsa-cl-ppo", [0.79], [28.0])
+  rec["seeds"][0]["eval"] = ev(0.79, "UnderactuatedHandCubeFlipDR", False)
+  (b / "mhsa-cl-ppo.json").write_text(json.dumps(rec))
+  (b / "transfer.json").write_text(json.dumps({"about": "How it ran.", "evals": [
+      {"policy": "checkpoints/dr", "trained_on": "UnderactuatedHandCubeFlipDR", "training_seed": 0,
+       "record": "mhsa-cl-ppo.json", "evaluated_on": "UnderactuatedHandCubeFlipDR", "env_set": [],
+       "command": "bash scripts/gpu_grid.sh"},
+      {"policy": "checkpoints/nominal", "trained_on": "UnderactuatedHandCubeFlip", "training_seed": 1,
+       "evaluated_on": "UnderactuatedHandCubeFlipDR", "env_set": ["randomize.enabled=True", "a=1"],
+       "command": "python -m mhsa_clppo.evaluate", "eval": ev(0.75, "UnderactuatedHandCubeFlip", True),
+       "training": {"wall_s": 100.0, "env_steps_per_second": 2000, "command": "python train.py"}}]}))
+  lines = grid.transfer_lines(tmp_path)
+  table = [l for l in lines if l.startswith("| ")]
+  # The record's single seed, with its training; the other row as the checkpoint's env + overrides.
+  assert table[1] == ("| `checkpoints/dr` | `...FlipDR` (0) | `...FlipDR` | 79.00 (78.00-80.00) | 2.00 | "
+                      "19.00 | 30.0 | 10,000 (0) | gpu (X), deterministic ops no |")
+  assert table[2].startswith("| `checkpoints/nominal` | `...Flip` (1) | `...FlipDR` (as `...Flip` + 2 "
+                             "--env-set) | 75.00 (74.00-76.00) |") and table[2].endswith("ops yes |")
+  text = "\n".join(lines)
+  assert "How it ran." in text and "`bash scripts/gpu_grid.sh`; `python -m mhsa_clppo.evaluate`" in text
+  assert ("Training: seed 0 0.0M env steps in 12 s, 1,000 env steps/s (MJX-JAX, cpu); seed 1 in "
+          "100 s, 2,000 env steps/s (`python train.py`).") in text
+  rec["num_seeds"] = 2        # a row names one seed of a record
+  (b / "mhsa-cl-ppo.json").write_text(json.dumps(rec))
+  with pytest.raises(ValueError, match="has 2 seeds"):
+    grid.transfer_lines(tmp_path)
+
+
 def test_seed_spread_table_from_seed_groups(tmp_path):
   def rec(nominal, edge, **kw):
     rows = [{"name": "nominal", "mjx": {"success_rate": nominal}, "mujoco": {"success_rate": nominal - 0.02}},
