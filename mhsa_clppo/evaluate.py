@@ -299,6 +299,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
                             received={names[i]: float(received[i]) for i in range(len(names))})
   if save_video is not None:
     save_video(thumbnail)
+  if loaded.env_set:   # "env" names the checkpoint's env; these made it another task
+    res["env_set"] = list(loaded.env_set)
   res["wall_s"] = time.time() - t_start
   if return_episodes:
     pe = out["per_episode"]
@@ -375,8 +377,6 @@ def main(argv=None) -> int:
     print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
           file=sys.stderr)
     return 2
-  if args.env_set:   # "env" names the checkpoint's env; these made it another task
-    res["env_set"] = list(args.env_set)
   print(format_table(res))
   if args.json:
     print(json.dumps(res))

@@ -427,6 +427,10 @@ def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
   assert rc == 0, err
   assert json.loads(out.strip().splitlines()[-1])["env_set"] == ["init.finger_noise=0.02"]
   assert " --env-set init.finger_noise=0.02: 2 episodes" in out
+  # A library caller gets the same record from evaluate() itself.
+  res = ev.evaluate(ev.loading.load_with_env_set(ppo_dir, ["init.finger_noise=0.02"]), episodes=2,
+                    backend="mujoco")
+  assert res["env_set"] == ["init.finger_noise=0.02"]
 
 
 def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import Any, Dict, Iterable, Mapping, Optional
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
 import jax
 import ml_collections
@@ -99,6 +99,7 @@ class Loaded:
   step: int                           # the checkpoint's step (updates done)
   env_steps: Optional[int]            # env steps trained
   init_from: Optional[Dict[str, Any]] = None   # a warm start's source (train.py --init-from)
+  env_set: Tuple[str, ...] = ()       # the --env-set 'KEY=VALUE' strings that changed the saved env
   cache: Dict = dataclasses.field(default_factory=dict)   # compiled runners, by their settings
 
   @property
@@ -167,7 +168,10 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
 def load_with_env_set(path, env_set: Optional[Iterable[str]]) -> Loaded:
   """`load`, then `with_env` from --env-set style 'KEY=VALUE' strings (none: the saved env)."""
   loaded = load(path)
-  return with_env(loaded, config_lib.parse_sets(env_set, "--env-set")) if env_set else loaded
+  if not env_set:
+    return loaded
+  changed = with_env(loaded, config_lib.parse_sets(env_set, "--env-set"))
+  return dataclasses.replace(changed, env_set=tuple(env_set))
 
 
 def with_env(loaded: Loaded, overrides: Mapping[str, Any]) -> Loaded:
