@@ -67,7 +67,9 @@ rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=1; done
 grep -h -v warp "$runs"/*.log | grep -E "===|seed [0-9]|wrote|interrupted|rror" || true
 best=()
-if done_for_budget mhsa-cl-ppo; then
+# (only where its seeds' runs are on this machine: a call that trained other rows beside a row
+# finished on an earlier machine has the JSON but not the runs)
+if done_for_budget mhsa-cl-ppo && [ -d "$runs/mhsa-cl-ppo" ]; then
   python3 scripts/grid.py export --best mhsa-cl-ppo --runs "$runs" --results "$results" \
       --out "$runs/best-mhsa-cl-ppo" && best=("$runs/best-mhsa-cl-ppo")
 fi
