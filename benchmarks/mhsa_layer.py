@@ -7,8 +7,8 @@ On an H100 (session 6) one SGD step of MHSA-CL-PPO on a minibatch of 8,192 sampl
 is aimed, not guessed. Per variant (the actor without attention = PPO's; MHSA with the fused
 VJP; MHSA under plain autodiff; MHSA with its core as the Pallas kernels of
 `training/pallas_attention.py`, once per --pallas-configs entry; MHSA with `saved_attention`'s
-core, which stores alpha and dL/dlogits instead of recomputing them) it times, on random inputs
-of --batch samples:
+core, which stores alpha and dL/dlogits instead of recomputing them; MHSA with `bf16_attention`'s
+core, the fused one computed in bfloat16) it times, on random inputs of --batch samples:
 
   actor_fwd   the actor's forward pass (mean, std)                      [B, 27] -> [B, 12] x 2
   actor_grad  value_and_grad of a PPO-like actor loss w.r.t. all actor params (one SGD step's
@@ -21,7 +21,9 @@ median in microseconds, nanoseconds per sample, the number of kernels (fusions a
 calls) in the compiled program and of matrix products (dot_general) in its jaxpr: many small
 kernels, not the [B, 3, 27, 27] arithmetic, are the suspect. Pallas rows also give max_err, the
 largest absolute difference from the fused variant's outputs (core_fwd: y; core_vjp: every
-cotangent), so a kernel that is fast but wrong shows; so do mhsa_saved rows.
+cotangent), and rel_err, the same per output over that output's largest entry, so a kernel that
+is fast but wrong shows; so do mhsa_saved and mhsa_bf16 rows
+(bfloat16 keeps 8 bits of mantissa: its max_err is expected to be ~1e-2, not float32's ~1e-6).
 
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
@@ -45,7 +47,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
   sys.path.insert(0, str(REPO))
 
-VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
+VARIANTS = ("mlp", "mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved", "mhsa_bf16")
 
 
 def saved_attention():
@@ -74,6 +76,27 @@ def saved_attention():
   core = jax.custom_vjp(lambda *x: fwd(*x)[0])
   core.defvjp(fwd, bwd)
   return core
+
+
+def bf16_attention():
+  """An experiment, not the training path: `networks.fused_attention` (its hand-written VJP
+  included) on inputs cast to bfloat16, its output cast back to float32, so the per-sample
+  [h, n, n, B] work runs in bfloat16 and the cotangents come back through the casts. Issue 13's
+  0.7x target needs the actor gradient ~1.6x faster inside the scan; this asks whether halving
+  the core's number width buys that before anyone weighs what it does to learning.
+  """
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
+  fused = networks.fused_attention
+
+  def core(*x):
+    return fused(*(a.astype(jnp.bfloat16) for a in x)).astype(jnp.float32)
+  return core
+
+
+# Experiments that stand in for `networks.fused_attention` while their rows run (the actor rows
+# too: MHSA looks fused_attention up when it is traced).
+SWAPPED_CORES = {"mhsa_saved": saved_attention, "mhsa_bf16": bf16_attention}
 
 
 def kernel_count(compiled) -> int:
@@ -117,8 +140,8 @@ def measure(variant: str, batch: int, repeats: int, seed: int = 0,
   if variant == "mhsa_pallas":   # read when the kernels are traced, i.e. by every jit below
     pa.BLOCK, pa.NUM_WARPS = pallas_config
   reference = networks.fused_attention   # what the Pallas and saved rows' max_err compare with
-  if variant == "mhsa_saved":   # the actor rows too: MHSA looks fused_attention up when traced
-    networks.fused_attention = saved_attention()
+  if variant in SWAPPED_CORES:
+    networks.fused_attention = SWAPPED_CORES[variant]()
     try:
       return _measure(variant, batch, repeats, seed, reference)
     finally:
@@ -136,7 +159,8 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
   k = jax.random.split(jax.random.PRNGKey(seed), 6)
   n, a = 27, 12
   actor = networks.Actor(action_size=a, use_mhsa=variant != "mlp",
-                         mhsa_fused_grad=variant in ("mhsa_fused", "mhsa_saved"), mhsa_pallas=pallas)
+                         mhsa_fused_grad=variant == "mhsa_fused" or variant in SWAPPED_CORES,
+                         mhsa_pallas=pallas)
   obs = jax.random.normal(k[0], (batch, n))
   params = actor.init(k[1], obs[:1])
   # Random, non-zero parameters: the zero-initialised to_state would make the layer trivial.
@@ -156,10 +180,10 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
           "actor_grad": (jax.value_and_grad(loss), (params, obs))}
   if variant != "mlp":
     h = 3
-    # mhsa_saved: networks.fused_attention is saved_attention's core while this runs.
-    core = {"mhsa_fused": networks.fused_attention, "mhsa_saved": networks.fused_attention,
-            "mhsa_pallas": pa.pallas_attention}.get(
-        variant, lambda *x: networks.factored_attention(*x)[0])
+    # SWAPPED_CORES' variants: networks.fused_attention is their core while this runs.
+    fused = variant == "mhsa_fused" or variant in SWAPPED_CORES
+    core = (networks.fused_attention if fused else pa.pallas_attention if pallas
+            else lambda *x: networks.factored_attention(*x)[0])
     kc = jax.random.split(k[2], 6)
     pn = [jax.random.normal(kc[i], (h, n, n)) for i in range(4)]
     av, bv = (jax.random.normal(kc[4], (h, n)), jax.random.normal(kc[5], (h, n)))
@@ -181,23 +205,26 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
            "ns_per_sample": 1e3 * r["median_us"] / batch}
     if pallas:
       row.update(block=pa.BLOCK, num_warps=pa.NUM_WARPS)
-    if variant in ("mhsa_pallas", "mhsa_saved"):
+    if variant == "mhsa_pallas" or variant in SWAPPED_CORES:
       ref = {"core_fwd": reference, "core_vjp": vjp_of(reference)}.get(name)
       if ref is not None:
-        got, want = jax.jit(fn)(*args), jax.jit(ref)(*args)
-        row["max_err"] = max(float(jnp.max(jnp.abs(a - b))) for a, b in
-                             zip(jax.tree.leaves(got), jax.tree.leaves(want)))
+        pairs = list(zip(jax.tree.leaves(jax.jit(fn)(*args)), jax.tree.leaves(jax.jit(ref)(*args))))
+        row["max_err"] = max(float(jnp.max(jnp.abs(a - b))) for a, b in pairs)
+        # per output, relative to its largest entry (the parameter cotangents are batch sums)
+        row["rel_err"] = max(float(jnp.max(jnp.abs(a - b)) / jnp.maximum(jnp.max(jnp.abs(b)), 1e-30))
+                             for a, b in pairs)
     rows.append(row)
   return rows
 
 
 def table(rows: List[Dict[str, Any]]) -> str:
-  out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals | max_err |",
-         "|---|---|---:|---:|---:|---:|---:|---:|"]
+  out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals | max_err "
+         "| rel_err |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
   name = lambda r: r["variant"] + (f" {r['block']}x{r['num_warps']}" if "block" in r else "")
-  err = lambda r: f"{r['max_err']:.1e}" if "max_err" in r else ""
+  err = lambda r, k="max_err": f"{r[k]:.1e}" if k in r else ""
   out += [f"| {name(r)} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
-          f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} | {err(r)} |" for r in rows]
+          f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} | {err(r)} | "
+          f"{err(r, 'rel_err')} |" for r in rows]
   return "\n".join(out)
 
 

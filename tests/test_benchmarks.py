@@ -316,7 +316,7 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert str(tmp_path) not in json.dumps(data["meta"])  # the JSON is committed
   got = {(r["variant"], r["measure"]) for r in rows}
   assert got == {(v, m) for v in mhsa_layer.VARIANTS for m in ("actor_fwd", "actor_grad")} | {
-      (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved")
+      (v, m) for v in ("mhsa_fused", "mhsa_autodiff", "mhsa_pallas", "mhsa_saved", "mhsa_bf16")
       for m in ("core_fwd", "core_vjp")}
   assert all(r["median_us"] > 0 and r["kernels"] >= 1 for r in rows)
   assert all(r["dot_generals"] >= 1 for r in rows if r["measure"].startswith("actor"))
@@ -329,6 +329,10 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   # path's core is put back after it.
   saved = [r for r in rows if r["variant"] == "mhsa_saved"]
   assert [r["measure"] for r in saved if r.get("max_err", 1.0) < 1e-4] == ["core_fwd", "core_vjp"]
+  # The bfloat16 experiment really runs in bfloat16 (float32's rounding would be ~1e-7), and
+  # stays within a few of its 2^-8 roundings of each output's scale.
+  bf16 = {r["measure"]: r["rel_err"] for r in rows if r["variant"] == "mhsa_bf16" and "rel_err" in r}
+  assert sorted(bf16) == ["core_fwd", "core_vjp"] and all(1e-4 < e < 0.1 for e in bf16.values()), bf16
   from mhsa_clppo.training import networks
   assert networks.fused_attention.__name__ == "fused_attention"
   assert mhsa_layer.main(["--batch", "0"]) == 2
