@@ -22,8 +22,8 @@ calls) in the compiled program and of matrix products (dot_general) in its jaxpr
 kernels, not the [B, 3, 27, 27] arithmetic, are the suspect. Pallas rows also give max_err, the
 largest absolute difference from the fused variant's outputs (core_fwd: y; core_vjp: every
 cotangent), and rel_err, the same per output over that output's largest entry, so a kernel that
-is fast but wrong shows; so do mhsa_saved and mhsa_bf16 rows
-(bfloat16 keeps 8 bits of mantissa: its max_err is expected to be ~1e-2, not float32's ~1e-6).
+is fast but wrong shows; so do mhsa_saved and mhsa_bf16 rows (bfloat16 keeps 8 bits of
+mantissa: its rel_err is ~1e-2, not float32's ~1e-6).
 
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
@@ -156,11 +156,11 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
   from mhsa_clppo.training import pallas_attention as pa  # pylint: disable=import-outside-toplevel
 
   pallas = variant == "mhsa_pallas"
+  fused = variant == "mhsa_fused" or variant in SWAPPED_CORES   # the core is fused_attention
   k = jax.random.split(jax.random.PRNGKey(seed), 6)
   n, a = 27, 12
   actor = networks.Actor(action_size=a, use_mhsa=variant != "mlp",
-                         mhsa_fused_grad=variant == "mhsa_fused" or variant in SWAPPED_CORES,
-                         mhsa_pallas=pallas)
+                         mhsa_fused_grad=fused, mhsa_pallas=pallas)
   obs = jax.random.normal(k[0], (batch, n))
   params = actor.init(k[1], obs[:1])
   # Random, non-zero parameters: the zero-initialised to_state would make the layer trivial.
@@ -181,7 +181,6 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
   if variant != "mlp":
     h = 3
     # SWAPPED_CORES' variants: networks.fused_attention is their core while this runs.
-    fused = variant == "mhsa_fused" or variant in SWAPPED_CORES
     core = (networks.fused_attention if fused else pa.pallas_attention if pallas
             else lambda *x: networks.factored_attention(*x)[0])
     kc = jax.random.split(k[2], 6)
@@ -205,7 +204,7 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
            "ns_per_sample": 1e3 * r["median_us"] / batch}
     if pallas:
       row.update(block=pa.BLOCK, num_warps=pa.NUM_WARPS)
-    if variant == "mhsa_pallas" or variant in SWAPPED_CORES:
+    if pallas or variant in SWAPPED_CORES:
       ref = {"core_fwd": reference, "core_vjp": vjp_of(reference)}.get(name)
       if ref is not None:
         pairs = list(zip(jax.tree.leaves(jax.jit(fn)(*args)), jax.tree.leaves(jax.jit(ref)(*args))))
