@@ -28,7 +28,7 @@ mantissa: its rel_err is ~1e-2, not float32's ~1e-6).
 Examples:
   python benchmarks/mhsa_layer.py                       # GPU: minibatch 8,192 (the GPU default)
   python benchmarks/mhsa_layer.py --batch 512 --repeats 5 --out /tmp/mhsa_layer.json   # CPU
-  python benchmarks/mhsa_layer.py --variants mhsa_fused mhsa_pallas --pallas-configs 32x1 64x2 16x1
+  python benchmarks/mhsa_layer.py --variants mhsa_fused mhsa_pallas --pallas-configs 32x1 64x2x4 16x1x8
   (on a CPU the Pallas rows run Pallas's interpreter: correct, far slower, not a timing)
 """
 
@@ -121,24 +121,28 @@ def _time(fn: Callable, args: tuple, repeats: int) -> Dict[str, Any]:
 
 
 def parse_config(text: str) -> tuple:
-  """'32x1' -> (block 32, num_warps 1); a clear error otherwise."""
+  """'32x1' -> (block 32, num_warps 1, rows 32); '64x2x4' -> (64, 2, 4): samples per program,
+  Triton warps, query rows per program (pallas_attention.ROWS); a clear error otherwise."""
   try:
-    block, warps = (int(x) for x in text.lower().split("x"))
+    parts = [int(x) for x in text.lower().split("x")]
+    if len(parts) not in (2, 3):
+      raise ValueError
   except ValueError:
-    raise argparse.ArgumentTypeError(f"expected BLOCKxWARPS such as 32x1, got {text!r}") from None
-  if block <= 0 or block & (block - 1) or warps <= 0 or warps & (warps - 1):
-    raise argparse.ArgumentTypeError(f"block and warps must be powers of two, got {text!r}")
-  return block, warps
+    raise argparse.ArgumentTypeError(
+        f"expected BLOCKxWARPS or BLOCKxWARPSxROWS such as 32x1 or 64x2x4, got {text!r}") from None
+  if any(v <= 0 or v & (v - 1) for v in parts):
+    raise argparse.ArgumentTypeError(f"block, warps and rows must be powers of two, got {text!r}")
+  return tuple(parts) + ((32,) if len(parts) == 2 else ())
 
 
 def measure(variant: str, batch: int, repeats: int, seed: int = 0,
-            pallas_config: tuple = (32, 1)) -> List[Dict[str, Any]]:
+            pallas_config: tuple = (32, 1, 32)) -> List[Dict[str, Any]]:
   """Rows for one variant: actor_fwd, actor_grad and (MHSA variants) core_fwd, core_vjp."""
   from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import pallas_attention as pa  # pylint: disable=import-outside-toplevel
 
   if variant == "mhsa_pallas":   # read when the kernels are traced, i.e. by every jit below
-    pa.BLOCK, pa.NUM_WARPS = pallas_config
+    pa.BLOCK, pa.NUM_WARPS, pa.ROWS = pallas_config
   reference = networks.fused_attention   # what the Pallas and saved rows' max_err compare with
   if variant in SWAPPED_CORES:
     networks.fused_attention = SWAPPED_CORES[variant]()
@@ -203,7 +207,7 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
     row = {"variant": variant, "measure": name, "batch": batch, **r,
            "ns_per_sample": 1e3 * r["median_us"] / batch}
     if pallas:
-      row.update(block=pa.BLOCK, num_warps=pa.NUM_WARPS)
+      row.update(block=pa.BLOCK, num_warps=pa.NUM_WARPS, rows=pa.ROWS)
     if pallas or variant in SWAPPED_CORES:
       ref = {"core_fwd": reference, "core_vjp": vjp_of(reference)}.get(name)
       if ref is not None:
@@ -219,7 +223,8 @@ def _measure(variant: str, batch: int, repeats: int, seed: int, reference) -> Li
 def table(rows: List[Dict[str, Any]]) -> str:
   out = ["| variant | measure | batch | median us | ns / sample | kernels | dot_generals | max_err "
          "| rel_err |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-  name = lambda r: r["variant"] + (f" {r['block']}x{r['num_warps']}" if "block" in r else "")
+  name = lambda r: r["variant"] + (f" {r['block']}x{r['num_warps']}x{r.get('rows', 32)}"
+                                   if "block" in r else "")
   err = lambda r, k="max_err": f"{r[k]:.1e}" if k in r else ""
   out += [f"| {name(r)} | {r['measure']} | {r['batch']:,} | {r['median_us']:,.1f} | "
           f"{r['ns_per_sample']:.2f} | {r['kernels']} | {r['dot_generals']} | {err(r)} | "
@@ -235,9 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
                  help="samples per minibatch (default 8,192: 4,096 envs x 32 steps / 16)")
   p.add_argument("--repeats", type=int, default=20, help="timed calls per measurement (median)")
   p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-  p.add_argument("--pallas-configs", nargs="+", type=parse_config, default=[(32, 1)],
-                 metavar="BLOCKxWARPS", help="mhsa_pallas: samples per program x Triton warps, "
-                 "one set of rows each (default 32x1)")
+  p.add_argument("--pallas-configs", nargs="+", type=parse_config, default=[(32, 1, 32)],
+                 metavar="BLOCKxWARPS[xROWS]", help="mhsa_pallas: samples per program x Triton "
+                 "warps [x query rows per program, default 32 = all], one set of rows each "
+                 "(default 32x1x32)")
   p.add_argument("--out", help="write {meta, results} to this JSON file")
   return p
 
@@ -256,7 +262,7 @@ def main(argv=None) -> int:
   rows = []
   for v in args.variants:
     for cfg in (args.pallas_configs if v == "mhsa_pallas" else [None]):
-      for r in measure(v, args.batch, args.repeats, pallas_config=cfg or (32, 1)):
+      for r in measure(v, args.batch, args.repeats, pallas_config=cfg or (32, 1, 32)):
         print(json.dumps(r), flush=True)
         rows.append(r)
   print(f"\nDevice: {meta['device']} ({meta['backend']}), jax {meta['jax']}\n\n{table(rows)}")

@@ -165,8 +165,9 @@ def main(argv=None) -> int:
                  help="also MHSA under plain autodiff (mhsa_fused_grad false)")
   p.add_argument("--pallas", action="store_true",
                  help="also MHSA with its core as Pallas kernels (mhsa_pallas true)")
-  p.add_argument("--pallas-config", type=mhsa_layer.parse_config, default=None, metavar="BLOCKxWARPS",
-                 help="the kernels' samples per program x Triton warps (default: the module's, 32x1)")
+  p.add_argument("--pallas-config", type=mhsa_layer.parse_config, default=None,
+                 metavar="BLOCKxWARPS[xROWS]", help="the kernels' samples per program x Triton "
+                 "warps [x query rows per program] (default: the module's, 32x1x32)")
   p.add_argument("--out", default=None, help="JSON file for all rows")
   args = p.parse_args(argv)
   if args.calls < 1 or (args.num_envs is not None and args.num_envs < 1):
@@ -175,7 +176,7 @@ def main(argv=None) -> int:
   num_envs = args.num_envs or (4096 if jax.default_backend() == "gpu" else 64)
   from mhsa_clppo.training import pallas_attention  # pylint: disable=import-outside-toplevel
   if args.pallas_config:
-    pallas_attention.BLOCK, pallas_attention.NUM_WARPS = args.pallas_config
+    pallas_attention.BLOCK, pallas_attention.NUM_WARPS, pallas_attention.ROWS = args.pallas_config
   rows = []
   for algo in args.algos:
     variants = [(True, False)]
@@ -184,7 +185,8 @@ def main(argv=None) -> int:
     for fused, pallas in variants:
       row = profile(algo, num_envs, args.calls, fused, args.env, pallas)
       if pallas:
-        row.update(block=pallas_attention.BLOCK, num_warps=pallas_attention.NUM_WARPS)
+        row.update(block=pallas_attention.BLOCK, num_warps=pallas_attention.NUM_WARPS,
+                   rows=pallas_attention.ROWS)
       print(json.dumps(row), flush=True)
       rows.append(row)
   if args.out:

@@ -5,7 +5,9 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
   env    env steps/s of the vmapped, episode-wrapped env under lax.scan, uniform random
          actions, auto-reset as the trainer does it (one reset batch swapped in where done)
   train  training env steps/s of ppo.train_chunk (impl "ours", algo mhsa-cl-ppo and ppo) and of
-         brax.training.agents.ppo.train (impl "brax") on the same env and batch
+         brax.training.agents.ppo.train (impl "brax") on the same env and batch; on one GPU our
+         MHSA layer's core runs as the config's default Pallas kernels (--mhsa-xla: XLA's
+         layer instead), and every train and sgd row records mhsa_pallas (and pallas_config)
   sgd    the SGD phase of one of our updates alone (K epochs x M minibatches on a random batch of
          the same size): its time over the whole update's time is the "SGD share". With
          --sgd-autodiff MHSA-CL-PPO's is timed twice, its MHSA layer's gradients from the
@@ -273,7 +275,7 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
-PALLAS_ENV = "MHSA_CLPPO_BENCH_PALLAS"
+XLA_MHSA_ENV = "MHSA_CLPPO_BENCH_XLA_MHSA"
 
 
 def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = None):
@@ -285,9 +287,21 @@ def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = Non
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)
   cfg.num_epochs = EPOCHS
-  # --mhsa-pallas (carried to isolated workers by the environment): the MHSA core as Pallas kernels.
-  cfg.mhsa_pallas = os.environ.get(PALLAS_ENV) == "1"
+  # --mhsa-xla (carried to isolated workers by the environment): the MHSA layer from XLA's
+  # fusions instead of the config's default Pallas kernels (which run on one GPU only).
+  if os.environ.get(XLA_MHSA_ENV) == "1":
+    cfg.mhsa_pallas = False
   return cfg
+
+
+def _pallas_fields(cfg) -> Dict[str, Any]:
+  """{"mhsa_pallas": whether the MHSA core ran as Pallas kernels, and if so their shape, e.g.
+  "pallas_config": "32x2x4"}."""
+  from mhsa_clppo.training import ppo
+  if not (cfg.use_mhsa and ppo.uses_pallas(cfg)):
+    return {"mhsa_pallas": False}
+  from mhsa_clppo.training import pallas_attention as pa
+  return {"mhsa_pallas": True, "pallas_config": f"{pa.BLOCK}x{pa.NUM_WARPS}x{pa.ROWS}"}
 
 
 def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
@@ -322,7 +336,7 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
   times = _timed_calls(call, repeats)
   row = {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
-         "physics": physics, "env_impl": impl, "mhsa_pallas": cfg.mhsa_pallas,
+         "physics": physics, "env_impl": impl, **_pallas_fields(cfg),
          "unroll_length": UNROLL, "num_minibatches": cfg.num_minibatches, "num_epochs": EPOCHS,
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
@@ -382,14 +396,15 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   No physics runs here: one measurement serves every impl of the same (algo, num_envs).
   fused_grad: the config's mhsa_fused_grad (False: the MHSA layer under plain autodiff).
   """
-  ph = sgd_phase(algo, num_envs, env_name, impl, fused_grad)
+  # Plain autodiff is an XLA layer: the Pallas core (which takes precedence) is off for it.
+  ph = sgd_phase(algo, num_envs, env_name, impl, fused_grad, pallas=None if fused_grad else False)
   cfg, n = ph["cfg"], ph["steps"]
   m = cfg.num_minibatches
   times = _timed_calls(ph["call"], repeats)
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
          "physics": ph["physics"], "env_impl": impl, "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
-         "mhsa_pallas": cfg.mhsa_pallas, "sgd_s_per_update": statistics.median(times),
+         **_pallas_fields(cfg), "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
   return _finish(row, ph["t_start"], ph["t_first"], times, n)
@@ -984,8 +999,11 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
     if e is not None:
       row["ours_env_sps"] = e
       row["ours_train_over_ours_env"] = r["steps_per_s"] / e
-      row["target_train_over_env"] = TARGET_TRAIN_OVER_ENV
-      row["train_over_env_met"] = row["ours_train_over_ours_env"] >= TARGET_TRAIN_OVER_ENV
+      # Issue 13 set MHSA-CL-PPO's bar on Warp higher than issue 6's for every row.
+      target = (TARGET_WARP_TRAIN_OVER_WARP_ENV if (phys, algo) == ("warp", OURS_ALGOS[0])
+                else TARGET_TRAIN_OVER_ENV)
+      row["target_train_over_env"] = target
+      row["train_over_env_met"] = row["ours_train_over_ours_env"] >= target
     b = train.get((phys, "brax-ppo", n))
     if b is not None:
       row["brax_train_sps"] = b["steps_per_s"]
@@ -1044,12 +1062,14 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
                  f"{fmt_num(r.get('cold_compile_s', r.get('compile_s')), 1)} | {mib(r.get('peak_bytes'))} | "
                  f"{mib(r.get('xla_bytes'))} | {r.get('status')} |")
   if summary["ratios"]:
-    lines += ["", "| physics | algo | num_envs | train/env | target >= 0.6 | ours/brax | target >= 1.5 | "
+    lines += ["", "| physics | algo | num_envs | train/env | target | ours/brax | target >= 1.5 | "
               "SGD share | env-only share |", "|---|---|---:|---:|---|---:|---|---:|---:|"]
     for r in summary["ratios"]:
+      goal = (f">= {r['target_train_over_env']}: {yn(r.get('train_over_env_met'))}"
+              if "target_train_over_env" in r else yn(None))
       lines.append(f"| {r.get('physics', 'jax')} | {r['algo']} | {r['num_envs']} | "
-                   f"{fmt_num(r.get('ours_train_over_ours_env'), 2)} | "
-                   f"{yn(r.get('train_over_env_met'))} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
+                   f"{fmt_num(r.get('ours_train_over_ours_env'), 3)} | "
+                   f"{goal} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
                    f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
                    f"{fmt_num(r.get('env_only_share'), 2)} |")
   x = summary.get("cross_impl")
@@ -1115,9 +1135,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--sgd-autodiff", action="store_true",
                  help="time MHSA-CL-PPO's SGD phase a second time with the MHSA layer under plain "
                       "autodiff (mhsa_fused_grad=False) beside its hand-written VJP (the default)")
-  p.add_argument("--mhsa-pallas", action="store_true",
-                 help="our trainers' MHSA layer with its core as Pallas kernels (config "
-                      "mhsa_pallas; every train and sgd row records it)")
+  p.add_argument("--mhsa-xla", action="store_true",
+                 help="our trainers' MHSA layer from XLA's fusions (config mhsa_pallas=false) "
+                      "instead of the default Pallas kernels, which run on one GPU; every train "
+                      "and sgd row records mhsa_pallas")
   p.add_argument("--train-py-startup", action="store_true",
                  help="time `python train.py` to its first update, cold and warm cache (on with --quick)")
   p.add_argument("--no-startup", action="store_true", help="no train.py startup timing, even with --quick")
@@ -1150,8 +1171,8 @@ def main(argv=None) -> int:
   if args.compile_cache:
     from mhsa_clppo import utils
     utils.enable_compile_cache()
-  if args.mhsa_pallas:
-    os.environ[PALLAS_ENV] = "1"
+  if args.mhsa_xla:
+    os.environ[XLA_MHSA_ENV] = "1"
   if args._worker:
     return worker_main(args._worker)
   for name in ("num_envs", "train_num_envs"):

@@ -71,8 +71,17 @@ def test_summary_ratios_and_targets():
   assert r["sgd_share"] == pytest.approx(0.25)    # the default gradients' row, not autodiff's
   assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 5, "oom": 1}
   md = sps.markdown(res, [], s)
-  assert "| mhsa-cl-ppo | 64 | 0.70 | met | 1.40 | NOT met |" in md
+  assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | NOT met |" in md
   assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
+  # On MuJoCo Warp, MHSA-CL-PPO's bar is issue 13's 0.7; PPO's stays 0.6.
+  warp = [{"kind": "env", "impl": "ours", "num_envs": 64, "steps_per_s": 1000.0, "physics": "warp",
+           "status": "ok"}] + [
+      {"kind": "train", "impl": "ours", "algo": a, "num_envs": 64, "steps_per_s": 650.0,
+       "physics": "warp", "status": "ok"} for a in ("mhsa-cl-ppo", "ppo")]
+  s = sps.summarize(warp, [], {"backend": "gpu", "device": "x"})
+  got = {r["algo"]: (r["target_train_over_env"], r["train_over_env_met"]) for r in s["ratios"]}
+  assert got == {"mhsa-cl-ppo": (0.7, False), "ppo": (0.6, True)}
+  assert "| warp | mhsa-cl-ppo | 64 | 0.650 | >= 0.7: NOT met |" in sps.markdown(warp, [], s)
 
 
 def test_sgd_autodiff_times_mhsa_cl_ppo_twice_side_by_side():
@@ -160,7 +169,7 @@ def test_cross_impl_summary_and_issue13_targets():
   md = sps.markdown(rows, [], s)
   assert "| env | warp | 4096 | 4,000,000 |" in md
   assert "| train ours mhsa-cl-ppo | warp | 32768 | - |" in md and "skipped |" in md
-  assert "| warp | mhsa-cl-ppo | 4096 | 0.75 | met | 3.00 | met |" in md
+  assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.7: met | 3.00 | met |" in md
   assert "| env only | 4096 | 4,000,000 | 1,000,000 | 4.00 |" in md
   assert "| train mhsa-cl-ppo | 4096 | 3,000,000 | 250,000 | 12.00 |" in md
   assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.7 | NOT met |" in md
@@ -323,7 +332,7 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   # The Pallas rows (the interpreter here) say which kernel shape they ran and how far their
   # values are from the fused layer's.
   pallas = [r for r in rows if r["variant"] == "mhsa_pallas"]
-  assert all((r["block"], r["num_warps"]) == (32, 1) for r in pallas)
+  assert all((r["block"], r["num_warps"], r["rows"]) == (32, 1, 32) for r in pallas)
   assert [r["measure"] for r in pallas if r.get("max_err", 1.0) < 1e-4] == ["core_fwd", "core_vjp"]
   # The saved-alpha experiment gives the fused layer's values and cotangents, and the training
   # path's core is put back after it.
@@ -336,8 +345,9 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   from mhsa_clppo.training import networks
   assert networks.fused_attention.__name__ == "fused_attention"
   assert mhsa_layer.main(["--batch", "0"]) == 2
-  assert mhsa_layer.parse_config("64x2") == (64, 2)
-  for bad in ("24x1", "32", "axb"):
+  assert mhsa_layer.parse_config("64x2") == (64, 2, 32)
+  assert mhsa_layer.parse_config("64x2x4") == (64, 2, 4)
+  for bad in ("24x1", "32", "axb", "32x1x6", "32x1x4x2"):
     with pytest.raises(argparse.ArgumentTypeError):
       mhsa_layer.parse_config(bad)
 
@@ -345,16 +355,17 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
 def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
   prof = _load("profile_sgd")
   from mhsa_clppo.training import pallas_attention
-  for name in ("BLOCK", "NUM_WARPS"):   # --pallas-config sets them; put them back afterwards
+  for name in ("BLOCK", "NUM_WARPS", "ROWS"):   # --pallas-config sets them; put them back after
     monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
   assert prof._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
   assert prof.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
-                    "--calls", "1", "--pallas", "--pallas-config", "16x1", "--out", str(out)]) == 0
+                    "--calls", "1", "--pallas", "--pallas-config", "16x1x8", "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
   assert [(r["algo"], r["mhsa_pallas"]) for r in rows] == [
       ("mhsa-cl-ppo", False), ("mhsa-cl-ppo", True), ("ppo", False)]
-  assert (rows[1]["block"], rows[1]["num_warps"]) == (16, 1) and "block" not in rows[0]
+  assert (rows[1]["block"], rows[1]["num_warps"], rows[1]["rows"]) == (16, 1, 8)
+  assert "block" not in rows[0]
   for r in rows:
     assert r["sgd_steps"] == 8 * sps.num_minibatches(8) and r["wall_ms"] > 0
     assert r["kernels_per_step"] > 0 and 0 < r["busy_ms_per_step"] <= 1.01 * r["wall_ms_per_step"]

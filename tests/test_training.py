@@ -236,16 +236,17 @@ def test_mhsa_fused_vjp_keeps_no_attention_sized_tensor():
   assert not ppo.make_agent(toy_cfg(mhsa_fused_grad=False)).actor.mhsa_fused_grad
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _mhsa_grads_pallas(block, params, s):
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _mhsa_grads_pallas(block, rows, params, s):
   """_mhsa_grads with the layer's core from the Pallas kernels (their interpreter on a CPU)."""
-  pallas_attention.BLOCK = block   # read when traced: the jit's static block keys the cache
+  # Read when traced: the jit's static (block, rows) key the cache.
+  pallas_attention.BLOCK, pallas_attention.ROWS = block, rows
   layer = networks.MHSA(num_heads=3, head_dim=16, pallas=True)
   w = jnp.cos(jnp.arange(s.shape[-1], dtype=s.dtype))
   return jax.grad(lambda p, x: jnp.sum(jnp.sin(layer.apply(p, x)) * w), argnums=(0, 1))(params, s)
 
 
-def test_mhsa_pallas_kernels_equal_the_fused_layer():
+def test_mhsa_pallas_kernels_equal_the_fused_layer(monkeypatch):
   # 37 samples: not a multiple of either block, so the padded samples (and the 5 padded tokens)
   # must drop out of the values and of every gradient.
   params, s = _random_mhsa(b=37)
@@ -255,16 +256,25 @@ def test_mhsa_pallas_kernels_equal_the_fused_layer():
                              rtol=1e-5, atol=1e-5)
   want = _mhsa_grads(True, params, s)
   try:
-    for block in (16, 32):
-      got = _mhsa_grads_pallas(block, params, st)
+    # rows 32: one program per head loops over all 27 query rows; 8 and 4: the rows split over
+    # 4 and 7 programs (the last chunk padded), whose partial sums must add up.
+    for block, rows in ((16, 32), (32, 32), (32, 8), (16, 4)):
+      got = _mhsa_grads_pallas(block, rows, params, st)
       _assert_trees_close((got[0], got[1][0]), want, rtol=1e-5, scale_atol=1e-5)
   finally:
-    pallas_attention.BLOCK = 32
+    pallas_attention.BLOCK, pallas_attention.ROWS = 32, 32
   with pytest.raises(ValueError, match="power of two"):
     pallas_attention.pallas_attention(s, *[jnp.zeros((3, 27, 27))] * 4, *[jnp.zeros((3, 27))] * 2,
                                       block=24)
-  assert not ppo.default_config().mhsa_pallas
-  assert ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
+  with pytest.raises(ValueError, match="rows must be a power of two"):
+    pallas_attention.pallas_attention(s, *[jnp.zeros((3, 27, 27))] * 4, *[jnp.zeros((3, 27))] * 2,
+                                      rows=6)
+  # On by default, but only where the kernels compile (one GPU): this CPU runs the XLA layer.
+  assert ppo.default_config().mhsa_pallas and jax.default_backend() == "cpu"
+  assert not ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  assert ppo.uses_pallas(toy_cfg()) and not ppo.uses_pallas(toy_cfg(mhsa_pallas=False))
+  assert not ppo.uses_pallas(toy_cfg(), mesh=object())   # several devices: XLA's layer
 
 
 def test_mhsa_pallas_kernels_lower_for_triton():
@@ -274,13 +284,20 @@ def test_mhsa_pallas_kernels_lower_for_triton():
   k = jax.random.split(jax.random.PRNGKey(0), 2)
   s, p = jax.random.normal(k[0], (100, 27)), jax.random.normal(k[1], (3, 27, 27))
   args = (s, p, p, p, p, p[:, 0], p[:, 1])
-  grad = jax.grad(lambda *a: jnp.sum(pallas_attention.pallas_attention(*a) ** 2), argnums=(0, 1, 5))
   real = pallas_attention._interpret
   pallas_attention._interpret = lambda: False   # what a GPU backend would choose
   try:
-    for fn, kernels in ((pallas_attention.pallas_attention, 1), (grad, 2)):
-      text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-      assert text.count("__gpu$xla.gpu.triton") == kernels
+    for rows in (32, 4):
+      core = functools.partial(pallas_attention.pallas_attention, rows=rows)
+      grad = jax.grad(lambda *a: jnp.sum(core(*a) ** 2), argnums=(0, 1, 5))
+      for fn, kernels in ((core, 1), (grad, 2)):
+        text = jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+        assert text.count("__gpu$xla.gpu.triton") == kernels
+    # Seeds vmapped in one process (train.py --num-seeds): the kernels take the seed axis as a
+    # grid axis instead of falling back to something else.
+    seeds = jax.tree.map(lambda x: jnp.stack([x, x]), args)
+    text = jax.jit(jax.vmap(grad)).trace(*seeds).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("__gpu$xla.gpu.triton") == 2
   finally:
     pallas_attention._interpret = real
 

@@ -8,15 +8,24 @@ for s [B, n] and P1..P4 [h, n, n], a, b [h, n] (parameter-only products, made ou
 Why a kernel: session 13's profile of the SGD phase on an H200 found it device-bound (93% busy)
 at 0.525 ms of kernels per SGD step against PPO's 0.170 ms, and issue 13's 0.7x target needs that
 phase ~1.6x faster. Under XLA the [h, n, n, B] work of the backward pass is spread over several
-fusions that each recompute or reread it. Here one program owns BLOCK samples of one head, keeps
-every [n, BLOCK] row in registers and loops over the 27 query rows, so each number of the
-[h, n, n, B] tensor is made once per pass and never touches memory. The batch is the minor axis
-(one lane per sample, as in `networks._fused_fwd`); the 27 tokens are padded to 32 because
-Triton's tensors have power-of-two sizes, the padded keys given logit -1e30 so their weight is 0.
+fusions that each recompute or reread it. Here one program owns BLOCK samples of one head and
+ROWS of its 27 query rows, keeps every [n, BLOCK] row in registers and loops over its query rows,
+so each number of the [h, n, n, B] tensor is made once per pass and never touches memory. The
+batch is the minor axis (one lane per sample, as in `networks._fused_fwd`); the 27 tokens are
+padded to 32 because Triton's tensors have power-of-two sizes, the padded keys given logit -1e30
+so their weight is 0.
+
+The grid is (B / BLOCK, h, ceil(27 / ROWS)). With every row in one program (ROWS 32, sessions
+14-37) there were too few warps to hide latency and the kernels lost to XLA; split over 7 row
+chunks with 2 warps per 32 samples (32x2x4, the default) the SGD phase of an update at 4,096 envs
+took 48.9 ms against XLA's 76.6 ms in the same profile (an H100, session 40), and MHSA-CL-PPO
+training on MuJoCo Warp ran at 0.70x the env-only rate (0.62x with XLA's layer). It is the
+trainer's default on one GPU (`ppo.uses_pallas`).
 
 Lowered with Pallas's Triton backend on a GPU; elsewhere run by Pallas's interpreter (correct
 but slow: for the tests). The batch's sums for the parameter cotangents are written per
-(block, head) and summed by XLA afterwards ([B / BLOCK, h, 4, 32, 32], small).
+(block, head, row chunk) and summed by XLA afterwards ([B / BLOCK, h, 4, 32, 32], small), as are
+the per-chunk parts of ds through the keys ([h * chunks, 32, B]).
 """
 
 from __future__ import annotations
@@ -30,8 +39,19 @@ from jax.experimental import pallas as pl
 
 N = 32          # tokens padded to a power of two
 NEG = -1e30     # logit of a padded key: exp(NEG - max) == 0 in float32
-BLOCK = 32      # samples per program; benchmarks/mhsa_layer.py --pallas-configs sweeps it
-NUM_WARPS = 1
+# Samples per program and Triton warps per program (a power of two each); benchmarks/
+# mhsa_layer.py --pallas-configs and profile_sgd.py --pallas-config sweep them with ROWS. In the
+# scanned SGD phase on an H100 (session 40, ms per phase): 32x2x4 48.9, 32x1x2 51.9, 64x2x4 51.9,
+# 32x1x4 54.4, 128x4x4 54.3, 16x1x4 54.8, 32x1x8 62.2; XLA's layer 76.6-78.1.
+BLOCK = 32
+NUM_WARPS = 2
+# Query rows per program (a power of two). 32: one program loops over all 27 rows of a head, so
+# the grid has only B / BLOCK x h programs (768 warps at B = 8,192: ~6 per H100 SM, too few to
+# hide latency; that kernel lost to XLA's fusions). 4 splits a head's rows over 7 programs (the
+# backward pass then writes the key-side part of ds once per chunk and XLA sums those partials):
+# inside the scanned SGD phase on an H100 the core then took 11 ms of a 49 ms phase (32x2x4)
+# against ~41 ms of XLA's fusions in a 77 ms one (benchmarks/results/gpu_h100_profile_sgd_rows.json).
+ROWS = 4
 
 
 def _params(interpret: bool, num_warps: int):
@@ -45,49 +65,59 @@ def _interpret() -> bool:
   return jax.default_backend() != "gpu"
 
 
-def _logit_row(S, si, p_ref, i):
-  """Logits of query row i for every key: [N, BLOCK] (keys along the rows, samples along lanes)."""
-  col = lambda k: p_ref[k, i, :][:, None]
+def _row_count(n: int, rows: int) -> Tuple[int, int]:
+  """(chunks, rows looped per program): one chunk loops over the n real rows only; several
+  cover ceil(n / rows) * rows rows, the padded ones with s = 0 and g = 0 (no contribution)."""
+  chunks = -(-n // rows)
+  return chunks, (n if chunks == 1 else rows)
+
+
+def _logit_row(S, si, p_ref, k):
+  """Logits of query row k of the block for every key: [N, BLOCK] (keys along the rows, samples
+  along lanes)."""
+  col = lambda x: p_ref[x, k, :][:, None]
   return si[None, :] * (S * col(0) + col(1)) + (S * col(2) + col(3))
 
 
-def _fwd_kernel(n, st_ref, p_ref, v_ref, z_ref, *lse_ref):
-  """One (block, head): z[i] = sum_j alpha[i, j] vals_j for the n query rows; lse[i] if asked."""
+def _fwd_kernel(rows, st_ref, q_ref, p_ref, v_ref, z_ref, *lse_ref):
+  """One (block, head, row chunk): z[k] = sum_j alpha[k, j] vals_j for its query rows; lse[k]
+  if asked."""
   S = st_ref[...]                                                  # [N, BLOCK]
   vals = S * v_ref[0, :][:, None] + v_ref[1, :][:, None]           # [N, BLOCK]
-  for i in range(n):
-    logit = _logit_row(S, st_ref[i, :], p_ref, i)
+  for k in range(rows):
+    logit = _logit_row(S, q_ref[k, :], p_ref, k)
     m = jnp.max(logit, axis=0)                                     # [BLOCK]
     e = jnp.exp(logit - m[None, :])
     l = jnp.sum(e, axis=0)
-    z_ref[i, :] = jnp.sum(e * vals, axis=0) / l
+    z_ref[k, :] = jnp.sum(e * vals, axis=0) / l
     if lse_ref:
-      lse_ref[0][i, :] = m + jnp.log(l)
+      lse_ref[0][k, :] = m + jnp.log(l)
 
 
-def _bwd_kernel(n, st_ref, gt_ref, lse_ref, z_ref, p_ref, v_ref, ds_ref, dp_ref, dv_ref):
-  """One (block, head): this head's part of ds [N, BLOCK] and the block's sums dP [4, N, N],
-  dV [2, N] (the formulas of `networks._fused_bwd`, one query row at a time)."""
+def _bwd_kernel(rows, st_ref, q_ref, gt_ref, lse_ref, z_ref, p_ref, v_ref,
+                dsk_ref, dsq_ref, dp_ref, dv_ref):
+  """One (block, head, row chunk): ds through the keys [N, BLOCK] and through its query rows
+  [rows, BLOCK], and the block's sums dP [4, rows, N], dV [2, N] (the formulas of
+  `networks._fused_bwd`, one query row at a time)."""
   S = st_ref[...]
   vals = S * v_ref[0, :][:, None] + v_ref[1, :][:, None]
-  rows = jax.lax.broadcasted_iota(jnp.int32, S.shape, 0)
   dvals = jnp.zeros_like(S)        # sum_i ga            [N(j), BLOCK]
-  ds = jnp.zeros_like(S)           # ds through s_i and s_j
-  for i in range(n):
-    si = st_ref[i, :]
-    alpha = jnp.exp(_logit_row(S, si, p_ref, i) - lse_ref[i, :][None, :])
-    ga = alpha * gt_ref[i, :][None, :]
+  dsk = jnp.zeros_like(S)          # ds through s_j
+  for k in range(rows):
+    si = q_ref[k, :]
+    alpha = jnp.exp(_logit_row(S, si, p_ref, k) - lse_ref[k, :][None, :])
+    ga = alpha * gt_ref[k, :][None, :]
     dvals = dvals + ga
-    dl = ga * (vals - z_ref[i, :][None, :])                        # d loss / d logit[i, j]
-    col = lambda k: p_ref[k, i, :][:, None]
-    dsi = jnp.sum(dl * (S * col(0) + col(1)), axis=0)              # by s_i   [BLOCK]
-    ds = ds + dl * (si[None, :] * col(0) + col(2)) + jnp.where(rows == i, dsi[None, :], 0.0)
+    dl = ga * (vals - z_ref[k, :][None, :])                        # d loss / d logit[i, j]
+    col = lambda x: p_ref[x, k, :][:, None]
+    dsq_ref[k, :] = jnp.sum(dl * (S * col(0) + col(1)), axis=0)    # by s_i   [BLOCK]
+    dsk = dsk + dl * (si[None, :] * col(0) + col(2))
     dls = dl * si[None, :]
-    dp_ref[0, i, :] = jnp.sum(dls * S, axis=1)                     # [N(j)]
-    dp_ref[1, i, :] = jnp.sum(dls, axis=1)
-    dp_ref[2, i, :] = jnp.sum(dl * S, axis=1)
-    dp_ref[3, i, :] = jnp.sum(dl, axis=1)
-  ds_ref[...] = ds + dvals * v_ref[0, :][:, None]
+    dp_ref[0, k, :] = jnp.sum(dls * S, axis=1)                     # [N(j)]
+    dp_ref[1, k, :] = jnp.sum(dls, axis=1)
+    dp_ref[2, k, :] = jnp.sum(dl * S, axis=1)
+    dp_ref[3, k, :] = jnp.sum(dl, axis=1)
+  dsk_ref[...] = dsk + dvals * v_ref[0, :][:, None]
   dv_ref[0, :] = jnp.sum(dvals * S, axis=1)
   dv_ref[1, :] = jnp.sum(dvals, axis=1)
 
@@ -105,70 +135,85 @@ def _pad(s, p1, p2, p3, p4, a_v, b_v, block):
   return st, P, V
 
 
-def _specs(block):
-  data = pl.BlockSpec((N, block), lambda b, h: (0, b))
-  per_head = pl.BlockSpec((None, N, block), lambda b, h: (h, 0, b))
-  return (data, per_head, pl.BlockSpec((None, 4, N, N), lambda b, h: (h, 0, 0, 0)),
-          pl.BlockSpec((None, 2, N), lambda b, h: (h, 0, 0)))
+def _specs(block, rows):
+  """BlockSpecs over the grid (sample block b, head h, row chunk c)."""
+  keys = pl.BlockSpec((N, block), lambda b, h, c: (0, b))
+  query = pl.BlockSpec((rows, block), lambda b, h, c: (c, b))
+  head_rows = pl.BlockSpec((None, rows, block), lambda b, h, c: (h, c, b))
+  p_spec = pl.BlockSpec((None, 4, rows, N), lambda b, h, c: (h, 0, c, 0))
+  v_spec = pl.BlockSpec((None, 2, N), lambda b, h, c: (h, 0, 0))
+  return keys, query, head_rows, p_spec, v_spec
 
 
-def _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, residuals):
+def _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, rows, residuals):
   """-> y [B, n] and, if residuals, (st, P, V, z, lse) for the backward pass."""
   b, n = s.shape
   h = p1.shape[0]
+  chunks, looped = _row_count(n, rows)
   st, P, V = _pad(s, p1, p2, p3, p4, a_v, b_v, block)
   bp = st.shape[1]
-  data, per_head, p_spec, v_spec = _specs(block)
-  head_rows = jax.ShapeDtypeStruct((h, N, bp), s.dtype)
+  keys, query, head_rows, p_spec, v_spec = _specs(block, rows)
+  per_row = jax.ShapeDtypeStruct((h, N, bp), s.dtype)
   out = pl.pallas_call(
-      functools.partial(_fwd_kernel, n), grid=(bp // block, h),
-      in_specs=[data, p_spec, v_spec], out_specs=[per_head] * (2 if residuals else 1),
-      out_shape=[head_rows] * (2 if residuals else 1), name="mhsa_core_fwd",
-      **_params(_interpret(), num_warps))(st, P, V)
+      functools.partial(_fwd_kernel, looped), grid=(bp // block, h, chunks),
+      in_specs=[keys, query, p_spec, v_spec], out_specs=[head_rows] * (2 if residuals else 1),
+      out_shape=[per_row] * (2 if residuals else 1), name="mhsa_core_fwd",
+      **_params(_interpret(), num_warps))(st, st, P, V)
   z = out[0]
   y = jnp.sum(z[:, :n, :b], axis=0).T
   return y, ((st, P, V, z, out[1]) if residuals else None)
 
 
 def pallas_attention(s, p1, p2, p3, p4, a_v, b_v, block: int | None = None,
-                     num_warps: int | None = None) -> jax.Array:
+                     num_warps: int | None = None, rows: int | None = None) -> jax.Array:
   """`networks.fused_attention`'s y [B, n] from Pallas kernels; s [B, n], p* [h, n, n], a_v,
   b_v [h, n]. block: samples per program, a power of two (default the module's BLOCK, read at
-  trace time so a benchmark can sweep it); num_warps: Triton warps per program (NUM_WARPS)."""
+  trace time so a benchmark can sweep it); num_warps: Triton warps per program (NUM_WARPS);
+  rows: query rows per program, a power of two (ROWS)."""
   block = BLOCK if block is None else int(block)
-  if block <= 0 or block & (block - 1):
-    raise ValueError(f"block must be a power of two, got {block}")
-  return _core(s, p1, p2, p3, p4, a_v, b_v, block, NUM_WARPS if num_warps is None else int(num_warps))
+  rows = ROWS if rows is None else int(rows)
+  for name, v in (("block", block), ("rows", rows)):
+    if v <= 0 or v & (v - 1):
+      raise ValueError(f"{name} must be a power of two, got {v}")
+  return _core(s, p1, p2, p3, p4, a_v, b_v, block,
+               NUM_WARPS if num_warps is None else int(num_warps), min(rows, N))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
-def _core(s, p1, p2, p3, p4, a_v, b_v, block, num_warps):
-  return _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, residuals=False)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9))
+def _core(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, rows):
+  return _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, rows, residuals=False)[0]
 
 
-def _vjp_fwd(s, p1, p2, p3, p4, a_v, b_v, block, num_warps):
-  return _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, residuals=True)
+def _vjp_fwd(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, rows):
+  return _forward(s, p1, p2, p3, p4, a_v, b_v, block, num_warps, rows, residuals=True)
 
 
-def _vjp_bwd(block, num_warps, res, g) -> Tuple[jax.Array, ...]:
+def _vjp_bwd(block, num_warps, rows, res, g) -> Tuple[jax.Array, ...]:
   st, P, V, z, lse = res
   b, n = g.shape
   h, bp = z.shape[0], st.shape[1]
   nb = bp // block
+  chunks, looped = _row_count(n, rows)
   gt = jnp.pad(g.T, ((0, N - n), (0, bp - b)))
-  data, per_head, p_spec, v_spec = _specs(block)
-  ds, dp, dv = pl.pallas_call(
-      functools.partial(_bwd_kernel, n), grid=(nb, h),
-      in_specs=[data, data, per_head, per_head, p_spec, v_spec],
-      out_specs=[per_head, pl.BlockSpec((None, None, 4, N, N), lambda b_, h_: (b_, h_, 0, 0, 0)),
-                 pl.BlockSpec((None, None, 2, N), lambda b_, h_: (b_, h_, 0, 0))],
-      out_shape=[jax.ShapeDtypeStruct((h, N, bp), g.dtype),
+  keys, query, head_rows, p_spec, v_spec = _specs(block, rows)
+  part = lambda *tail: pl.BlockSpec((None, None) + tail, lambda b_, h_, c_: (b_, h_ * chunks + c_)
+                                    + (0,) * len(tail))
+  dsk, dsq, dp, dv = pl.pallas_call(
+      functools.partial(_bwd_kernel, looped), grid=(nb, h, chunks),
+      in_specs=[keys, query, query, head_rows, head_rows, p_spec, v_spec],
+      out_specs=[pl.BlockSpec((None, N, block), lambda b_, h_, c_: (h_ * chunks + c_, 0, b_)),
+                 head_rows,
+                 pl.BlockSpec((None, None, 4, rows, N), lambda b_, h_, c_: (b_, h_, 0, c_, 0)),
+                 part(2, N)],
+      out_shape=[jax.ShapeDtypeStruct((h * chunks, N, bp), g.dtype),
+                 jax.ShapeDtypeStruct((h, N, bp), g.dtype),
                  jax.ShapeDtypeStruct((nb, h, 4, N, N), g.dtype),
-                 jax.ShapeDtypeStruct((nb, h, 2, N), g.dtype)],
-      name="mhsa_core_bwd", **_params(_interpret(), num_warps))(st, gt, lse, z, P, V)
-  ds = jnp.sum(ds, axis=0)[:n, :b].T
+                 jax.ShapeDtypeStruct((nb, h * chunks, 2, N), g.dtype)],
+      name="mhsa_core_bwd", **_params(_interpret(), num_warps))(st, st, gt, lse, z, P, V)
+  # Rows past n of dsq and dp may be unwritten (the last chunk's padding): sliced off first.
+  ds = (jnp.sum(dsk[:, :n, :b], axis=0) + jnp.sum(dsq[:, :n, :b], axis=0)).T
   dp = jnp.sum(dp[:, :, :, :n, :n], axis=0)                        # [h, 4, n, n]
-  dv = jnp.sum(dv[:, :, :, :n], axis=0)                            # [h, 2, n]
+  dv = jnp.sum(dv[:, :, :, :n], axis=0).reshape(h, chunks, 2, n).sum(axis=1)   # [h, 2, n]
   return (ds, dp[:, 0], dp[:, 1], dp[:, 2], dp[:, 3], dv[:, 0], dv[:, 1])
 
 

@@ -71,10 +71,11 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # False = plain autodiff (the reference; benchmarks/steps_per_second.py --sgd-autodiff).
   c.mhsa_fused_grad = True
   # The same layer's per-sample core as two Pallas kernels (training/pallas_attention.py: one
-  # pass forward, one backward, Triton on a GPU, Pallas's slow interpreter elsewhere). Off: on
-  # an H200 it made the SGD phase 1.24x slower than XLA's fusions
-  # (benchmarks/results/gpu_h200_profile_sgd_pallas.json).
-  c.mhsa_pallas = False
+  # pass forward, one backward, same values) where they compile: training on one GPU
+  # (`uses_pallas`); on a CPU or over several devices the XLA layer runs whatever this says. On
+  # an H100 with MuJoCo Warp it made MHSA-CL-PPO training 1.14x faster (SGD phase 74 -> 46 ms an
+  # update at 4,096 envs; benchmarks/results/gpu_h100_warp_pallas.json, session 40).
+  c.mhsa_pallas = True
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
   c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
@@ -153,6 +154,13 @@ class Agent:
     return float(self.env.final_target)
 
 
+def uses_pallas(cfg: ml_collections.ConfigDict, mesh: Any = None) -> bool:
+  """Whether the actor's MHSA core runs as Pallas kernels: asked for (`mhsa_pallas`) and on one
+  GPU. Elsewhere the XLA layer, for the same values: on a CPU Pallas would run its interpreter
+  (correct, far slower), and XLA cannot split a Pallas call over the devices of a mesh."""
+  return bool(cfg.get("mhsa_pallas", False)) and mesh is None and jax.default_backend() == "gpu"
+
+
 def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> Agent:
   """Builds the env (from the registry unless given), networks and optimisers."""
   validate(cfg)
@@ -162,7 +170,7 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std,
                          max_std=float(cfg.get("max_std", 0.0)),
                          mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)),
-                         mhsa_pallas=bool(cfg.get("mhsa_pallas", False)))
+                         mhsa_pallas=uses_pallas(cfg, mesh))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
