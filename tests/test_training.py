@@ -307,7 +307,9 @@ def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
   # (its interpreter is slow on a CPU, and ONNX export cannot trace a pallas_call).
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
   cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1, checkpoint_every=1)
-  state = run.train(cfg, tmp_path, log=lambda _: None, plot=False)["final_state"]
+  lines = []
+  state = run.train(cfg, tmp_path, log=lines.append, plot=False)["final_state"]
+  assert cfg.mhsa_pallas and "MHSA core: XLA" in lines[0]   # asked for, but this is a CPU
   meta = next((tmp_path / "checkpoints").glob("[0-9]*")) / "config" / "metadata"
   meta.write_text(json.dumps(dict(json.loads(meta.read_text()), mhsa_pallas=True)))
   loaded = loading.load(tmp_path)

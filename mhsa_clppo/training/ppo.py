@@ -74,7 +74,7 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # pass forward, one backward, same values) where they compile: training on one GPU
   # (`uses_pallas`); on a CPU or over several devices the XLA layer runs whatever this says. On
   # an H100 with MuJoCo Warp it made MHSA-CL-PPO training 1.14x faster (SGD phase 74 -> 46 ms an
-  # update at 4,096 envs; benchmarks/results/gpu_h100_warp_pallas.json, session 40).
+  # update at 4,096 envs; benchmarks/results/gpu_h100_warp_{xla_s40,pallas}.json, session 40).
   c.mhsa_pallas = True
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()

@@ -252,7 +252,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   per_call = int(cfg.updates_per_call)
   total_updates = per_call * math.ceil(cfg.total_steps / agent.steps_per_update / per_call)
   update0 = int(jnp.ravel(state.update)[0])
-  log(f"{cfg.algo} on {cfg.env_name} (physics: {getattr(agent.env, 'impl', 'n/a')}): "
+  actor = getattr(agent, "actor", None)   # which MHSA core trains (ppo.uses_pallas decided)
+  core = (f", MHSA core: {'Pallas kernels' if actor.mhsa_pallas else 'XLA'}"
+          if getattr(actor, "use_mhsa", False) else "")
+  log(f"{cfg.algo} on {cfg.env_name} (physics: {getattr(agent.env, 'impl', 'n/a')}{core}): "
       f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
       f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
       f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
