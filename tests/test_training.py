@@ -255,14 +255,13 @@ def test_mhsa_pallas_kernels_equal_the_fused_layer(monkeypatch):
   np.testing.assert_allclose(jax.jit(layer.apply)(params, st)[0], _mhsa_apply(params, s)[0],
                              rtol=1e-5, atol=1e-5)
   want = _mhsa_grads(True, params, s)
-  try:
-    # rows 32: one program per head loops over all 27 query rows; 8 and 4: the rows split over
-    # 4 and 7 programs (the last chunk padded), whose partial sums must add up.
-    for block, rows in ((16, 32), (32, 32), (32, 8), (16, 4)):
-      got = _mhsa_grads_pallas(block, rows, params, st)
-      _assert_trees_close((got[0], got[1][0]), want, rtol=1e-5, scale_atol=1e-5)
-  finally:
-    pallas_attention.BLOCK, pallas_attention.ROWS = 32, 32
+  for name in ("BLOCK", "ROWS"):   # the helper sets them; the defaults come back afterwards
+    monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
+  # rows 32: one program per head loops over all 27 query rows; 8 and 4: the rows split over
+  # 4 and 7 programs (the last chunk padded), whose partial sums must add up.
+  for block, rows in ((16, 32), (32, 32), (32, 8), (16, 4)):
+    got = _mhsa_grads_pallas(block, rows, params, st)
+    _assert_trees_close((got[0], got[1][0]), want, rtol=1e-5, scale_atol=1e-5)
   with pytest.raises(ValueError, match="power of two"):
     pallas_attention.pallas_attention(s, *[jnp.zeros((3, 27, 27))] * 4, *[jnp.zeros((3, 27))] * 2,
                                       block=24)
