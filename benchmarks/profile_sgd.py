@@ -167,7 +167,7 @@ def main(argv=None) -> int:
                  help="also MHSA with its core as Pallas kernels (mhsa_pallas true)")
   p.add_argument("--pallas-config", type=mhsa_layer.parse_config, default=None,
                  metavar="BLOCKxWARPS[xROWS]", help="the kernels' samples per program x Triton "
-                 "warps [x query rows per program] (default: the module's, 32x1x32)")
+                 "warps [x query rows per program, default 32 = all] (default: the module's, 32x2x4)")
   p.add_argument("--out", default=None, help="JSON file for all rows")
   args = p.parse_args(argv)
   if args.calls < 1 or (args.num_envs is not None and args.num_envs < 1):

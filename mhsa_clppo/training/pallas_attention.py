@@ -48,9 +48,8 @@ NUM_WARPS = 2
 # Query rows per program (a power of two). 32: one program loops over all 27 rows of a head, so
 # the grid has only B / BLOCK x h programs (768 warps at B = 8,192: ~6 per H100 SM, too few to
 # hide latency; that kernel lost to XLA's fusions). 4 splits a head's rows over 7 programs (the
-# backward pass then writes the key-side part of ds once per chunk and XLA sums those partials):
-# inside the scanned SGD phase on an H100 the core then took 11 ms of a 49 ms phase (32x2x4)
-# against ~41 ms of XLA's fusions in a 77 ms one (benchmarks/results/gpu_h100_profile_sgd_rows.json).
+# backward pass then writes the key-side part of ds once per chunk and XLA sums those partials;
+# timings above and in benchmarks/results/gpu_h100_profile_sgd_rows.json).
 ROWS = 4
 
 
@@ -196,15 +195,13 @@ def _vjp_bwd(block, num_warps, rows, res, g) -> Tuple[jax.Array, ...]:
   chunks, looped = _row_count(n, rows)
   gt = jnp.pad(g.T, ((0, N - n), (0, bp - b)))
   keys, query, head_rows, p_spec, v_spec = _specs(block, rows)
-  part = lambda *tail: pl.BlockSpec((None, None) + tail, lambda b_, h_, c_: (b_, h_ * chunks + c_)
-                                    + (0,) * len(tail))
   dsk, dsq, dp, dv = pl.pallas_call(
       functools.partial(_bwd_kernel, looped), grid=(nb, h, chunks),
       in_specs=[keys, query, query, head_rows, head_rows, p_spec, v_spec],
       out_specs=[pl.BlockSpec((None, N, block), lambda b_, h_, c_: (h_ * chunks + c_, 0, b_)),
                  head_rows,
                  pl.BlockSpec((None, None, 4, rows, N), lambda b_, h_, c_: (b_, h_, 0, c_, 0)),
-                 part(2, N)],
+                 pl.BlockSpec((None, None, 2, N), lambda b_, h_, c_: (b_, h_ * chunks + c_, 0, 0))],
       out_shape=[jax.ShapeDtypeStruct((h * chunks, N, bp), g.dtype),
                  jax.ShapeDtypeStruct((h, N, bp), g.dtype),
                  jax.ShapeDtypeStruct((nb, h, 4, N, N), g.dtype),
