@@ -33,6 +33,16 @@ TIMEOUT, SUCCESS, DROPPED, UNSTABLE = 0, 1, 2, 3
 OUTCOME_NAMES = {TIMEOUT: "timeout", SUCCESS: "success", DROPPED: "dropped", UNSTABLE: "unstable"}
 RECORD_EPISODES = 4  # MJX: the first episodes of every chunk keep their qpos trajectory (--video)
 CHUNK_ROUNDS = 8     # MJX: one device call runs 8 x num_envs episodes (slots refill)
+# After a held success, the episode runs on this many control steps (1 s) twice from the state
+# it succeeded in: with the hand commanded to stay where it is (what a deployment does once the
+# task reports done) and with the policy acting on. Does the cube still lie E-up at rest?
+STAYS_STEPS = 50
+# The env state fields a success is continued from (the rest are recomputed by the step).
+SNAP_DATA = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "qfrc_actuator", "time")
+SNAP_INFO = ("ctrl_queue", "dr", "rng", "hold")
+# Per-episode arrays every runner returns.
+PER_EPISODE = ("idx", "ret", "length", "outcome", "final_align", "max_align", "paper", "stays",
+               "stays_policy")
 
 
 class RunnerError(Exception):
@@ -102,11 +112,13 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
     rec_a = jnp.zeros((L + 1, R)).at[0, local].set(s.metrics["delta_align"], mode="drop")
     zeros = jnp.zeros((B,))
     slot = dict(idx=idx, active=idx < end, len=jnp.zeros((B,), jnp.int32), ret=zeros,
-                max_align=s.metrics["delta_align"])
+                max_align=s.metrics["delta_align"], paper=jnp.zeros((B,), bool))
+    blank = lambda x: jnp.zeros((C,) + x.shape[1:], x.dtype)
     out = dict(outcome=jnp.full((C,), -1, jnp.int32), length=jnp.zeros((C,), jnp.int32),
                ret=jnp.zeros((C,)), final_align=jnp.zeros((C,)), max_align=jnp.zeros((C,)),
+               paper=jnp.zeros((C,), bool),
                rec_qpos=rec_q, rec_align=rec_a, attn_sum=jnp.zeros((heads, n_obs, n_obs)),
-               attn_n=jnp.zeros(()))
+               attn_n=jnp.zeros(()), snap=jax.tree.map(blank, _snapshot(s)))
 
     def body(carry):
       t, s, slot, nxt_idx, out = carry
@@ -123,6 +135,7 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
       slot["len"] = slot["len"] + active
       slot["ret"] = slot["ret"] + jnp.where(active, stepped.reward, 0.0)
       slot["max_align"] = jnp.where(active, jnp.maximum(slot["max_align"], align), slot["max_align"])
+      slot["paper"] = slot["paper"] | (active & (m["aligned"] > 0))
       local = slot["idx"] - e0
       rec = jnp.where(active & (local < R), local, R)          # R: out of range, dropped
       out["rec_qpos"] = out["rec_qpos"].at[slot["len"], rec].set(stepped.pipeline_state.qpos, mode="drop")
@@ -130,8 +143,12 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
       code = outcome_code(m[contract.SUCCESS], m["dropped"], m["unstable"])
       at = jnp.where(done, local, C)
       for k, v in (("outcome", code), ("length", slot["len"]), ("ret", slot["ret"]),
-                   ("final_align", align), ("max_align", slot["max_align"])):
+                   ("final_align", align), ("max_align", slot["max_align"]),
+                   ("paper", slot["paper"])):
         out[k] = out[k].at[at].set(v, mode="drop")
+      won = jnp.where(done & (code == SUCCESS), local, C)
+      out["snap"] = jax.tree.map(lambda buf, v: buf.at[won].set(v, mode="drop"), out["snap"],
+                                 _snapshot(stepped))
       # Refill: the slots whose episode ended take the next episode indices, in slot order.
       new_idx = nxt_idx + jnp.cumsum(done, dtype=jnp.int32) - 1
       take = done & (new_idx < end)
@@ -143,6 +160,7 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
       slot["len"] = jnp.where(take, 0, slot["len"])
       slot["ret"] = jnp.where(take, 0.0, slot["ret"])
       slot["max_align"] = jnp.where(take, new.metrics["delta_align"], slot["max_align"])
+      slot["paper"] = slot["paper"] & ~take
       local = jnp.where(take, new_idx - e0, R)
       out["rec_qpos"] = out["rec_qpos"].at[0, local].set(new.pipeline_state.qpos, mode="drop")
       out["rec_align"] = out["rec_align"].at[0, local].set(new.metrics["delta_align"], mode="drop")
@@ -159,8 +177,77 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
   return jax.jit(chunk_fn)
 
 
+def _snapshot(state) -> Dict[str, Any]:
+  """The batched fields [B, ...] of an env state that a continuation starts from."""
+  ps = state.pipeline_state
+  return dict(data={f: getattr(ps, f) for f in SNAP_DATA},
+              info={k: state.info[k] for k in SNAP_INFO}, obs=state.obs)
+
+
+def _mjx_stays_fn(loaded: Loaded, num_envs: int, deterministic: bool, steps: int):
+  """jit(fn(params, root, snap [B, ...], idx [B], t0 [B], use_policy [])) -> stays [B] bool.
+
+  Runs the episodes idx on from their snapshots for `steps` control steps, each with the hold
+  action of its success state (env.hold_action) or, with use_policy, the policy's actions
+  (keyed by episode and step t0 + k, as in the episode). stays: never dropped or blown up, and
+  env.flipped_at_rest at the end.
+  """
+  env = acting.wrap_env(loaded.env, loaded.episode_length, num_envs)
+  rules = loaded.env
+  target = jnp.full((num_envs,), rules.final_target, hand_cube.real_dtype())
+
+  def fn(params, root, snap, idx, t0, use_policy):
+    s = env.reset(episode_keys(root, idx)[0])
+    s = s.replace(pipeline_state=s.pipeline_state.replace(**snap["data"]), obs=snap["obs"],
+                  info={**s.info, **snap["info"], contract.TARGET: target})
+    hold = rules.hold_action(snap["data"]["qpos"][:, rules.qadr])
+    act_keys = episode_keys(root, idx)[1]
+
+    def body(k, carry):
+      s, bad = carry
+      a = jnp.where(use_policy, actions(loaded, deterministic, params, s.obs, act_keys, t0 + k), hold)
+      s = env.step(s, a)
+      s = s.replace(info={**s.info, contract.TARGET: target})
+      return s, bad | (s.metrics["dropped"] > 0) | (s.metrics["unstable"] > 0)
+
+    s, bad = jax.lax.fori_loop(0, steps, body, (s, jnp.zeros((num_envs,), bool)))
+    ps = s.pipeline_state
+    return ~bad & jax.vmap(rules.flipped_at_rest)(ps.qpos, ps.qvel)
+
+  return jax.jit(fn)
+
+
+def _run_stays_mjx(loaded: Loaded, snaps: Dict[str, Any], idx: np.ndarray, t0: np.ndarray,
+                   root: jax.Array, deterministic: bool, num_envs: int, steps: int):
+  """(stays, stays_policy) [K] bool for K successes' snapshots, num_envs at a time."""
+  key = ("stays", num_envs, deterministic, steps, jax.config.jax_default_matmul_precision)
+  if key not in loaded.cache:
+    loaded.cache[key] = _mjx_stays_fn(loaded, num_envs, deterministic, steps)
+  fn = loaded.cache[key]
+  K = len(idx)
+  res = {True: [], False: []}
+  for b0 in range(0, K, num_envs):
+    sl = slice(b0, min(b0 + num_envs, K))
+    pad = lambda x: np.concatenate([x[sl], np.repeat(x[sl][:1], num_envs - (sl.stop - sl.start), 0)])
+    snap = jax.tree.map(pad, snaps)
+    for use_policy in (False, True):
+      out = fn(loaded.params, root, snap, jnp.asarray(pad(idx)), jnp.asarray(pad(t0)),
+               jnp.asarray(use_policy))
+      res[use_policy].append(np.asarray(out)[:sl.stop - sl.start])
+  cat = lambda v: np.concatenate(v) if v else np.zeros(0, bool)
+  return cat(res[False]), cat(res[True])
+
+
+def _stays_columns(outcome: np.ndarray, won: np.ndarray, stays: np.ndarray, stays_policy: np.ndarray):
+  """Per-episode stays / stays_policy: 1 or 0 for a success that was continued, -1 otherwise."""
+  a, b = np.full(outcome.shape, -1, np.int32), np.full(outcome.shape, -1, np.int32)
+  a[won], b[won] = stays, stays_policy
+  return a, b
+
+
 def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
-             with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
+             with_attention: bool, log: Callable[[str], None],
+             stays_steps: int = STAYS_STEPS) -> Dict[str, Any]:
   key = (num_envs, deterministic, with_attention, jax.config.jax_default_matmul_precision)
   if key not in loaded.cache:
     loaded.cache[key] = [_mjx_chunk_fn(loaded, *key[:3]), None]
@@ -174,7 +261,8 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
   compile_s = time.time() - t0
   C = CHUNK_ROUNDS * num_envs
   chunks = math.ceil(n / C)
-  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
+  per = {k: [] for k in PER_EPISODE[:7]}
+  snaps = []
   records, attn_sum, attn_n, steps = [], None, 0.0, 0
   t0 = time.time()
   bar = progress_bar(n, log is not None and chunks > 1)
@@ -185,8 +273,10 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
     if np.any(o["outcome"][:m] < 0):
       raise RunnerError("internal: an episode of the chunk did not finish")
     per["idx"].append(e0 + np.arange(m))
-    for k in ("ret", "length", "outcome", "final_align", "max_align"):
+    for k in PER_EPISODE[1:7]:
       per[k].append(o[k][:m])
+    won = np.flatnonzero(o["outcome"][:m] == SUCCESS)
+    snaps.append(jax.tree.map(lambda x: x[won], o["snap"]))
     for j in range(min(o["rec_qpos"].shape[1], m)):
       length = int(o["length"][j])
       records.append(dict(index=e0 + j, qpos=o["rec_qpos"][:length + 1, j],
@@ -199,12 +289,47 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
     bar.update(m)
   bar.close()
   per_ep = {k: np.concatenate(v) for k, v in per.items()}
+  won = per_ep["outcome"] == SUCCESS
+  stays = stays_policy = np.zeros(0, bool)
+  if stays_steps > 0 and won.any():
+    snap = jax.tree.map(lambda *x: np.concatenate(x), *snaps)
+    stays, stays_policy = _run_stays_mjx(loaded, snap, per_ep["idx"][won].astype(np.int32),
+                                         per_ep["length"][won].astype(np.int32), root,
+                                         deterministic, num_envs, stays_steps)
+  if stays_steps > 0:
+    per_ep["stays"], per_ep["stays_policy"] = _stays_columns(per_ep["outcome"], won, stays, stays_policy)
   return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
               compile_s=compile_s, run_s=time.time() - t0, rounds=chunks, loop_steps=steps)
 
 
+def _run_stays_mujoco(loaded: Loaded, sim, act_fn, params, won, batch: int, steps: int):
+  """(stays, stays_policy) [K] bool for K <= batch plain-MuJoCo successes won = [(episode copy,
+  obs [27], action key, t0)], stepped in lockstep: one policy call per step on a batch padded
+  to `batch` rows (the shape the episode loop compiled)."""
+  env, K = loaded.env, len(won)
+  pad = lambda x: np.concatenate([x, np.repeat(x[:1], batch - K, 0)])
+  out = {}
+  for use_policy in (False, True):
+    eps = [w[0].copy() for w in won]
+    obs = np.stack([w[1] for w in won])
+    keys = jnp.asarray(pad(np.stack([np.asarray(w[2]) for w in won])))
+    t0 = pad(np.array([w[3] for w in won], np.int32))
+    hold = [env.hold_action(ep.data.qpos[env.qadr], xp=np) for ep in eps]
+    bad = np.zeros(K, bool)
+    for k in range(steps):
+      if use_policy:
+        act = np.asarray(act_fn(params, jnp.asarray(pad(obs), jnp.float32), keys, jnp.asarray(t0 + k)))
+      for i, ep in enumerate(eps):
+        obs[i], _, _, f = sim.step(ep, act[i] if use_policy else hold[i])
+        bad[i] |= bool(f["dropped"] or f["unstable"])
+    out[use_policy] = ~bad & np.array([bool(env.flipped_at_rest(ep.data.qpos, ep.data.qvel, xp=np))
+                                       for ep in eps], bool)
+  return out[False], out[True]
+
+
 def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
-               with_attention: bool, log: Callable[[str], None]) -> Dict[str, Any]:
+               with_attention: bool, log: Callable[[str], None],
+               stays_steps: int = STAYS_STEPS) -> Dict[str, Any]:
   from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
   if not isinstance(loaded.env, hand_cube.HandCubeFlip):
     raise RunnerError(f"--backend mujoco supports the hand-cube env only, not {loaded.config.env_name}")
@@ -220,7 +345,7 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
   fns = loaded.cache["mujoco"]
   root = jax.random.PRNGKey(seed)
   B = num_envs
-  per = {k: [] for k in ("idx", "ret", "length", "outcome", "final_align", "max_align")}
+  per = {k: [] for k in PER_EPISODE}
   records, attn_sum, attn_n = [], None, 0.0
   t0 = time.time()
   rounds = math.ceil(n / B)
@@ -241,6 +366,8 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
     outcome = np.full(B, -1, np.int32)
     final_align = np.asarray(obs[:, 0], np.float64).copy()
     max_align = final_align.copy()
+    paper = np.zeros(B, bool)
+    won = {}   # episode slot -> (episode copy, obs, action key, steps) at its success
     traj = [[eps[i].data.qpos.copy()] for i in range(B)]
     aligns = [[float(obs[i, 0])] for i in range(B)]
     for t in range(length):
@@ -254,7 +381,7 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
         attn_sum = s_t if attn_sum is None else attn_sum + s_t
         attn_n += w.sum()
       act = np.asarray(fns["act"][deterministic](loaded.params, obs_j, act_keys, jnp.int32(t)))
-      flags = {k: np.zeros(B) for k in ("align", "success", "dropped", "unstable")}
+      flags = {k: np.zeros(B) for k in ("align", "success", "aligned", "dropped", "unstable")}
       reward = np.zeros(B)
       for i in np.flatnonzero(active):
         obs[i], reward[i], _, f = sim.step(eps[i], act[i])
@@ -262,8 +389,11 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
           flags[k][i] = f[k]
         traj[i].append(eps[i].data.qpos.copy())
         aligns[i].append(f["align"])
+        if f["success"] and stays_steps > 0:
+          won[i] = (eps[i].copy(), obs[i].copy(), act_keys[i], t + 1)
       ret += np.where(active, reward, 0.0)
       steps += active
+      paper |= active & (flags["aligned"] > 0)
       terminated = (flags["success"] + flags["dropped"] + flags["unstable"]) > 0
       done = active & (terminated | (t + 1 >= length))
       code = outcome_code(flags["success"], flags["dropped"], flags["unstable"], xp=np)
@@ -271,6 +401,12 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
       final_align = np.where(done, flags["align"], final_align)
       max_align = np.where(active, np.maximum(max_align, flags["align"]), max_align)
       active = active & ~done
+    stays = {}
+    if won:
+      slots = sorted(won)
+      a, b = _run_stays_mujoco(loaded, sim, fns["act"][deterministic], loaded.params,
+                               [won[i] for i in slots], B, stays_steps)
+      stays = {i: (int(a[j]), int(b[j])) for j, i in enumerate(slots)}
     for i in np.flatnonzero(idx < n):
       per["idx"].append(idx[i])
       per["ret"].append(ret[i])
@@ -278,10 +414,15 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
       per["outcome"].append(outcome[i])
       per["final_align"].append(final_align[i])
       per["max_align"].append(max_align[i])
+      per["paper"].append(paper[i])
+      per["stays"].append(stays.get(i, (-1, -1))[0])
+      per["stays_policy"].append(stays.get(i, (-1, -1))[1])
       records.append(dict(index=int(idx[i]), qpos=np.array(traj[i]), align=np.array(aligns[i]),
                           length=int(steps[i]), outcome=int(outcome[i])))
     bar.update(int(np.sum(idx < n)))
   bar.close()
   per_ep = {k: np.asarray(v) for k, v in per.items()}
+  if stays_steps <= 0:
+    del per_ep["stays"], per_ep["stays_policy"]
   return dict(per_episode=per_ep, records=records, attn_sum=attn_sum, attn_n=attn_n,
               compile_s=0.0, run_s=time.time() - t0, rounds=rounds)

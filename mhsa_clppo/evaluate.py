@@ -10,7 +10,8 @@
 step folder. The agent is rebuilt from the checkpoint's saved config alone (the trainer's
 default_config(algo) updated with it), the policy restored, and it (the trainer module's
 `make_policy`) run on N fresh episodes of the env named in the config, always
-with the env's final success criterion (delta_align > 0.9 and not dropped). An episode ends on success,
+with the env's final success criterion (the held rule: delta_align > 0.9 with the cube at rest on
+the hand for hold_steps control steps; the table's first lines say it). An episode ends on success,
 drop, blow-up or the env's time limit (episode_length control steps). Episode i's start state and
 action noise depend only on (seed, i): the same seed gives the same numbers, --num-envs changes
 them at most through float rounding of batched maths, and the two backends start episode i from
@@ -120,11 +121,21 @@ def summarize(per_episode: Dict[str, np.ndarray]) -> Dict[str, Any]:
   k = int(succ.sum())
   lengths = np.asarray(per_episode["length"])
   rate = lambda code: float(np.mean(outcome == code)) if n else 0.0
+  paper = int(np.sum(per_episode["paper"]))
+  stays = {}
+  for key, col in (("stays_flipped_rate", "stays"), ("stays_flipped_rate_policy", "stays_policy")):
+    v = np.asarray(per_episode[col])[succ] if col in per_episode else np.zeros(0)
+    stays[key] = float(np.mean(v > 0)) if v.size else None
+    stays[key + "_ci95"] = wilson_interval(int(np.sum(v > 0)), int(v.size)) if v.size else None
   return {
       "episodes": n,
       "successes": k,
       "success_rate": k / n if n else 0.0,
       "success_ci95": wilson_interval(k, n),
+      # The paper's rule on the same episodes: delta_align crossed the final target, not dropped.
+      "paper_success_rate": paper / n if n else 0.0,
+      "paper_success_ci95": wilson_interval(paper, n),
+      **stays,
       "drop_rate": rate(DROPPED),
       "timeout_rate": rate(TIMEOUT),
       "unstable_rate": rate(UNSTABLE),
@@ -153,18 +164,36 @@ def format_table(res: Dict[str, Any]) -> str:
   lo, hi = res["success_ci95"]
   steps = ("n/a (no successes)" if res["avg_steps"] is None else
            f"avg {res['avg_steps']:.1f}   min {res['min_steps']}   max {res['max_steps']}")
+  stays = lambda k: ("n/a (no successes, or not run)" if res.get(k) is None else
+                     f"{pct(res[k])}   (95% CI {100 * res[k + '_ci95'][0]:.2f} - "
+                     f"{100 * res[k + '_ci95'][1]:.2f} % of the successes)")
+  # Results written before 0.2 counted the instantaneous rule and have none of its keys.
+  rule = res.get("success_rule", f"delta_align > {res['align_target']:g} at one control step and "
+                 "not dropped (the instantaneous rule of versions before 0.2)")
+  held = []
+  if "paper_success_rate" in res:
+    plo, phi = res["paper_success_ci95"]
+    held = [
+        f"  paper's rule        {pct(res['paper_success_rate'])}   (95% CI {100 * plo:.2f} - "
+        f"{100 * phi:.2f} %: delta_align > {res['align_target']:g} at one step, not dropped)",
+        f"  stays flipped       {stays('stays_flipped_rate')}",
+        f"    policy acting on  {stays('stays_flipped_rate_policy')}",
+        f"    (E-up at rest {res.get('stays_steps')} steps after the success, hand held still / "
+        "policy acting)"]
   trained = f"{res['env_steps_trained']:,}" if res.get("env_steps_trained") is not None else "?"
   lines = [
       f"{res['algo']} checkpoint {res['checkpoint']} (step {res['checkpoint_step']}, "
       f"{trained} env steps trained"
       + warm_start_chain(res.get("init_from")) + ")",
       f"env {res['env']}{''.join(' --env-set ' + kv for kv in res.get('env_set') or [])}: "
-      f"{res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, success = "
-      f"delta_align > {res['align_target']} and not dropped, time limit {res['episode_length']} steps",
+      f"{res['episodes']:,} episodes, {res['policy']} policy, seed {res['seed']}, time limit "
+      f"{res['episode_length']} steps",
+      f"success: {rule}",
       f"backend {res['backend']} on {res['device']}",
       "",
       f"  success rate        {pct(res['success_rate'])}   (95% CI {100 * lo:.2f} - {100 * hi:.2f} %, "
       f"{res['successes']:,}/{res['episodes']:,})",
+      *held,
       f"  drop rate           {pct(res['drop_rate'])}",
       f"  timeout rate        {pct(res['timeout_rate'])}",
       f"  unstable rate       {pct(res['unstable_rate'])}",
@@ -204,10 +233,15 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              deterministic: bool = True, num_envs: Optional[int] = None, backend: str = "mjx",
              video=None, video_episodes: int = 2, video_size=(480, 360), thumbnail=None,
              attention=None, matmul_precision: str = "highest", return_episodes: bool = False,
+             stays_steps: int = runners.STAYS_STEPS,
              log: Optional[Callable[[str], None]] = None) -> Dict[str, Any]:
   """Evaluates a checkpoint (a path, or a `Loaded` from `load` to reuse its compiled rollouts).
 
-  Returns a JSON-able dict: success_rate, success_ci95 (Wilson), drop/timeout/unstable rates,
+  Returns a JSON-able dict: success_rule (the env's, one line), hold_steps, success_rate (held
+  success) and success_ci95 (Wilson), paper_success_rate (delta_align crossing alone),
+  stays_flipped_rate (of the successes, the fraction E-up at rest after stays_steps more control
+  steps with the hand held where it was; stays_steps 0 skips it: None) and
+  stays_flipped_rate_policy (the same with the policy acting on), drop/timeout/unstable rates,
   avg/min steps of successful episodes, mean_return, episodes, algo, checkpoint step, env steps
   trained, backend, device, wall_s, ... With return_episodes, also "per_episode" lists
   (index, outcome, length, return, final_align) in episode order.
@@ -229,6 +263,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     raise ValueError(f"episodes must be positive, got {episodes}")
   if num_envs is not None and int(num_envs) <= 0:
     raise ValueError(f"num_envs must be positive, got {num_envs}")
+  if int(stays_steps) < 0:
+    raise ValueError(f"stays_steps must be >= 0, got {stays_steps}")
   if int(video_episodes) <= 0:
     raise ValueError(f"video_episodes must be positive, got {video_episodes}")
   video = _check_out_path(video, VIDEO_EXTS, "video")
@@ -244,7 +280,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   runner = runners.run_mjx if backend == "mjx" else runners.run_mujoco
   precision = None if matmul_precision == "default" else matmul_precision
   with jax.default_matmul_precision(precision):   # traced (and cached) per precision
-    out = runner(loaded, n, int(seed), bool(deterministic), B, attention is not None, log)
+    out = runner(loaded, n, int(seed), bool(deterministic), B, attention is not None, log,
+                 stays_steps=int(stays_steps))
   if len(out["per_episode"]["outcome"]) != n:
     raise EvaluationError(f"internal: counted {len(out['per_episode']['outcome'])} episodes, not {n}")
 
@@ -262,6 +299,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   res.update(algo=loaded.algo, checkpoint=str(loaded.step_dir), checkpoint_step=loaded.step,
              env_steps_trained=loaded.env_steps, env=str(loaded.config.env_name),
              episode_length=loaded.episode_length, align_target=loaded.env.final_target,
+             success_rule=loaded.env.success_rule, hold_steps=loaded.env.hold_steps,
+             stays_steps=int(stays_steps),
              start=start_region(loaded.env),
              seed=int(seed),
              policy="deterministic" if deterministic else "stochastic", backend=backend,
@@ -306,7 +345,10 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     pe = out["per_episode"]
     res["per_episode"] = dict(index=pe["idx"].tolist(), outcome=pe["outcome"].tolist(),
                               length=pe["length"].astype(int).tolist(), ret=pe["ret"].tolist(),
-                              final_align=pe["final_align"].tolist())
+                              final_align=pe["final_align"].tolist(),
+                              paper=pe["paper"].astype(int).tolist(),
+                              **{k: pe[k].astype(int).tolist() for k in ("stays", "stays_policy")
+                                 if k in pe})
   return res
 
 
@@ -317,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
                  help="episodes to run (default 10,000 with mjx, 200 with mujoco)")
   p.add_argument("--seed", type=int, default=0, help="evaluation seed (start states, action noise)")
   p.add_argument("--json", action="store_true", help="print the result as one JSON object, last line")
+  p.add_argument("--stays-steps", type=int, default=runners.STAYS_STEPS,
+                 help="control steps each success runs on to check it stays flipped (default "
+                      f"{runners.STAYS_STEPS} = 1 s; 0 skips the check)")
   p.add_argument("--stochastic", action="store_true",
                  help="sample actions from the Gaussian policy (default: its mean)")
   p.add_argument("--num-envs", type=int, default=None,
@@ -354,6 +399,8 @@ def main(argv=None) -> int:
     if args.matmul_precision not in MATMUL_PRECISIONS:
       raise ValueError(f"unknown --matmul-precision {args.matmul_precision!r}; choose from "
                        f"{', '.join(MATMUL_PRECISIONS)}")
+    if args.stays_steps < 0:
+      raise ValueError(f"--stays-steps must be >= 0, got {args.stays_steps}")
     for name in ("episodes", "num_envs", "video_episodes"):
       v = getattr(args, name)
       if v is not None and v <= 0:
@@ -372,7 +419,8 @@ def main(argv=None) -> int:
                    deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
                    video=args.video, video_episodes=args.video_episodes,
                    video_size=tuple(args.video_size), thumbnail=args.thumbnail,
-                   attention=args.attention, matmul_precision=args.matmul_precision, log=log)
+                   attention=args.attention, matmul_precision=args.matmul_precision,
+                   stays_steps=args.stays_steps, log=log)
   except (EvaluationError,) + ERRORS as e:
     print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
           file=sys.stderr)

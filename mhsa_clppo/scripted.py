@@ -71,7 +71,5 @@ def flip_action(t, env: hand_cube.HandCubeFlip, rate: Optional[float] = DEFAULT_
 
 def hold_action(q: jax.Array, env: hand_cube.HandCubeFlip) -> jax.Array:
   """Action [..., 12] that holds the 6 actuated joints at positions q [..., 6] (velocity 0):
-  the inverse of the env's position mapping."""
-  lo, hi = jnp.asarray(env.jnt_lo, jnp.float32), jnp.asarray(env.jnt_hi, jnp.float32)
-  a_pos = 2.0 * (q - lo) / (hi - lo) - 1.0
-  return jnp.concatenate([jnp.clip(a_pos, -1.0, 1.0), jnp.zeros_like(a_pos)], axis=-1)
+  the env's own rule (HandCubeFlip.hold_action)."""
+  return env.hold_action(jnp.asarray(q, jnp.float32))

@@ -8,6 +8,13 @@ the palm plane or delta_align changes by more than --max-turn; the script prints
 how many of those turned face E up (a success without acting), and the first few, e.g.
 
   python scripts/rest_check.py                                   # the benchmark, 200 starts
+  python scripts/rest_check.py --place-e-up --starts 200 --steps 100   # what a resting cube reads
+
+--place-e-up measures what the held-success rule's thresholds (docs/task.md, "Success") are set
+against: each cube is dropped face E up from 2.5 cm at a random place over the palm and fingers
+(x -0.02..0.06, y +-0.035 m, any heading), the hand held open for --steps control steps, and the
+cube's largest speed and spin over the last quarter are reported for the cubes that came to rest
+(spin < 0.1 rad/s) and for those still rolling.
   python scripts/rest_check.py --starts 100 --env-set "init.cube_y_slots=()" \\
       --env-set init.cube_xy_noise=0.007,0.015                   # y uniform over +-15 mm
 """
@@ -34,6 +41,8 @@ def main(argv=None) -> int:
   p.add_argument("--max-turn", type=float, default=0.03, help="change of delta_align")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--json", action="store_true", help="print the counts as one JSON line, last")
+  p.add_argument("--place-e-up", action="store_true",
+                 help="drop cubes face E up onto the open hand and report their resting speeds")
   args = p.parse_args(argv)
   if args.starts <= 0 or args.steps <= 0:
     print("error: --starts and --steps must be positive", file=sys.stderr)
@@ -50,6 +59,8 @@ def main(argv=None) -> int:
   sim = hand_cube_mujoco.HandCubeMujoco(env)
   rng = np.random.default_rng(args.seed)
   hold = np.r_[-np.ones(6), np.zeros(6)]
+  if args.place_e_up:
+    return _place_e_up(env, sim, rng, hold, args)
   moved, flipped, rows = 0, 0, []
   for _ in range(args.starts):
     ep, _ = sim.reset(rng)
@@ -74,6 +85,61 @@ def main(argv=None) -> int:
   if args.json:
     print(json.dumps({"env": args.env, "env_set": list(args.env_set or []), "starts": args.starts,
                       "moved": moved, "flipped": flipped, "steps": args.steps}))
+  return 0
+
+
+def _place_e_up(env, sim, rng, hold, args) -> int:
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  e_up = np.array([np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])   # -90 deg about y
+  lin, ang, z, dropped = [], [], [], 0
+  tail = max(1, args.steps // 4)
+  for _ in range(args.starts):
+    ep, _ = sim.reset(rng)
+    q, yaw = ep.data.qpos, rng.uniform(-np.pi, np.pi)
+    w, s = np.cos(yaw / 2), np.sin(yaw / 2)     # yaw about z, then E up: q_yaw * q_E
+    q[env.cube_qadr + 3:env.cube_qadr + 7] = [w * e_up[0], -s * e_up[2], w * e_up[2], s * e_up[0]]
+    q[env.cube_qadr:env.cube_qadr + 3] = env.palm_pos + [rng.uniform(-0.02, 0.06),
+                                                          rng.uniform(-0.035, 0.035), 0.025]
+    v, om = [], []
+    for _ in range(args.steps):
+      _, _, _, info = sim.step(ep, hold)
+      if info["dropped"]:
+        break
+      qv = ep.data.qvel
+      v.append(np.linalg.norm(qv[env.cube_dadr:env.cube_dadr + 3]))
+      om.append(np.linalg.norm(qv[env.cube_dadr + 3:env.cube_dadr + 6]))
+    if info["dropped"]:
+      dropped += 1
+      continue
+    lin.append(max(v[-tail:]))
+    ang.append(max(om[-tail:]))
+    z.append(1e3 * env.cube_pos_palm(ep.data.qpos)[2])
+  lin, ang, z = np.array(lin), np.array(ang), np.array(z)
+  rest = ang < 0.1
+  r = env.config.rest
+  over = int(np.sum(~rest & ((lin > r.max_lin_speed) | (ang > r.max_ang_speed))))
+  out = {"env": args.env, "starts": args.starts, "steps": args.steps, "dropped": dropped,
+         "at_rest": int(rest.sum()), "rolling": int((~rest).sum()), "rolling_over_threshold": over,
+         "rest_max_lin_speed": float(lin[rest].max()) if rest.any() else None,
+         "rest_max_ang_speed": float(ang[rest].max()) if rest.any() else None,
+         "rest_median_lin_speed": float(np.median(lin[rest])) if rest.any() else None,
+         "rest_median_ang_speed": float(np.median(ang[rest])) if rest.any() else None,
+         "rest_z_mm": [float(z[rest].min()), float(z[rest].max())] if rest.any() else None,
+         "rolling_max_lin_speed": float(lin[~rest].max()) if (~rest).any() else None,
+         "rolling_max_ang_speed": float(ang[~rest].max()) if (~rest).any() else None,
+         "thresholds": {"max_lin_speed": r.max_lin_speed, "max_ang_speed": r.max_ang_speed}}
+  print(f"{args.env}: {args.starts} cubes dropped E up onto the open hand, {args.steps} steps: "
+        f"{dropped} fell off, {out['at_rest']} came to rest, {out['rolling']} still rolling "
+        f"({over} of them over a threshold)")
+  if rest.any():
+    print(f"  at rest (last {tail} steps): speed <= {out['rest_max_lin_speed']:.1e} m/s, spin <= "
+          f"{out['rest_max_ang_speed']:.1e} rad/s, centre z {z[rest].min():.1f}..{z[rest].max():.1f} mm")
+  if (~rest).any():
+    print(f"  rolling: speed up to {out['rolling_max_lin_speed']:.3f} m/s, spin up to "
+          f"{out['rolling_max_ang_speed']:.2f} rad/s")
+  print(f"  held-success thresholds: speed < {r.max_lin_speed:g} m/s, spin < {r.max_ang_speed:g} rad/s")
+  if args.json:
+    print(json.dumps(out))
   return 0
 
 

@@ -177,7 +177,145 @@ def test_delta_align_in_env_at_reset_and_with_face_e_up(sim, state0, joint_range
   assert float(nxt.obs[0, 0]) > 0.99 and float(nxt.metrics["delta_align"][0]) > 0.99
   # The others settle onto fingers flexed up to 0.05 rad at reset: tilted by a degree or two.
   np.testing.assert_allclose(np.asarray(nxt.obs[1:, 0]), 0.5, atol=0.02)
-  assert float(nxt.metrics["success"][0]) == 1.0 and float(nxt.done[0]) == 1.0
+  # Past the criterion at this step (the paper's rule), but success must hold for hold_steps.
+  assert float(nxt.metrics["aligned"][0]) == 1.0 and not np.asarray(nxt.metrics["aligned"][1:]).any()
+  assert float(nxt.metrics["success"][0]) == 0.0 and float(nxt.done[0]) == 0.0
+
+
+# --- held success ---------------------------------------------------------------------------
+E_UP = jnp.array([np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])   # -90 deg about y
+
+
+def _with_qvel(state, env_idx, sl, values):
+  ps = state.pipeline_state
+  return state.replace(pipeline_state=ps.replace(qvel=ps.qvel.at[env_idx, sl].set(values)))
+
+
+@pytest.fixture(scope="module")
+def e_up_at_rest(sim, state0, joint_range):
+  """Env 0's cube turned E up where it lay and left to settle (15 steps, hand held): a cube lying
+  still E up, its hold counters set back to 0."""
+  state = _with_qpos(state0, 0, CUBE_QUAT, E_UP)
+  action = _hold(state0, joint_range)
+  for _ in range(15):
+    state = sim.step(state, action)
+  return state.replace(info={**state.info, "hold": jnp.zeros_like(state.info["hold"])})
+
+
+def test_cube_placed_e_up_at_rest_succeeds_after_exactly_hold_steps(sim, e_up_at_rest, state0,
+                                                                     joint_range):
+  n = sim.env.hold_steps
+  assert n == 10
+  state = e_up_at_rest
+  assert float(state.metrics["delta_align"][0]) > 0.99
+  action = _hold(state0, joint_range)
+  for t in range(1, n + 1):
+    state = sim.step(state, action)
+    assert int(state.info["hold"][0, 0]) == t
+    assert float(state.metrics["success"][0]) == float(t == n), t
+    assert float(state.done[0]) == float(t == n), t
+    assert float(state.metrics["reward/success"][0]) == 70.0 * (t == n)
+  assert float(state.metrics["final_success"][0]) == 1.0
+  assert not np.asarray(state.metrics["success"][1:]).any()   # A up all along
+
+
+def test_cube_thrown_through_e_up_is_no_success(sim, state0, joint_range):
+  # E up, 2 cm above the palm, spinning at 10 rad/s about x and rising at 0.3 m/s: the paper's
+  # rule counts it at the first step; in flight it is never at rest, so no held success.
+  state = _with_qpos(state0, 0, CUBE_QUAT, E_UP)
+  state = _with_qpos(state, 0, slice(-5, -4), jnp.array([0.03]))
+  state = _with_qvel(state, 0, slice(-6, None), jnp.array([0.0, 0.0, 0.3, 10.0, 0.0, 0.0]))
+  action = _hold(state0, joint_range)
+  aligned, success = [], []
+  for _ in range(15):
+    state = sim.step(state, action)
+    aligned.append(float(state.metrics["aligned"][0]))
+    success.append(float(state.metrics["success"][0]))
+  assert aligned[0] == 1.0
+  assert not any(success), (aligned, success)
+
+
+def test_drop_during_the_hold_window_fails(sim, e_up_at_rest, state0, joint_range):
+  state = e_up_at_rest
+  action = _hold(state0, joint_range)
+  for _ in range(5):
+    state = sim.step(state, action)
+  assert int(state.info["hold"][0, 0]) == 5 and float(state.done[0]) == 0.0
+  state = _with_qpos(state, 0, CUBE_POS, jnp.array([0.20, 0.0, 0.01]))   # off the hand, E up
+  state = sim.step(state, action)
+  assert float(state.done[0]) == 1.0 and float(state.metrics["dropped"][0]) == 1.0
+  assert float(state.metrics["success"][0]) == 0.0 and int(state.info["hold"][0, 0]) == 0
+
+
+def test_hold_counter_rules_on_hand_made_states():
+  """outcome's counters (numpy): up while E-up at rest on the hand, back to 0 on a spin above
+  rest.max_ang_speed, a speed above rest.max_lin_speed, a centre outside rest's region, or an
+  alignment below the target; the target and the final criterion count apart."""
+  env = _ENV
+  c = env.config.rest
+  qpos, qvel = np.array(env.qpos0), np.zeros(env.mj_model.nv)
+  qpos[env.cube_qadr:env.cube_qadr + 3] = env.palm_pos + np.array([0.0, 0.0, 0.01])
+  qpos[env.cube_qadr + 3:env.cube_qadr + 7] = np.asarray(E_UP)
+  hold = np.zeros(2, np.int32)
+  out = lambda qp, qv, h, target=0.7: env.outcome(qp, qv, target, np.bool_(False), h, xp=np)
+  for t in range(1, env.hold_steps + 1):
+    o = out(qpos, qvel, hold)
+    hold = o["hold"]
+    assert list(hold) == [t, t] and bool(o["success"]) == (t == env.hold_steps)
+  assert env.at_rest_on_hand(qpos, qvel, xp=np)
+  spin = qvel.copy()
+  spin[env.cube_dadr + 3] = 1.01 * c.max_ang_speed
+  fast = qvel.copy()
+  fast[env.cube_dadr + 2] = 1.01 * c.max_lin_speed
+  high = qpos.copy()
+  high[env.cube_qadr + 2] = env.palm_pos[2] + c.z[1] + 1e-3
+  for qp, qv in ((qpos, spin), (qpos, fast), (high, qvel)):
+    assert not env.at_rest_on_hand(qp, qv, xp=np)
+    assert list(out(qp, qv, hold)["hold"]) == [0, 0]
+  # Tilted to delta_align 0.85: above a 0.7 target, below the final 0.9.
+  tilt = qpos.copy()
+  ang = np.arccos(2 * 0.85 - 1)                       # angle between face E and +z
+  half = -(0.5 * np.pi - ang) / 2
+  tilt[env.cube_qadr + 3:env.cube_qadr + 7] = [np.cos(half), 0.0, np.sin(half), 0.0]
+  o = out(tilt, qvel, np.array([3, 3], np.int32))
+  assert float(o["align"]) == pytest.approx(0.85, abs=1e-6) and list(o["hold"]) == [4, 0]
+  # hold_steps 0: the paper's instantaneous rule, no rest needed.
+  paper = envs.load(ENV_NAME, config_overrides={"hold_steps": 0})
+  o = paper.outcome(qpos, spin, 0.9, np.bool_(False), np.zeros(2, np.int32), xp=np)
+  assert bool(o["success"]) and bool(o["final_success"])
+  assert "one control step" in paper.success_rule and "10 consecutive" in env.success_rule
+
+
+def test_same_rotation_either_quaternion_sign_gives_the_same_observation_and_action(sim, state0):
+  """q and -q are one orientation: the policy reads the same observation, hence acts the same."""
+  from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
+  for name in (ENV_NAME, "UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipWide"):
+    env = envs.load(name, config_overrides={"impl": "jax"})
+    u = np.random.default_rng(0).random((8, hand_cube.NUM_START_UNIFORMS))
+    obs = {}
+    for sign in (1.0, -1.0):
+      rows = []
+      for k in range(len(u)):
+        qpos, _ = env.start_state(u[k], xp=np)
+        qpos[env.cube_qadr + 3:env.cube_qadr + 7] *= sign
+        rows.append(env.observation(qpos, np.zeros(env.mj_model.nv), np.zeros(env.mj_model.nv),
+                                    np.float64(0.0), xp=np))
+      obs[sign] = np.stack(rows)
+    np.testing.assert_array_equal(obs[1.0], obs[-1.0])
+  # And through a policy, from MJX resets whose quaternions are negated.
+  actor = networks.Actor()
+  obs0 = state0.obs
+  ps = state0.pipeline_state
+  neg = ps.qpos.at[:, CUBE_QUAT].multiply(-1.0)
+  obs1 = jax.vmap(lambda q, v, f: sim.env.observation(q, v, f, jnp.zeros(())))(neg, ps.qvel, ps.qfrc_actuator)
+  np.testing.assert_array_equal(np.asarray(obs0), np.asarray(obs1))
+  params = actor.init(jax.random.PRNGKey(0), obs0)
+  np.testing.assert_array_equal(np.asarray(actor.apply(params, obs0)[0]),
+                                np.asarray(actor.apply(params, obs1)[0]))
+  raw = envs.load(ENV_NAME, config_overrides={"obs_quat": "raw"})
+  o_raw = raw.observation(np.asarray(neg[0]), np.asarray(ps.qvel[0]), np.asarray(ps.qfrc_actuator[0]),
+                          np.float64(0.0), xp=np)
+  np.testing.assert_allclose(o_raw[23:27], -np.asarray(obs0[0, 23:27]), atol=1e-6)
 
 
 # --- rewards --------------------------------------------------------------------------------
@@ -309,23 +447,26 @@ def test_success_threshold_follows_align_target(sim):
   state = sim.reset(jnp.concatenate([keys, keys]))
   target = jnp.where(jnp.arange(B) < B // 2, 0.55, 0.9).astype(jnp.float32)
   state = _with_target(state, target)
-  align, success = [], []
+  align, success, hold = [], [], []
   for t in range(40):
     state = sim.step(state, _flip(t, rate=None))
     _check_reward_sum(state)
     align.append(np.asarray(state.obs[:, 0]))
     success.append(np.asarray(state.metrics["success"]))
+    hold.append(np.asarray(state.info["hold"]))
     np.testing.assert_allclose(np.asarray(state.metrics["reward/success"]), 70.0 * success[-1])
-  align, success = np.stack(align), np.stack(success)
+  align, success, hold = np.stack(align), np.stack(success), np.stack(hold)   # [T, B(, 2)]
   lo, hi = slice(0, B // 2), slice(B // 2, B)
   np.testing.assert_allclose(align[:, lo], align[:, hi], atol=1e-4)  # target changes no physics
-  np.testing.assert_array_equal(success, align > np.asarray(target))
-  assert success[:, lo].any(axis=0).all()           # every start tips the cube past 0.55
-  first = lambda s: np.where(s.any(axis=0), s.argmax(axis=0), 10 ** 6)
-  lo_first, hi_first = first(success[:, lo]), first(success[:, hi])
-  assert (lo_first < hi_first).all()               # 0.55 is reached before 0.9, or 0.9 never
-  assert not success[lo_first, np.arange(B // 2) + B // 2].any()   # same step: not yet at 0.9
-  assert (hi_first < 10 ** 6).any()
+  # The counter against info["target"] runs only above it; success is that counter at hold_steps.
+  assert (align[hold[..., 0] > 0] > np.broadcast_to(np.asarray(target), align.shape)[hold[..., 0] > 0]).all()
+  np.testing.assert_array_equal(success, hold[..., 0] >= sim.env.hold_steps)
+  # The lower target counts at least as long (a cube resting tilted between them counts apart:
+  # test_hold_counter_rules_on_hand_made_states); the final criterion's counter does not
+  # depend on the target.
+  assert (hold[:, lo, 0] >= hold[:, hi, 0]).all()
+  np.testing.assert_array_equal(hold[:, lo, 1], hold[:, hi, 1])
+  assert success[:, lo].any()
 
 
 def test_changing_align_target_does_not_recompile(sim, state0, joint_range):
@@ -343,7 +484,7 @@ def test_changing_align_target_does_not_recompile(sim, state0, joint_range):
 
 # --- Brax training wrappers -----------------------------------------------------------------
 def test_brax_training_wrappers(sim):
-  length = 25
+  length = 40    # the scripted flip lies E up after ~15 steps, then holds for hold_steps
   env = brax_training.wrap(sim.env, episode_length=length)   # AutoReset(Episode(Vmap(env)))
   vmapped = env.env.env
   assert isinstance(vmapped, brax_training.VmapWrapper)
@@ -362,6 +503,7 @@ def test_brax_training_wrappers(sim):
     for k in ("truncation", "steps"):
       rec[k].append(np.asarray(state.info[k]))
     rec["success"].append(np.asarray(state.metrics["success"]))
+    rec["hold"].append(np.asarray(state.info["hold"]))
     rec["done"].append(np.asarray(state.done))
     rec["potential"].append(np.asarray(state.metrics["reward/potential"]))
     rec["obs"].append(np.asarray(state.obs))
@@ -381,6 +523,8 @@ def test_brax_training_wrappers(sim):
       # The first step of the next episode compares with the reset pose, not the flipped one.
       assert abs(r["potential"][t + 1, i]) < 1.0, r["potential"][t + 1, i]
       assert r["steps"][t + 1, i] == 1.0
+      # Brax's AutoResetWrapper keeps the old info; the A-up start zeroes the hold counters.
+      assert (r["hold"][t + 1, i] == 0).all()
     else:                        # hit the time limit: truncation, then reset
       t = length - 1
       assert not r["done"][:t, i].any()

@@ -24,7 +24,7 @@ import pytest
 
 from mhsa_clppo import envs, evaluate as ev, utils
 from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
-from mhsa_clppo.training import checkpoint, ppo, run
+from mhsa_clppo.training import checkpoint, loading, ppo, run
 from tests.toy_env import ToyReach, default_config as toy_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -479,18 +479,34 @@ def test_committed_pretrained_policy_evaluates():
     ("benchmark-dr-ft3m", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
     ("benchmark-dr-ft3m-fw", 3014656, 0.5, "UnderactuatedHandCubeFlipDR"),
     ("benchmark-dr-gpu-ft21m", 20971520, 0.5, "UnderactuatedHandCubeFlipDR")])
-def test_committed_benchmark_policy_beats_the_no_learning_baselines(name, steps, least, env):
-  """The benchmark checkpoints (RH56DFX; 4M CPU env steps, 98M and 183M H200 env steps, the
-  grid's 21M H100 one and its 52M one trained on MuJoCo Warp, the 183M one fine-tuned on the DR
-  env: 3M CPU steps before and after its inverse-weight fix, 21M H100 steps) load from their
-  slim exports, act on MJX-JAX whatever they trained on, and flip far more often than the best
-  constant action does (9.8% of 1,000 starts of the region they were trained on, 20.6% for the
-  grid's; they flip 40%, 60%, 62.5%, 75% and 87% of 10,000, the DR ones 67.8%, 69.0% and 69.8%
-  of 1,000 of their randomised episodes). The bars sit about 3 standard errors of 64 episodes
-  below those rates."""
-  res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
+def test_committed_0_1_policies_still_reproduce_under_their_own_rule(name, steps, least, env):
+  """The benchmark checkpoints of version 0.1 (RH56DFX; 4M CPU env steps, 98M and 183M H200 env
+  steps, the grid's 21M H100 one and its 52M one trained on MuJoCo Warp, the 183M one fine-tuned
+  on the DR env: 3M CPU steps before and after its inverse-weight fix, 21M H100 steps) trained on
+  the instantaneous rule and the raw quaternion. They load from their slim exports (obs_quat
+  "raw", set by loading), act on MJX-JAX whatever they trained on, and under their own rule
+  (--env-set hold_steps=0) flip as in 0.1 (40%, 60%, 62.5%, 75% and 87% of 10,000, the DR ones
+  67.8%, 69.0% and 69.8% of 1,000 of their randomised episodes); the bars sit about 3 standard
+  errors of 64 episodes below those rates. Under the held rule they flip a few percent (the
+  policies throw the cube: docs/task.md, "Success")."""
+  loaded = loading.load_with_env_set(str(ROOT / "checkpoints" / name), ["hold_steps=0"])
+  assert loaded.env.config.obs_quat == "raw"
+  res = ev.evaluate(loaded, episodes=64, num_envs=64, seed=0, stays_steps=0)
   assert res["env"] == env and res["env_steps_trained"] == steps and res["physics"] == "jax"
+  assert res["hold_steps"] == 0 and res["stays_flipped_rate"] is None
   assert res["success_rate"] >= least, res
+
+
+@pytest.mark.slow
+def test_committed_held_success_policy_evaluates():
+  """checkpoints/benchmark-held147m (MHSA-CL-PPO, 146.8M env steps on one H200, MJX-JAX, trained
+  on the held rule) flips 15.2% of 10,000 benchmark episodes by the held rule, 98.8% of them
+  still E-up at rest 1 s later. On 64 episodes: >= 4% (2.4 standard errors below), and its
+  observation is the sign-fixed quaternion."""
+  res = ev.evaluate(str(ROOT / "checkpoints" / "benchmark-held147m"), episodes=64, num_envs=64, seed=0)
+  assert res["hold_steps"] == 10 and res["env_steps_trained"] == 146_800_640
+  assert res["success_rate"] >= 0.04, res
+  assert res["paper_success_rate"] >= res["success_rate"]
 
 
 @pytest.mark.slow

@@ -17,7 +17,8 @@ Observation, 27 floats in this order:
   [8:14]   their 6 joint velocities, rad/s
   [14:20]  their 6 actuator torques (position + velocity servo, after the joint's torque cap), N m
   [20:23]  cube position in the palm frame, m
-  [23:27]  cube orientation quaternion (w, x, y, z), world frame (= palm frame: the base is fixed)
+  [23:27]  cube orientation quaternion (w, x, y, z), world frame (= palm frame: the base is fixed),
+           sign-fixed to one hemisphere (config.obs_quat, `observed_quat`): q and -q read alike
 Action, 12 floats in [-1, 1]:
   [0:6]    joint position targets, mapped linearly onto each actuated joint's range
   [6:12]   joint velocity targets, mapped onto [-vel_limit, vel_limit] rad/s per joint
@@ -30,9 +31,12 @@ contact friction, cube mass and edge, position-servo gain, joint damping and the
 Gaussian observation noise (config.obs_noise, drawn every step). Success and termination always
 use the true state.
 
-An episode ends on success (delta_align > info["target"] and not dropped), on a drop, on a
-blown-up simulation (metrics["unstable"]), or at the time limit `episode_length` control steps,
-which Brax's EpisodeWrapper applies and marks as truncation (not termination).
+An episode ends on success, on a drop, on a blown-up simulation (metrics["unstable"]), or at the
+time limit `episode_length` control steps, which Brax's EpisodeWrapper applies and marks as
+truncation (not termination). Success is held: delta_align > info["target"] with the cube at
+rest on the hand (`at_rest_on_hand`) for `hold_steps` consecutive control steps, never dropped
+(info["hold"] counts them); hold_steps 0 is the paper's instantaneous rule. `success_rule` says
+it in one line.
 """
 
 from __future__ import annotations
@@ -97,6 +101,14 @@ EASY_START = dict(WIDE_START, cube_yaw=0.0, cube_yaw_noise=0.5)
 OVERHANG_START = {"cube_pos": (0.015, 0.0, 0.0100), "cube_xy_noise": (0.0025, 0.015),
                   "cube_y_slots": (), "cube_yaw": 0.0, "cube_yaw_noise": 0.5, "finger_noise": 0.05}
 RH56_DROP_DIST = 0.10      # m from the palm centre in xy: the extended fingertips reach 0.106
+# Held success (docs/task.md, "Success", where the thresholds were measured): a cube lying still
+# on the palm or fingers reads < 1e-3 m/s and < 0.01 rad/s; one rolling on a finger pad 0.02-0.04
+# m/s and 2-4 rad/s; a thrown one ~10 rad/s.
+DEFAULT_HOLD_STEPS = 10
+REST_MAX_LIN_SPEED = 0.02
+REST_MAX_ANG_SPEED = 0.5
+REST_REGION = {"x": (-0.06, 0.10), "y": (-0.05, 0.05), "z": (-0.008, 0.03)}
+OBS_QUATS = ("hemisphere", "raw")
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
 IMPLS = ("auto", "jax", "warp")
 # MuJoCo Warp's per-world overflow bits (mujoco_warp OverflowType) that mean lost contacts or
@@ -145,7 +157,25 @@ def legacy_config() -> ml_collections.ConfigDict:
   c.obs_noise = ml_collections.ConfigDict()   # std of Gaussian noise added to the observation
   for k in NOISE_SLICES:
     c.obs_noise[k] = 0.0
-  c.success_align = FINAL_TARGET  # success: delta_align above this and not dropped
+  c.success_align = FINAL_TARGET  # success: delta_align above this, held (below), not dropped
+  # Held success (docs/task.md, "Success"): delta_align above the target with the cube at rest
+  # on the hand for hold_steps consecutive control steps (10 = 0.2 s). 0: the paper's
+  # instantaneous rule (delta_align above the target at one step), which a throw satisfies.
+  c.hold_steps = DEFAULT_HOLD_STEPS
+  c.rest = ml_collections.ConfigDict()
+  c.rest.max_lin_speed = REST_MAX_LIN_SPEED   # m/s, the cube centre
+  c.rest.max_ang_speed = REST_MAX_ANG_SPEED   # rad/s
+  # The region the cube centre must lie in (palm frame, m): the hand's footprint and a height
+  # band from between the extended fingers to a cube cradled in curled ones.
+  c.rest.x = REST_REGION["x"]
+  c.rest.y = REST_REGION["y"]
+  c.rest.z = REST_REGION["z"]
+  # Orientation the policy reads: "hemisphere" gives q and -q (one rotation) the same
+  # observation, the sign fixed by the heading quat_ref_yaw (about z), chosen at the centre of
+  # the start headings so that the sign is continuous over every start and the flips from it;
+  # "raw" feeds the simulator's quaternion as it is (the paper's, and checkpoints before 0.2).
+  c.obs_quat = "hemisphere"
+  c.quat_ref_yaw = 0.0
   c.align_min = 0.5         # r_align is paid only above this alignment
   c.init = ml_collections.ConfigDict()
   c.init.cube_pos = (0.049, 0.018, 0.01)  # nominal cube centre: across palm edge and 2 fingers
@@ -200,6 +230,7 @@ def _with_start(c: ml_collections.ConfigDict, start: Dict[str, Any]) -> ml_colle
   for k, v in start.items():
     c.init[k] = v
   c.drop.max_dist = RH56_DROP_DIST
+  c.quat_ref_yaw = float(c.init.cube_yaw)   # the start headings' centre (see obs_quat)
   return c
 
 
@@ -299,6 +330,17 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
       raise ValueError(f"obs_noise.{k} must be >= 0, got {c.obs_noise[k]}")
   if not 0.5 < c.success_align < 1.0:
     raise ValueError(f"success_align must lie in (0.5, 1), got {c.success_align}")
+  if int(c.hold_steps) != c.hold_steps or not 0 <= c.hold_steps <= c.episode_length:
+    raise ValueError(f"hold_steps must be a whole number of control steps in [0, episode_length "
+                     f"{c.episode_length}], got {c.hold_steps}")
+  for k in ("max_lin_speed", "max_ang_speed"):
+    if not c.rest[k] > 0:
+      raise ValueError(f"rest.{k} must be positive, got {c.rest[k]}")
+  for k in ("x", "y", "z"):
+    if len(c.rest[k]) != 2 or not c.rest[k][0] < c.rest[k][1]:
+      raise ValueError(f"rest.{k} must be a range lo < hi (m, palm frame), got {tuple(c.rest[k])}")
+  if c.obs_quat not in OBS_QUATS:
+    raise ValueError(f"obs_quat must be one of {', '.join(OBS_QUATS)}, got {c.obs_quat!r}")
   for name in ("cube_xy_noise",):
     if min(c.init[name]) < 0:
       raise ValueError(f"init.{name} must be >= 0, got {c.init[name]}")
@@ -351,6 +393,7 @@ class HandCubeFlip(Env):
     self.vel_limit = np.asarray(c.vel_limit, np.float64)
     self._coupled_q, self._coupled_src, self._coupled_ratio = self._coupling(m)
     self.cube_qadr = int(m.jnt_qposadr[m.joint("cube").id])
+    self.cube_dadr = int(m.jnt_dofadr[m.joint("cube").id])
     # Nominal values of the fields domain randomisation scales (model_fields), and masks.
     self._nominal = {f: np.array(getattr(m, f), np.float64) for f in DR_FIELDS}
     self._cube_body = np.eye(m.nbody)[m.body("cube").id]
@@ -409,6 +452,23 @@ class HandCubeFlip(Env):
   @property
   def failure_modes(self) -> Tuple[str, ...]:
     return ("dropped", "unstable")
+
+  @property
+  def hold_steps(self) -> int:
+    return int(self._config.hold_steps)
+
+  @property
+  def success_rule(self) -> str:
+    """The final criterion in one line, with its numbers (evaluation records it)."""
+    c = self._config
+    if not c.hold_steps:
+      return f"delta_align > {c.success_align:g} at one control step and not dropped (the paper's rule)"
+    r = c.rest
+    rng = lambda k: f"{k} {r[k][0]:g}..{r[k][1]:g}"
+    return (f"delta_align > {c.success_align:g} for {c.hold_steps} consecutive control steps "
+            f"({c.hold_steps * c.ctrl_dt:g} s) with the cube at rest on the hand (speed < "
+            f"{r.max_lin_speed:g} m/s, spin < {r.max_ang_speed:g} rad/s, centre in palm-frame "
+            f"{rng('x')}, {rng('y')}, {rng('z')} m) and never dropped")
 
   def set_batch_size(self, n: int) -> None:
     """Envs per vmapped batch. MuJoCo Warp allocates contacts for the whole batch (naconmax *
@@ -565,22 +625,62 @@ class HandCubeFlip(Env):
     finite = xp.all(xp.isfinite(qpos)) & xp.all(xp.isfinite(qvel))
     return ~(finite & (xp.max(xp.abs(qvel)) < self._config.unstable_qvel))
 
-  def outcome(self, qpos, target, unstable, xp=jnp) -> Dict[str, Any]:
-    """delta_align and the terminal flags (bools) of a post-step state.
+  def at_rest_on_hand(self, qpos, qvel, xp=jnp):
+    """The cube lies still on the hand: centre inside config.rest's palm-frame region, speed
+    below rest.max_lin_speed and spin below rest.max_ang_speed (bool)."""
+    r = self._config.rest
+    pos = self.cube_pos_palm(qpos)
+    inside = xp.asarray(True)
+    for i, k in enumerate(("x", "y", "z")):
+      inside = inside & (pos[i] >= r[k][0]) & (pos[i] <= r[k][1])
+    # The free joint's dofs: linear velocity (world frame), then angular (body frame).
+    v = qvel[self.cube_dadr:self.cube_dadr + 3]
+    w = qvel[self.cube_dadr + 3:self.cube_dadr + 6]
+    return (inside & (xp.sum(v * v) < r.max_lin_speed ** 2)
+            & (xp.sum(w * w) < r.max_ang_speed ** 2))
 
+  def outcome(self, qpos, qvel, target, unstable, hold, xp=jnp) -> Dict[str, Any]:
+    """delta_align, the terminal flags (bools) and the hold counters of a post-step state.
+
+    hold: int32 [2], the consecutive steps so far that delta_align exceeded (target,
+    success_align) with the cube at rest on the hand (at_rest_on_hand), before this step.
     dropped: cube centre below drop.min_z or farther than drop.max_dist from the palm centre;
-    success: delta_align > target and not dropped; final_success: the same at success_align.
+    success: the counter against target reaches hold_steps (with hold_steps 0, the paper's
+    instantaneous rule: delta_align > target and not dropped); final_success: the same at
+    success_align; aligned: delta_align > success_align and not dropped at this step (the
+    paper's rule, for evaluation's paper_success_rate).
     """
     c = self._config
     align = delta_align_quat(self.cube_quat(qpos))
     pos = self.cube_pos_palm(qpos)
     dropped = ((pos[2] < c.drop.min_z) | (xp.sqrt(pos[0] ** 2 + pos[1] ** 2) > c.drop.max_dist)) & ~unstable
     ok = ~dropped & ~unstable
-    return dict(align=align, dropped=dropped, success=(align > target) & ok,
-                final_success=(align > c.success_align) & ok)
+    above = xp.stack([align > target, align > c.success_align]) & ok
+    if not c.hold_steps:
+      return dict(align=align, dropped=dropped, success=above[0], final_success=above[1],
+                  aligned=above[1], hold=hold)
+    held = above & self.at_rest_on_hand(qpos, qvel, xp)
+    hold = xp.where(held, hold + 1, 0).astype(xp.int32)
+    done = hold >= c.hold_steps
+    return dict(align=align, dropped=dropped, success=done[0], final_success=done[1],
+                aligned=above[1], hold=hold)
+
+  def flipped_at_rest(self, qpos, qvel, xp=jnp):
+    """Face E up past the final criterion with the cube at rest on the hand, at one instant
+    (bool): what a flip that stays flipped reads (evaluation's stays_flipped_rate)."""
+    hold = xp.zeros(2, xp.int32)
+    out = self.outcome(qpos, qvel, self.final_target, xp.asarray(False), hold, xp)
+    return out["aligned"] & self.at_rest_on_hand(qpos, qvel, xp)
+
+  def hold_action(self, q, xp=jnp):
+    """The action [..., 12] that holds the actuated joints at positions q [..., 6] (e.g.
+    qpos[..., env.qadr] or obs[..., 2:8]), velocity target 0: the inverse of `command`."""
+    a = xp.clip(2.0 * (q - self.jnt_lo) / (self.jnt_hi - self.jnt_lo) - 1.0, -1.0, 1.0)
+    return xp.concatenate([a, 0.0 * a], axis=-1).astype(q.dtype)
 
   def reward_terms(self, align, align_prev, success, dropped, xp=jnp) -> Dict[str, Any]:
-    """The paper's reward terms (section 2.2), each times its scale from config; sum = reward."""
+    """The paper's reward terms (section 2.2), each times its scale from config; sum = reward.
+    success is the held success (config.hold_steps), so the +70 is paid once the flip holds."""
     flt = lambda x: xp.asarray(x, real_dtype(xp))
     terms = {
         "align": xp.where(align > self._config.align_min, align, 0.0),
@@ -590,12 +690,22 @@ class HandCubeFlip(Env):
     }
     return {k: v * self._config.reward_config.scales[k] for k, v in terms.items()}
 
+  def observed_quat(self, quat, xp=jnp):
+    """The quaternion [..., 4] the policy reads: with obs_quat "hemisphere", q or -q, whichever
+    lies in the half of the unit sphere around the heading quat_ref_yaw (its dot with
+    (cos(y/2), 0, 0, sin(y/2)) >= 0), so that one orientation gives one observation."""
+    if self._config.obs_quat == "raw":
+      return quat
+    y = 0.5 * self._config.quat_ref_yaw
+    dot = quat[..., 0] * np.cos(y) + quat[..., 3] * np.sin(y)
+    return xp.where((dot < 0)[..., None], -quat, quat)
+
   def observation(self, qpos, qvel, qfrc_actuator, drop_flag, noise=None, xp=jnp):
     """[27] observation in the documented order (OBS_NAMES); noise: standard normal draws [27]
     scaled by config.obs_noise per group, with delta_align then read off the noisy quaternion."""
     obs = xp.concatenate([xp.stack([0.0 * drop_flag, drop_flag * 1.0]), qpos[self.qadr],
                           qvel[self.dadr], qfrc_actuator[self.dadr], self.cube_pos_palm(qpos),
-                          self.cube_quat(qpos)])
+                          self.observed_quat(self.cube_quat(qpos), xp)])
     if noise is not None and self.has_obs_noise:
       std = np.zeros(OBS_SIZE)
       for k, sl in NOISE_SLICES.items():
@@ -623,10 +733,14 @@ class HandCubeFlip(Env):
     # mjx.forward on state.pipeline_state before reading derived fields such as xpos.
     data = self._make_data().replace(qpos=qpos, ctrl=ctrl)
     z = jnp.zeros(())
+    # hold: the held-success counters (outcome). An auto-reset that keeps the old info (Brax's
+    # AutoResetWrapper) is still right: a start lies face A up, so its first step zeroes them.
     info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, real_dtype()),
-            "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE)), "dr": dr}
+            "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE)), "dr": dr,
+            "hold": jnp.zeros(2, jnp.int32)}
     metrics = {f"reward/{k}": z for k in self._config.reward_config.scales}
-    metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS) + self.failure_modes},
+    metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS, "aligned")
+                    + self.failure_modes},
                    delta_align=delta_align_quat(self.cube_quat(qpos)), overflow=z)
     obs = self.observation(qpos, data.qvel, data.qfrc_actuator, z,
                            jax.random.normal(k_noise, (OBS_SIZE,)))
@@ -653,7 +767,7 @@ class HandCubeFlip(Env):
             for f in ("qpos", "qvel", "act", "qacc_warmstart", "qfrc_actuator", "time")}
     data = data.replace(**keep)
 
-    out = self.outcome(data.qpos, state.info[contract.TARGET], unstable)
+    out = self.outcome(data.qpos, data.qvel, state.info[contract.TARGET], unstable, state.info["hold"])
     # align_prev from the pre-step physics state rather than from info, so that it is right
     # after any auto-reset wrapper (Brax's swaps pipeline_state but keeps the old info).
     align_prev = delta_align_quat(self.cube_quat(data0.qpos))
@@ -668,10 +782,10 @@ class HandCubeFlip(Env):
       noise = jax.random.normal(k_noise, (OBS_SIZE,))
     obs = self.observation(data.qpos, data.qvel, data.qfrc_actuator, out["dropped"], noise)
     flags = {contract.SUCCESS: out["success"], contract.FINAL_SUCCESS: out["final_success"],
-             "dropped": out["dropped"], "unstable": unstable}
+             "aligned": out["aligned"], "dropped": out["dropped"], "unstable": unstable}
     flags = {k: v.astype(real_dtype()) for k, v in flags.items()}
     metrics = dict(state.metrics, delta_align=out["align"], overflow=self._overflow(data), **flags)
     metrics.update({f"reward/{k}": v for k, v in scaled.items()})
-    info = dict(state.info, ctrl_queue=queue, rng=rng)
+    info = dict(state.info, ctrl_queue=queue, rng=rng, hold=out["hold"])
     return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                          metrics=metrics, info=info)

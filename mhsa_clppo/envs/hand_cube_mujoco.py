@@ -31,12 +31,19 @@ from mhsa_clppo.envs import hand_cube
 @dataclasses.dataclass
 class Episode:
   """One episode's simulator state: its model (randomised or the env's), data, actuation queue
-  [L, 12], physics parameters and the generator of its observation noise."""
+  [L, 12], physics parameters, the generator of its observation noise and the held-success
+  counters [2] (the MJX env's info["hold"])."""
   model: mujoco.MjModel
   data: mujoco.MjData
   queue: np.ndarray
   dr: Dict[str, Any]
   rng: np.random.Generator
+  hold: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2, np.int32))
+
+  def copy(self) -> "Episode":
+    """An independent copy (shared model), to run on from the same state in two ways."""
+    return Episode(self.model, copy.deepcopy(self.data), self.queue.copy(), self.dr,
+                   copy.deepcopy(self.rng), self.hold.copy())
 
 
 class HandCubeMujoco:
@@ -87,7 +94,8 @@ class HandCubeMujoco:
            ) -> Tuple[np.ndarray, float, bool, Dict[str, float]]:
     """One control step in place: (obs [27], reward, terminated, info) as the env's step.
 
-    info: align, align_prev, success, final_success, dropped, unstable (floats 0/1 but align)
+    info: align, align_prev, success, final_success, aligned, dropped, unstable (floats 0/1 but
+    align)
     and reward/<term>. target defaults to the env's final criterion.
     """
     env, d = self.env, ep.data
@@ -104,12 +112,13 @@ class HandCubeMujoco:
                         | (d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad0))
     if unstable:  # the env keeps the pre-step state of a blown-up sim
       d.qpos[:], d.qvel[:], d.qfrc_actuator[:], d.act[:], d.time = saved
-    out = env.outcome(d.qpos, target, unstable, xp=np)
+    out = env.outcome(d.qpos, d.qvel, target, unstable, ep.hold, xp=np)
+    ep.hold = out["hold"]
     terms = env.reward_terms(out["align"], align_prev, out["success"], out["dropped"], xp=np)
     reward = 0.0 if unstable else float(sum(terms.values()))
     info = dict(align=float(out["align"]), align_prev=float(align_prev),
                 success=float(out["success"]), final_success=float(out["final_success"]),
-                dropped=float(out["dropped"]), unstable=float(unstable),
+                aligned=float(out["aligned"]), dropped=float(out["dropped"]), unstable=float(unstable),
                 **{f"reward/{k}": 0.0 if unstable else float(v) for k, v in terms.items()})
     noise = ep.rng.standard_normal(hand_cube.OBS_SIZE) if env.has_obs_noise else None
     obs = env.observation(d.qpos, d.qvel, d.qfrc_actuator, out["dropped"], noise, xp=np)

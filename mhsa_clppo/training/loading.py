@@ -80,6 +80,9 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
                                             "cube_yaw_gap": 0.0, **init})
   try:
     cfg = training.default_config(saved["algo"], saved.get("env_name"))
+    if "obs_quat" in cfg.env and "obs_quat" not in saved.get("env", {"obs_quat": None}):
+      # Trained (before version 0.2) on the simulator's quaternion, either sign.
+      saved["env"] = dict(saved["env"], obs_quat="raw")
     if legacy:
       cfg.env = config_lib.apply_overrides(cfg.env, legacy, what="env config")
     return config_lib.apply_overrides(cfg, config_lib.flatten(saved), what="saved config")
