@@ -171,6 +171,23 @@ def stop_signals():
       signal.signal(s, h)
 
 
+def closing_line(result) -> str:
+  """The run's last line: its final success (the final criterion's and, while the curriculum is
+  below it, the curriculum's), its last checkpoint and how to look at its TensorBoard logs."""
+  parts = []
+  if "final_success_rate" in result:
+    parts.append(f"final success {result['final_success_rate']:.3f}")
+    if result.get("align_target") is not None and "phase" in result:
+      from mhsa_clppo.training import curriculum  # pylint: disable=import-outside-toplevel
+      parts.append(f"curriculum {curriculum.PHASE_NAMES[int(result['phase'])]}: "
+                   f"{result['success_rate']:.3f} at target {result['align_target']:.3f}")
+  if result.get("last_checkpoint"):
+    parts.append(f"last checkpoint {result['checkpoint_dir']}/{result['last_checkpoint']}")
+  parts.append(f"logs: tensorboard --logdir {result.get('tb_dir', 'runs')} "
+               "(pip install -e \".[tb]\" brings TensorBoard)")
+  return "; ".join(parts)
+
+
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   if args.algo is not None and args.algo not in ALGOS:
@@ -216,6 +233,7 @@ def main(argv=None) -> int:
         f"logged in {result['total_wall_s']:.0f} s"
         + ("" if first is None else f" (first update finished {first:.0f} s after start)")
         + f"; outputs in {out}")
+  print(closing_line(result))
   return 130 if result["interrupted"] else 0   # 128 + SIGINT, as shells report Ctrl-C
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Where the MHSA actor's SGD time goes: the actor's pieces timed alone on one minibatch.
 
-On an H100 (session 6) one SGD step of MHSA-CL-PPO on a minibatch of 8,192 samples took about
+On an H100 one SGD step of MHSA-CL-PPO on a minibatch of 8,192 samples took about
 0.6 ms against 0.19 ms for PPO's actor without attention, and the hand-written backward pass
 (`mhsa_fused_grad`) cut only 6% of it. This script splits that time so the next optimisation
 is aimed, not guessed. Per variant (the actor without attention = PPO's; MHSA with the fused
@@ -55,9 +55,9 @@ def saved_attention():
   but the forward pass keeps alpha [h, n, n, B] (72 MB at B = 8,192) and the backward pass
   writes dl = dL/dlogits once (behind an optimisation barrier), so its reductions over i, over j
   and over the batch each read one buffer instead of recomputing exp(logits) inside their own
-  fusions. On an H200 the XLA fusions holding the core took 0.28 ms of the 0.56 ms SGD step
-  (session 20); at ~4 TB/s, one write and ~6 reads of 72 MB is ~0.1 ms. This variant tells
-  whether that trade wins before the training path changes (issue 13's 0.7x target).
+  fusions. On an H200 the XLA fusions holding the core took 0.28 ms of the 0.56 ms SGD step;
+  at ~4 TB/s, one write and ~6 reads of 72 MB is ~0.1 ms. This variant tells
+  whether that trade wins before the training path changes (the 0.7x target).
   """
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
@@ -81,7 +81,7 @@ def saved_attention():
 def bf16_attention():
   """An experiment, not the training path: `networks.fused_attention` (its hand-written VJP
   included) on inputs cast to bfloat16, its output cast back to float32, so the per-sample
-  [h, n, n, B] work runs in bfloat16 and the cotangents come back through the casts. Issue 13's
+  [h, n, n, B] work runs in bfloat16 and the cotangents come back through the casts. The
   0.7x target needs the actor gradient ~1.6x faster inside the scan; this asks whether halving
   the core's number width buys that before anyone weighs what it does to learning.
   """

@@ -1,9 +1,9 @@
 #!/usr/bin/env python
-"""Where one update's SGD phase spends its time, read from a JAX profiler trace (issue 13).
+"""Where one update's SGD phase spends its time, read from a JAX profiler trace.
 
 `steps_per_second.py`'s sgd row times ppo.update's SGD phase (K epochs x M minibatches on a
 random batch of one update's size) but not what runs inside it, and `mhsa_layer.py` times the
-actor's pieces alone, whose gains did not carry over into the scanned update (session 7). This
+actor's pieces alone, whose gains did not carry over into the scanned update. This
 script runs the same compiled SGD phase (`steps_per_second.sgd_phase`) under
 `jax.profiler.trace` and reads the trace back (`jax.profiler.ProfileData`, no TensorBoard):
 
@@ -86,7 +86,7 @@ def read_trace(trace_dir: str, calls: int) -> Dict[str, Any]:
         for ev in line.events:
           by_kernel[ev.name].append(ev.duration_ns)
   if gpu and not ops:
-    # Session 13's H200 trace (JAX 0.11) had no "XLA Ops" line: rank the kernels by name instead
+    # An H200 trace (JAX 0.11) had no "XLA Ops" line: rank the kernels by name instead
     # (XLA names its kernels after the fusion they run, e.g. loop_reduce_fusion_12).
     ops, source = by_kernel, "gpu kernels"
   if not gpu:   # CPU: the XLA client's thunks stand in for kernels and ops

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Steps per second: the env alone, our trainer (MHSA-CL-PPO, PPO) and Brax's PPO (issues 6, 13).
+"""Steps per second: the env alone, our trainer (MHSA-CL-PPO, PPO) and Brax's PPO.
 
 Measurements (each prints one JSON line; a summary JSON line and markdown tables come last):
   env    env steps/s of the vmapped, episode-wrapped env under lax.scan, uniform random
@@ -25,9 +25,9 @@ trainer gets cfg.env.impl; Brax's PPO on Warp gets a wrap_env_fn whose auto-rese
 the leaves shared by all worlds (brax_batch_axis_wrap_fn). Warp env rows also record
 overflow_frac (env steps in episodes that overflowed Warp's contact/constraint buffers). The
 summary adds, with both backends, warp/jax ratios (env only, training) at each num_envs and
-issue 13's targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only, and >= 2 x JAX
+the MuJoCo Warp targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only, and >= 2 x JAX
 MHSA-CL-PPO training at 4,096 envs (this run's, and beside it a fixed reference of 255,000 env
-steps/s from an earlier session on an H200).
+steps/s measured earlier on an H200).
 
 Per-update settings are train.py's GPU_DEFAULTS: unroll 32, 16 minibatches, 8 epochs; with fewer
 than 16 envs the minibatch count is gcd(16, num_envs) so that Brax's batch_size stays whole.
@@ -60,7 +60,7 @@ Examples:
   python benchmarks/steps_per_second.py --skip-brax --num-envs 4096 --train-num-envs 4096 \
       --sgd-autodiff --out benchmarks/results/gpu_mhsa_vjp.json    # MHSA VJP vs autodiff, GPU
   python benchmarks/steps_per_second.py --impl jax warp --num-envs 4096 16384 32768 \
-      --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_impl.json  # issue 13, GPU
+      --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_impl.json  # Warp targets, GPU
 """
 
 from __future__ import annotations
@@ -93,14 +93,14 @@ OURS_ALGOS = ("mhsa-cl-ppo", "ppo")
 IMPLS = ("jax", "warp", "auto")   # the env config's physics backend (--impl)
 TARGET_TRAIN_OVER_ENV = 0.6    # ours_train / ours_env, one GPU
 TARGET_OURS_OVER_BRAX = 1.5    # ours_train / brax_train, one GPU
-# Issue 13 (MuJoCo Warp), one GPU: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s,
+# MuJoCo Warp targets, one GPU: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s,
 # and >= 2 x the JAX (MJX) MHSA-CL-PPO training rate at 4,096 envs.
 TARGET_WARP_TRAIN_OVER_WARP_ENV = 0.7
 TARGET_WARP_OVER_JAX_TRAIN = 2.0
-ISSUE13_NUM_ENVS = 4096
+WARP_TARGET_NUM_ENVS = 4096
 REFERENCE_JAX_TRAIN_SPS = 255_000.0   # env steps/s
 REFERENCE_JAX_TRAIN_NOTE = ("MHSA-CL-PPO training on JAX (MJX) physics at 4,096 envs on one H200, "
-                            "measured in an earlier session (a fixed reference, not this run)")
+                            "measured earlier, with version 0.1 (a fixed reference, not this run)")
 TARGET_STARTUP_S = 60.0        # python train.py -> first finished update, CPU
 RESULT_TAG = "@@RESULT@@ "
 OOM_PATTERNS = ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory", "OOM when allocating")
@@ -937,9 +937,9 @@ def _met(value: Optional[float], target: float) -> Optional[bool]:
 
 def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
   """Warp against JAX physics from rows of the same run (None unless both were measured), and
-  issue 13's targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s (at each size),
-  and >= 2 x the JAX MHSA-CL-PPO training rate at 4,096 envs (this run's, and the fixed
-  reference from an earlier session)."""
+  the MuJoCo Warp targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only steps/s (at each
+  size), and >= 2 x the JAX MHSA-CL-PPO training rate at 4,096 envs (this run's, and the fixed
+  reference measured earlier)."""
   phys = {row_physics(r) for r in ok}
   if not {"jax", "warp"} <= phys:
     return None
@@ -963,7 +963,7 @@ def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
     targets.append({"target": "warp_train_over_warp_env", "algo": algo, "num_envs": n,
                     "value": v, "threshold": TARGET_WARP_TRAIN_OVER_WARP_ENV,
                     "met": _met(v, TARGET_WARP_TRAIN_OVER_WARP_ENV)})
-  n = ISSUE13_NUM_ENVS
+  n = WARP_TARGET_NUM_ENVS
   w, j = train.get(("warp", algo, n)), train.get(("jax", algo, n))
   v = None if w is None or j is None else w / j
   targets.append({"target": "warp_train_over_jax_train", "algo": algo, "num_envs": n, "value": v,
@@ -973,7 +973,7 @@ def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
                   "value": v, "threshold": TARGET_WARP_OVER_JAX_TRAIN,
                   "met": _met(v, TARGET_WARP_OVER_JAX_TRAIN),
                   "reference_sps": REFERENCE_JAX_TRAIN_SPS, "reference": REFERENCE_JAX_TRAIN_NOTE})
-  # The measured comparisons decide; the fixed reference (another card, another session) is
+  # The measured comparisons decide; the fixed reference (another card, another day) is
   # shown beside them only.
   decided = [t["met"] for t in targets
              if t["target"] != "warp_train_over_reference_jax_train" and t["met"] is not None]
@@ -999,7 +999,7 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
     if e is not None:
       row["ours_env_sps"] = e
       row["ours_train_over_ours_env"] = r["steps_per_s"] / e
-      # Issue 13 set MHSA-CL-PPO's bar on Warp higher than issue 6's for every row.
+      # MHSA-CL-PPO's bar on Warp (0.7) is higher than the 0.6 of every other row.
       target = (TARGET_WARP_TRAIN_OVER_WARP_ENV if (phys, algo) == ("warp", OURS_ALGOS[0])
                 else TARGET_TRAIN_OVER_ENV)
       row["target_train_over_env"] = target
@@ -1085,15 +1085,15 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
     names = {"warp_train_over_warp_env": "warp training / warp env-only",
              "warp_train_over_jax_train": "warp training / jax training (this run)",
              "warp_train_over_reference_jax_train":
-                 f"warp training / reference {REFERENCE_JAX_TRAIN_SPS:,.0f} (jax, H200, earlier session)"}
-    lines += ["", "| issue 13 target | algo | num_envs | value | target | status |",
+                 f"warp training / reference {REFERENCE_JAX_TRAIN_SPS:,.0f} (jax, H200, fixed)"}
+    lines += ["", "| Warp target | algo | num_envs | value | target | status |",
               "|---|---|---:|---:|---|---|"]
     for t in x["targets"]:
       lines.append(f"| {names.get(t['target'], t['target'])} | {t['algo']} | {t['num_envs']} | "
                    f"{fmt_num(t['value'], 2)} | >= {t['threshold']:g} | {yn(t['met'])} |")
   if summary["ratios"] or x:
     if summary.get("backend") == "cpu":
-      lines.append("\n(The issue sets the throughput targets for one GPU; on CPU they are shown for reference.)")
+      lines.append("\n(The throughput targets are for one GPU; on CPU they are shown for reference.)")
   if startup:
     lines += ["", "| train.py start | first update line after (s) | run.train clock (s) | target <= 60 s | status |",
               "|---|---:|---:|---|---|"]

@@ -112,3 +112,22 @@ def flatten(d: Mapping[str, Any], prefix: str = "") -> dict:
     else:
       out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
   return out
+
+
+# A value range: (lo, hi, lo included, hi included); None for no bound on that side.
+INF = float("inf")
+
+
+def check_ranges(cfg: ml_collections.ConfigDict, ranges: Mapping[str, tuple], what: str = "") -> None:
+  """Raises ConfigError naming the key, its value and its documented range for the first dotted
+  key of `ranges` whose value in `cfg` lies outside (lo, hi, lo_closed, hi_closed). Tuple
+  values are checked element by element."""
+  for key, (lo, hi, lo_in, hi_in) in ranges.items():
+    node = cfg
+    for part in key.split("."):
+      node = node[part]
+    for v in (node if isinstance(node, (tuple, list)) else (node,)):
+      ok = ((v >= lo if lo_in else v > lo) and (v <= hi if hi_in else v < hi))
+      if not ok:
+        rng = f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+        raise ConfigError(f"{what}{key} = {node!r} is out of range: it must lie in {rng}")

@@ -277,6 +277,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     raise EvaluationError(f"the {loaded.algo} policy has no attention (no MHSA layer): --attention "
                           f"needs an MHSA checkpoint (mhsa-ppo, mhsa-cl-ppo)")
   B = int(num_envs) if num_envs is not None else min(default_num_envs(backend), n)
+  say(f"evaluating {loaded.algo} {loaded.step_dir} on {loaded.config.env_name}: {n:,} episodes, "
+      f"{B:,} at once, {backend} on {jax.default_backend()}; success: {loaded.env.success_rule}")
   runner = runners.run_mjx if backend == "mjx" else runners.run_mujoco
   precision = None if matmul_precision == "default" else matmul_precision
   with jax.default_matmul_precision(precision):   # traced (and cached) per precision

@@ -19,6 +19,11 @@ import numpy as np  # noqa: E402
 
 
 def read_jsonl(path: str | pathlib.Path) -> List[Dict]:
+  """Rows of a train.py metrics.jsonl, or the curve of a grid row's JSON (scripts/grid.py run:
+  one per update, first seed)."""
+  path = pathlib.Path(path)
+  if path.suffix == ".json":
+    return json.loads(path.read_text())["seeds"][0]["curve"]
   rows = []
   for line in pathlib.Path(path).read_text().splitlines():
     if line.strip():
@@ -38,7 +43,8 @@ def learning_curve(rows: Sequence[Dict], out_png: str | pathlib.Path, title: str
   ax2.plot(steps, [r["final_success_rate"] for r in rows], label="success (final criterion)")
   if rows and "dropped_rate" in rows[0]:
     ax2.plot(steps, [r["dropped_rate"] for r in rows], label="drop", alpha=0.7)
-  ax2.plot(steps, [r["align_target"] for r in rows], "k--", label="curriculum target", alpha=0.6)
+  if rows and "align_target" in rows[0]:
+    ax2.plot(steps, [r["align_target"] for r in rows], "k--", label="curriculum target", alpha=0.6)
   ax2.set_ylim(-0.02, 1.02)
   ax2.set_xlabel("env steps")
   ax2.set_ylabel("rate")
@@ -54,7 +60,8 @@ def learning_curve(rows: Sequence[Dict], out_png: str | pathlib.Path, title: str
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description="Plot a run's metrics.jsonl (train.py's log) as its "
                               "learning curve: episode reward, success, drop, curriculum target.")
-  p.add_argument("metrics", help="a metrics.jsonl written by train.py")
+  p.add_argument("metrics", help="a metrics.jsonl written by train.py, or a grid row's JSON "
+                 "(scripts/grid.py run; its first seed's curve)")
   p.add_argument("out", help="the PNG to write")
   p.add_argument("--title", default="")
   args = p.parse_args(argv)
@@ -62,6 +69,9 @@ def main(argv=None) -> int:
     rows = read_jsonl(args.metrics)
   except (OSError, json.JSONDecodeError) as e:
     print(f"error: cannot read {args.metrics}: {e}", file=sys.stderr)
+    return 2
+  except (KeyError, IndexError, TypeError):
+    print(f"error: {args.metrics} is neither a metrics.jsonl nor a grid row's JSON", file=sys.stderr)
     return 2
   if not rows:
     print(f"error: {args.metrics} has no rows", file=sys.stderr)

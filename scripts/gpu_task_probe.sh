@@ -12,19 +12,19 @@
 #   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 fingers-easy-s0
 #   With $OUT set (the device tool's return folder) the results and a slim, backend-independent
 #   copy of each run's latest checkpoint (`scripts/grid.py export`) go into one $OUT/probe.tgz.
-#   runs: sideways-cl-s0 sideways-cl-s1 (the benchmark since session 13: the cube in the finger
+#   runs: sideways-cl-s0 sideways-cl-s1 (the benchmark: the cube in the finger
 #         grooves, |yaw| 0.8 to pi - 0.8), fingers-easy-s0 (UnderactuatedHandCubeFlipEasy);
 #         default: these three. grooves-s0 grooves-s1 grooves-s2 (UnderactuatedHandCubeFlipWide,
-#         the benchmark of sessions 7-12: |yaw| >= 0.8), grooves-cl-s0 grooves-cl-s1 (the same
-#         after session 11's curriculum fix), grooves-ppo-s0 grooves-ppo-s1 (PPO on it).
-#   on UnderactuatedHandCubeFlipOverhang (the benchmark of sessions 3-6): bench-s0 bench-s1 (two
+#         the previous benchmark: |yaw| >= 0.8), grooves-cl-s0 grooves-cl-s1 (the same
+#         after the curriculum's per-env episode floor), grooves-ppo-s0 grooves-ppo-s1 (PPO on it).
+#   on UnderactuatedHandCubeFlipOverhang (the first RH56DFX benchmark): bench-s0 bench-s1 (two
 #         seeds), overhang-s0 (x 15-17.5 mm, |y| <= 10 mm), littleside-s0 (y 0 to +15 mm),
 #         easy-s0 (the Easy preset of then: x 16.5 +- 1 mm, y +- 3 mm, yaw +- 0.25), the
 #         update-size levers littleside-kl02 (--set target_kl=0.02), littleside-ent01 (--set
 #         entropy_coef=0.01), littleside-kl02ent01 (both), bench-kl02, bench-ent01, bench-kl02-s1,
 #         and the capped bonus littleside-ent01cap, bench-ent01cap (--set max_std=1.0);
 #   fingers-yawpi (the proximal finger links, y +-15 mm, any heading), fingers-yawband (the same
-#         with |yaw| >= 0.8 rad): session 7's probe, before the benchmark was limited to the grooves.
+#         with |yaw| >= 0.8 rad): the probe from before the benchmark was limited to the grooves.
 # Resumable: a run folder under runs/probe/ that holds a checkpoint is continued (--resume). At the
 # deadline train.py gets SIGTERM and saves its last whole update, so calls of a few minutes each
 # on a warm machine (where runs/probe/ stays) add up to one long run. A machine taken back
@@ -48,25 +48,26 @@ minibatches=16
 mkdir -p runs/probe results/task
 
 args_of() {
-  # Session 7 moved the benchmark onto the finger links; the runs of sessions 5-6 were on the
+  # The benchmark was moved onto the finger links; the runs from before that were on the
   # overhang preset of then, now UnderactuatedHandCubeFlipOverhang, so they name it (their
   # --env-set values are relative to it). --env given here wins over the loop's default.
   local oh="--env UnderactuatedHandCubeFlipOverhang" wide="--env UnderactuatedHandCubeFlipWide"
   case "$1" in
-    # The benchmark of sessions 7-12 (finger grooves, |yaw| >= 0.8), now ...Wide.
+    # The previous benchmark (finger grooves, |yaw| >= 0.8), now ...Wide.
     grooves-s0) echo "--seed 0 $wide" ;;
     grooves-s1) echo "--seed 1 $wide" ;;
     grooves-s2) echo "--seed 2 $wide" ;;
-    # The same runs after session 11's curriculum fix (before it, runs of thousands of envs
-    # skipped both phases in their first update); new names keep probe_grooves-s0.json.
+    # The same runs after the curriculum's per-env episode floor (before it, runs of thousands
+    # of envs skipped both phases in their first update); new names keep probe_grooves-s0.json.
     grooves-cl-s0) echo "--seed 0 $wide" ;;
     grooves-cl-s1) echo "--seed 1 $wide" ;;
-    # The benchmark since session 13 (issue 12's fallback: the 183M run on ...Wide plateaued at
-    # 62.5%, its failures at the headings near face E pointing back at the palm): the grooves
-    # with face E pointing sideways, |yaw| 0.8 to pi - 0.8 (init.cube_yaw_gap 0.8 about yaw pi).
+    # The benchmark (the 183M run on ...Wide plateaued at 62.5%, its failures at the headings
+    # near face E pointing back at the palm, so the start region changed, not the success
+    # criterion): the grooves with face E pointing sideways, |yaw| 0.8 to pi - 0.8
+    # (init.cube_yaw_gap 0.8 about yaw pi).
     sideways-cl-s0) echo "--seed 0" ;;
     sideways-cl-s1) echo "--seed 1" ;;
-    grooves-ppo-s0) echo "--seed 0 --algo ppo $wide" ;;   # issue 14's PPO row on ...Wide
+    grooves-ppo-s0) echo "--seed 0 --algo ppo $wide" ;;   # PPO on ...Wide (paper's Tables 4-5)
     grooves-ppo-s1) echo "--seed 1 --algo ppo $wide" ;;
     fingers-easy-s0) echo "--seed 0 --env UnderactuatedHandCubeFlipEasy" ;;
     bench-s0) echo "--seed 0 $oh" ;;
@@ -74,7 +75,7 @@ args_of() {
     overhang-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.01625,0.0,0.01 --env-set init.cube_xy_noise=0.00125,0.010" ;;
     littleside-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.015,0.0075,0.01 --env-set init.cube_xy_noise=0.0025,0.0075" ;;
     easy-s0) echo "--seed 0 $oh --env-set init.cube_pos=0.0165,0.0,0.01 --env-set init.cube_xy_noise=0.001,0.003 --env-set init.cube_yaw_noise=0.25" ;;
-    # The update-size levers (session 5's probe: at the paper's settings the policy's entropy
+    # The update-size levers (an earlier probe: at the paper's settings the policy's entropy
     # fell 10.8 -> 3.8 and approx. KL rose to 0.2-0.8 by 40M steps): KL early stop, entropy bonus.
     littleside-kl02) echo "$(args_of littleside-s0) --set target_kl=0.02" ;;
     littleside-ent01) echo "$(args_of littleside-s0) --set entropy_coef=0.01" ;;
@@ -85,7 +86,7 @@ args_of() {
     littleside-ent01cap) echo "$(args_of littleside-ent01) --set max_std=1.0" ;;
     bench-ent01cap) echo "$(args_of bench-ent01) --set max_std=1.0" ;;
     # The cube on the proximal finger links (centre x 36-50 mm, beyond the knuckle axes), y
-    # uniform +-15 mm, any heading: near yaw 0 curling tips it E-up (session 7: a constant curl
+    # uniform +-15 mm, any heading: near yaw 0 curling tips it E-up (measured: a constant curl
     # and random actions flip 98-100% at yaw +-0.5); sideways it must be rolled by the fingers.
     fingers-yawpi) echo "--seed 0 $oh --env-set init.cube_pos=0.043,0.0,0.0033 --env-set init.cube_xy_noise=0.007,0.015 --env-set init.cube_yaw_noise=3.14159" ;;
     # The same without the headings a curl solves (|yaw| >= 0.8 rad: yaw 0.8 to 2 pi - 0.8).
@@ -141,8 +142,8 @@ if [ -n "${OUT:-}" ]; then   # one file: the device tool returns at most 8
 fi
 [ "$episodes" -gt 0 ] || exit 0
 # One evaluation at a time, each with its own time limit (EVAL_S, default 150 s: ~50 s on an H100
-# for 10,000 episodes): five at once after training printed nothing within ~150 s on the H100 in
-# session 5 and were cut off by the call limit. Slim checkpoints: the physics batch is not read.
+# for 10,000 episodes): five at once after training printed nothing within ~150 s on the H100
+# and were cut off by the call limit. Slim checkpoints: the physics batch is not read.
 for r in "${runs[@]}"; do
   timeout -k 10 "${EVAL_S:-150}" python3 -m mhsa_clppo.evaluate --checkpoint "runs/probe/slim/$r" \
       --episodes "$episodes" --json 2> "runs/probe/$r.eval.log" | tail -n 1 > "runs/probe/$r.eval.json"

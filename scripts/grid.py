@@ -190,7 +190,7 @@ def env_set_note(recs) -> str:
   """Which columns met another env than their policy's own (robustness.py --env-set)."""
   return ("" if not any(d.get("env_set") for d in recs) else
           ". Each column meets the env its policy was trained on (named as on that day: before "
-          "session 13 `UnderactuatedHandCubeFlip` meant today's `...Wide`) unless its heading "
+          "the yaw gap `UnderactuatedHandCubeFlip` meant today's `...Wide`) unless its heading "
           "names --env-set overrides")
 
 
@@ -224,8 +224,14 @@ def _reruns(record) -> str:
   return ", ".join(f"{', '.join(rs)} ({', '.join(b)})" for rs, b in groups)
 
 
+# What an evaluation written before version 0.2 (no success_rule in it) counted.
+INSTANT_RULE = ("the instantaneous rule of version 0.1 (delta_align > 0.9 at one control step, "
+                "not dropped), which the 0.1 policies met by throwing the cube (docs/task.md, "
+                "\"Success\")")
+
+
 def robustness_lines(files) -> list:
-  """Issue 14's one-factor table from `scripts/robustness.py` JSON files: one column pair (MJX,
+  """The one-factor robustness table from `scripts/robustness.py` JSON files: one column pair (MJX,
   plain MuJoCo) per policy, success % with its 95% interval."""
   recs = [json.loads(pathlib.Path(f).read_text()) for f in files]
   if not recs:
@@ -572,8 +578,11 @@ def cmd_report(args) -> int:
   devices = sorted({r["device"] for recs in budgets for r in recs.values()})
   envs = sorted({r.get("config", {}).get("env_name", "?") for recs in budgets for r in recs.values()})
   eps = "/".join(f"{e:,}" for e in sorted({r["episodes"] for recs in budgets for r in recs.values()}))
+  rules = sorted({s["eval"].get("success_rule", INSTANT_RULE) for recs in budgets
+                  for r in recs.values() for s in r["seeds"]})
   lines += [f"Task (its name when these rows ran): {', '.join(f'`{e}`' for e in envs)}. "
-            f"Device: {', '.join(devices)}.", ""]
+            f"Device: {', '.join(devices)}.", "",
+            f"Success rule of these evaluations: {'; '.join(rules)}.", ""]
   fig_path = doc.with_name(doc.stem + "_curves.png")
   if len(budgets) > 1:
     lines += summary_lines(budgets, eps)
@@ -684,7 +693,7 @@ def main(argv=None) -> int:
   r.add_argument("--env", default=None, help="registered env name (default: the benchmark env)")
   r.add_argument("--resume", action="store_true",
                  help="continue each algo's runs from their latest checkpoints (where they have "
-                      "one) up to --total-steps, e.g. over several short GPU sessions")
+                      "one) up to --total-steps, e.g. over several short GPU jobs")
   g = sub.add_parser("report", help="docs/results.md + docs/results_curves.png from the results JSON")
   g.add_argument("--results", nargs="+", default=None, metavar="FOLDER",
                  help="results folders, one per env-step budget (default: every folder under "

@@ -17,8 +17,8 @@
 # --stage copies the carried part to /tmp/wp; --install does that too, then joins all parts,
 # checks the hash and unpacks into /tmp/site, next to the wheels (it names any part not staged).
 # `bash scripts/pack_warp.sh --check [WHEELS]` says whether the parts still fit beside today's
-# tree (it grows with commits: session 35's 18.3 MB no longer left room for session 12's two
-# parts); if not, rerun the script to cut them again.
+# tree (it grows with commits: at 18.3 MB it no longer left room for two parts cut when it
+# was smaller); if not, rerun the script to cut them again.
 # Env: PACK_WARP_LIMIT (bytes a call may carry, 67108864), PACK_WARP_MARGIN (room kept for tree
 # growth and small carried folders, 1000000), WARP_STAGE (/tmp/wp), WARP_SITE (/tmp/site).
 set -euo pipefail

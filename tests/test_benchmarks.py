@@ -73,7 +73,7 @@ def test_summary_ratios_and_targets():
   md = sps.markdown(res, [], s)
   assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | NOT met |" in md
   assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
-  # On MuJoCo Warp, MHSA-CL-PPO's bar is issue 13's 0.7; PPO's stays 0.6.
+  # On MuJoCo Warp, MHSA-CL-PPO's bar is 0.7; PPO's stays 0.6.
   warp = [{"kind": "env", "impl": "ours", "num_envs": 64, "steps_per_s": 1000.0, "physics": "warp",
            "status": "ok"}] + [
       {"kind": "train", "impl": "ours", "algo": a, "num_envs": 64, "steps_per_s": 650.0,
@@ -144,7 +144,7 @@ def _cross_impl_rows():
   return rows
 
 
-def test_cross_impl_summary_and_issue13_targets():
+def test_cross_impl_summary_and_warp_targets():
   rows = _cross_impl_rows()
   s = sps.summarize(rows, [], {"backend": "gpu", "device": "H100"})
   assert s["physics"] == ["jax", "warp"]

@@ -59,7 +59,7 @@ def test_configs_saved_before_the_yaw_centre_and_slots_keep_their_start_region()
   del init["cube_yaw"], init["cube_y_slots"], init["cube_yaw_gap"]
   cfg = loading.config_from_saved(dict(saved, algo="ppo", env_name="UnderactuatedHandCubeFlip"))
   assert cfg.env.init.cube_yaw == 0.0 and cfg.env.init.cube_y_slots == ()
-  assert cfg.env.init.cube_yaw_gap == 0.0       # saved before session 13: no gap near yaw pi
+  assert cfg.env.init.cube_yaw_gap == 0.0       # saved before the yaw gap: no gap near yaw pi
   new = loading.config_from_saved(dict(training.default_config("ppo").to_dict(), algo="ppo",
                                        env_name="UnderactuatedHandCubeFlip"))
   assert new.env.init.cube_yaw > 3.1 and len(new.env.init.cube_y_slots) == 3

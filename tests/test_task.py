@@ -1,4 +1,4 @@
-"""The RH56DFX hand and its task variants (issue 12): mass, caps, latency, randomisation, and the
+"""The RH56DFX hand and its task variants: mass, caps, latency, randomisation, and the
 baseline script. Most checks run the env's own rules through its plain-MuJoCo twin (no compile);
 one jitted MJX reset/step of the DR variant checks the same on the device path."""
 
@@ -246,7 +246,7 @@ def test_randomised_model_matches_what_mujoco_derives_from_it(dr_mjx):
 def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):
   """The edge reaches the collision filters too (geom_aabb): plain MuJoCo tests a geom's local
   bounding box before the narrow phase, so with the XML's 2 cm box a 2.2 cm cube sank ~1 mm
-  further into the palm before it touched it (session 20's robustness row)."""
+  further into the palm before it touched it (the robustness table's cube-edge row)."""
   env = dr_mjx[0]
   sim = hand_cube_mujoco.HandCubeMujoco(env)
   u = np.full(hand_cube.NUM_START_UNIFORMS, 0.5)
@@ -292,38 +292,106 @@ def test_baseline_script_runs(tmp_path):
   assert res["env_set"] == ["init.cube_yaw_noise=0.1"]
 
 
-def _script(name):
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
-
-
 @pytest.mark.parametrize("name", ["UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipDR"])
 def test_robustness_rows_pin_every_range_and_move_one_factor(name):
   from mhsa_clppo import config as config_lib  # pylint: disable=import-outside-toplevel
-  rob = _script("robustness")
+  from mhsa_clppo.experiments import robustness as rob  # pylint: disable=import-outside-toplevel
   cfg = envs.get_default_config(name)
   rows = rob.one_factor(cfg)
-  assert len(rows) == 12 and "nominal" in rows
+  assert list(rows) == ["nominal", "friction x0.5", "friction x0.7", "friction x1.5",
+                        "cube mass x0.5", "cube mass x2", "cube edge 1.8 cm", "cube edge 2.2 cm",
+                        "start positions x2", "start positions x4", "headings full circle",
+                        "latency +1 step", "latency +2 steps", "servo kp x0.7", "servo kp x1.3",
+                        "joint damping x2", "observation noise"]
   u = np.random.default_rng(0).random((6, len(hand_cube.DR_NAMES)))
+  lat = int(cfg.latency_steps)
   want = {"friction": 1.0, "cube_mass": 1.0, "cube_edge": 0.02, "actuator_gain": 1.0, "damping": 1.0,
-          "latency": int(cfg.latency_steps)}
-  moved = {"friction x0.5": ("friction", 0.5), "friction x1.5": ("friction", 1.5),
+          "latency": lat}
+  moved = {"friction x0.5": ("friction", 0.5), "friction x0.7": ("friction", 0.7),
+           "friction x1.5": ("friction", 1.5), "cube mass x0.5": ("cube_mass", 0.5),
            "cube mass x2": ("cube_mass", 2.0), "cube edge 1.8 cm": ("cube_edge", 0.018),
-           "latency +1 step": ("latency", int(cfg.latency_steps) + 1),
-           "actuator gain x0.7": ("actuator_gain", 0.7)}
-  for row in ["nominal", "observation noise", "start ranges x2", *moved]:
+           "cube edge 2.2 cm": ("cube_edge", 0.022), "latency +1 step": ("latency", lat + 1),
+           "latency +2 steps": ("latency", lat + 2), "servo kp x0.7": ("actuator_gain", 0.7),
+           "servo kp x1.3": ("actuator_gain", 1.3), "joint damping x2": ("damping", 2.0)}
+  for row in rows:
     env = envs.load(name, config_lib.apply_overrides(cfg, rows[row]))
     here = dict(want, **dict([moved[row]])) if row in moved else want
     for uu in u:   # whatever the uniforms: every factor at its pinned value
       dr = env.sample_dr(uu, xp=np)
       assert {k: float(v) for k, v in dr.items()} == pytest.approx(here), row
     assert env.has_obs_noise == (row == "observation noise"), row   # the DR variant's noise is off
-  wide = rows["start ranges x2"]
-  assert wide["init.cube_xy_noise"] == pytest.approx(tuple(2 * v for v in cfg.init.cube_xy_noise))
-  assert wide["init.cube_yaw_noise"] == pytest.approx(2 * cfg.init.cube_yaw_noise)
+    assert env.queue_length >= here["latency"] + 1, row
+  x4 = rows["start positions x4"]
+  assert x4["init.cube_xy_noise"] == pytest.approx(tuple(4 * v for v in cfg.init.cube_xy_noise))
+  assert "init.cube_yaw_noise" not in x4 and "init.cube_yaw_noise" not in rows["start positions x2"]
+  assert rows["headings full circle"]["init.cube_yaw_gap"] == 0.0
+
+
+def test_robustness_rows_reach_the_physics_of_both_engines():
+  """Each physics row's factor is in the models the engines step: the MJX model the env's step
+  builds (model_fields) and the MjModel of the plain-MuJoCo twin, read back field by field."""
+  from mhsa_clppo import config as config_lib  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.experiments import robustness as rob  # pylint: disable=import-outside-toplevel
+  cfg = envs.get_default_config("UnderactuatedHandCubeFlip")
+  rows = rob.one_factor(cfg)
+  nominal = envs.load("UnderactuatedHandCubeFlip", config_lib.apply_overrides(cfg, rows["nominal"]))
+  m0 = hand_cube_mujoco.HandCubeMujoco(nominal)._model(nominal.sample_dr(np.zeros(6), xp=np))  # pylint: disable=protected-access
+  m = nominal.mj_model
+  cube_b, cube_g = m.body("cube").id, m.geom("cube").id
+  servo = np.arange(len(hand_cube.ACTUATED_JOINTS))
+  checks = {  # row: (field, index, factor against nominal)
+      "friction x0.5": ("geom_friction", (slice(None), 0), 0.5),
+      "friction x0.7": ("geom_friction", (slice(None), 0), 0.7),
+      "friction x1.5": ("geom_friction", (slice(None), 0), 1.5),
+      "cube mass x0.5": ("body_mass", cube_b, 0.5),
+      "cube mass x2": ("body_mass", cube_b, 2.0),
+      "cube edge 1.8 cm": ("geom_size", cube_g, 0.9),
+      "cube edge 2.2 cm": ("geom_size", cube_g, 1.1),
+      "servo kp x0.7": ("actuator_gainprm", (servo, 0), 0.7),
+      "servo kp x1.3": ("actuator_gainprm", (servo, 0), 1.3),
+      "joint damping x2": ("dof_damping", slice(None), 2.0),
+  }
+  for row, (field, idx, factor) in checks.items():
+    env = envs.load("UnderactuatedHandCubeFlip", config_lib.apply_overrides(cfg, rows[row]))
+    dr = env.sample_dr(np.full(len(hand_cube.DR_NAMES), 0.3), xp=np)
+    twin = hand_cube_mujoco.HandCubeMujoco(env)._model(dr)  # pylint: disable=protected-access
+    mjx_fields = env.model_fields(dr)
+    want = factor * np.asarray(getattr(m0, field))[idx]
+    np.testing.assert_allclose(np.asarray(getattr(twin, field))[idx], want, rtol=1e-6, err_msg=row)
+    np.testing.assert_allclose(np.asarray(mjx_fields[field])[idx], want, rtol=1e-5, err_msg=row)
+
+
+def test_robustness_start_rows_stay_on_the_fingers():
+  """The widened start rows keep the cube on the finger links (init.cube_xy_clip): in front of
+  the palm block (never sunk into it), behind the fingertips, between the outer fingers; the
+  nominal starts are exactly those of the benchmark; the heading row spans the whole circle."""
+  from mhsa_clppo import config as config_lib  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.experiments import robustness as rob  # pylint: disable=import-outside-toplevel
+  cfg = envs.get_default_config("UnderactuatedHandCubeFlip")
+  rows = rob.one_factor(cfg)
+  u = np.random.default_rng(1).random((3000, hand_cube.NUM_START_UNIFORMS))
+  bench = envs.load("UnderactuatedHandCubeFlip")
+  x_lo, x_hi, y_lo, y_hi = hand_cube.ON_FINGERS
+  for row, spread in (("nominal", 1), ("start positions x2", 2), ("start positions x4", 4)):
+    env = envs.load("UnderactuatedHandCubeFlip", config_lib.apply_overrides(cfg, rows[row]))
+    q = np.stack([env.start_state(uu, xp=np)[0] for uu in u])
+    xy = np.stack([env.cube_pos_palm(qq) for qq in q])
+    assert (xy[:, 0] >= x_lo).all() and (xy[:, 0] <= x_hi).all(), row
+    assert (xy[:, 1] >= y_lo).all() and (xy[:, 1] <= y_hi).all(), row
+    # the palm block ends at x 0.020: a cube turned any way reaches 0.0142 from its centre
+    assert xy[:, 0].min() > 0.020 + 0.01 * np.sqrt(2), row
+    width = np.ptp(xy[:, 0])
+    assert width == pytest.approx(min(2 * spread * cfg.init.cube_xy_noise[0],
+                                      cfg.init.cube_pos[0] + spread * cfg.init.cube_xy_noise[0] - x_lo), rel=0.01), row
+    if row == "nominal":
+      q0 = np.stack([bench.start_state(uu, xp=np)[0] for uu in u])
+      np.testing.assert_array_equal(q, q0)
+  full = envs.load("UnderactuatedHandCubeFlip", config_lib.apply_overrides(cfg, rows["headings full circle"]))
+  yaw = np.array([2 * np.arctan2(full.start_state(uu, xp=np)[0][full.cube_qadr + 6],
+                                 full.start_state(uu, xp=np)[0][full.cube_qadr + 3]) for uu in u[:500]])
+  yaw = np.mod(yaw, 2 * np.pi)
+  assert np.histogram(yaw, bins=8, range=(0, 2 * np.pi))[0].min() > 30   # every octant drawn
 
 
 def test_rest_check_script_counts_starts(capsys):

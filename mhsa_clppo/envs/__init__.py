@@ -14,8 +14,8 @@ from mhsa_clppo.envs import hand_cube
 from mhsa_clppo.envs.hand_cube import HandCubeFlip
 
 # One env class, config presets (docs/task.md): the benchmark, with domain randomisation, the
-# benchmark of sessions 7-12 (every heading but those a curl solves), the easy start (a curl
-# solves it), the overhang start behind the knuckle line (the benchmark of sessions 3-6,
+# previous benchmark (every heading but those a curl solves), the easy start (a curl
+# solves it), the overhang start behind the knuckle line (the first RH56DFX benchmark,
 # unsolved), and the first hand of this project.
 _REGISTRY: Dict[str, Tuple[Callable[..., Any], Callable[[], ml_collections.ConfigDict]]] = {
     "UnderactuatedHandCubeFlip": (HandCubeFlip, hand_cube.default_config),

@@ -76,7 +76,7 @@ ACTION_SIZE = 12
 FACE_E_LOCAL = (1.0, 0.0, 0.0)
 # Start regions of the RH56DFX variants (palm frame, m / rad): docs/task.md says how they were
 # chosen and what a constant action, the open-loop script and trained policies get on them.
-# Benchmark (session 13): the cube lies on the proximal finger links (centre x 36-50 mm, the
+# Benchmark: the cube lies on the proximal finger links (centre x 36-50 mm, the
 # knuckle axes at 28.5 mm) in one of the three grooves between neighbouring fingers (y -16.5,
 # +3 or +22.5 mm, +-3 mm: there it rests; centred over a finger's round pad it rolls off), face
 # E pointing sideways: at least 0.8 rad away from pointing along the fingers (near yaw 0 curling
@@ -85,15 +85,21 @@ FACE_E_LOCAL = (1.0, 0.0, 0.0)
 # more than 13-39%: docs/task.md, "The start region's path"), i.e. yaw pi +- [0.8, pi - 0.8].
 # The fingers under one side must roll it 90 degrees, which finger depending on where it lies
 # and which way it is turned. Centred on pi, the start quaternions have q_z > 0 (the policy reads
-# q, not -q). Wide (the benchmark of sessions 7-12): the same without the gap near pi.
+# q, not -q). Wide (the previous benchmark): the same without the gap near pi.
 FINGER_GROOVES = (-0.0165, 0.003, 0.0225)
+# Where a start on the fingers may lie however wide its ranges are set (init.cube_xy_clip, palm
+# frame, m): in front of the palm block (its edge at x 0.020, plus the cube's half-diagonal, so a
+# start never sinks into the palm), behind the extended fingertips (0.106, less a cube) and
+# between the outer fingers' pads (index centre -0.026, little 0.032).
+ON_FINGERS = (0.035, 0.09, -0.035, 0.037)
 WIDE_START = {"cube_pos": (0.043, 0.0, 0.0033), "cube_xy_noise": (0.007, 0.003),
               "cube_y_slots": FINGER_GROOVES, "cube_yaw": float(np.pi),
-              "cube_yaw_noise": float(np.pi) - 0.8, "cube_yaw_gap": 0.0, "finger_noise": 0.05}
+              "cube_yaw_noise": float(np.pi) - 0.8, "cube_yaw_gap": 0.0, "finger_noise": 0.05,
+              "cube_xy_clip": ON_FINGERS}
 HARD_START = dict(WIDE_START, cube_yaw_gap=0.8)
 # Easy: the same grooves with face E pointing along the fingers (yaw +-0.5): a curl flips it.
 EASY_START = dict(WIDE_START, cube_yaw=0.0, cube_yaw_noise=0.5)
-# Overhang (the benchmark of sessions 3-6): the cube on the palm, overhanging its front edge by
+# Overhang (the first RH56DFX benchmark): the cube on the palm, overhanging its front edge by
 # 2.5-7.5 mm (centre x 12.5-17.5 mm), its front face 11-16 mm behind the knuckle axes, yaw
 # +-0.5 rad: curling alone slides it back onto the thenar step; a flip needs one finger holding
 # the cube's top while another lifts the overhang. Per-start plans exist for ~40% of starts, but
@@ -187,6 +193,9 @@ def legacy_config() -> ml_collections.ConfigDict:
   # Headings closer than this to cube_yaw are left out: yaw = cube_yaw +- [gap, cube_yaw_noise].
   c.init.cube_yaw_gap = 0.0
   c.init.cube_y_slots = ()                # y centres to pick from (m); empty: cube_pos[1]
+  # (x_lo, x_hi, y_lo, y_hi), m: every position range (centre +- noise, per y slot) is cut to
+  # this box, so that widened ranges (the robustness table's) keep the cube on the hand.
+  c.init.cube_xy_clip = (-1.0, 1.0, -1.0, 1.0)
   c.init.finger_noise = 0.05              # uniform [0, x] rad on each actuated joint
   c.drop = ml_collections.ConfigDict()
   c.drop.min_z = -0.01      # cube centre below palm plane - half edge: fell off the palm
@@ -243,7 +252,7 @@ def default_config() -> ml_collections.ConfigDict:
 
 
 def wide_config() -> ml_collections.ConfigDict:
-  """UnderactuatedHandCubeFlipWide: the benchmark of sessions 7-12, any heading at least 0.8 rad
+  """UnderactuatedHandCubeFlipWide: the previous benchmark, any heading at least 0.8 rad
   from face E along the fingers (yaw 0.8 to 2 pi - 0.8), the headings near pi included."""
   return _with_start(_rh56_config(), WIDE_START)
 
@@ -256,7 +265,7 @@ def easy_config() -> ml_collections.ConfigDict:
 
 def overhang_config() -> ml_collections.ConfigDict:
   """UnderactuatedHandCubeFlipOverhang: the cube on the palm overhanging its front edge, behind
-  the knuckle line (OVERHANG_START; the benchmark until session 7, unsolved by RL so far)."""
+  the knuckle line (OVERHANG_START; the first RH56DFX benchmark, unsolved by RL so far)."""
   return _with_start(_rh56_config(), OVERHANG_START)
 
 
@@ -347,6 +356,14 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
   for name in ("cube_yaw_noise", "finger_noise"):
     if c.init[name] < 0:
       raise ValueError(f"init.{name} must be >= 0, got {c.init[name]}")
+  clip = tuple(c.init.cube_xy_clip)
+  if len(clip) != 4 or not (clip[0] < clip[1] and clip[2] < clip[3]):
+    raise ValueError(f"init.cube_xy_clip must be (x_lo, x_hi, y_lo, y_hi) with lo < hi, got {clip}")
+  for centre, half, lo, hi in [(c.init.cube_pos[0], c.init.cube_xy_noise[0], clip[0], clip[1])] + [
+      (y, c.init.cube_xy_noise[1], clip[2], clip[3]) for y in (c.init.cube_y_slots or (c.init.cube_pos[1],))]:
+    if centre + half < lo or centre - half > hi:
+      raise ValueError(f"init.cube_xy_clip {clip} leaves no start of the range {centre - half:g}.."
+                       f"{centre + half:g} m")
   if not 0 <= c.init.cube_yaw_gap <= c.init.cube_yaw_noise:
     raise ValueError(f"init.cube_yaw_gap ({c.init.cube_yaw_gap}) must lie in [0, init.cube_yaw_noise "
                      f"({c.init.cube_yaw_noise}); set init.cube_yaw_gap=0 for a range without a gap")
@@ -354,6 +371,18 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
     raise ValueError(f"drop.max_dist must be positive, got {c.drop.max_dist}")
   if c.unstable_qvel <= 0:
     raise ValueError(f"unstable_qvel must be positive, got {c.unstable_qvel}")
+
+
+def _cut(centre: float, half: float, lo: float, hi: float) -> Tuple[float, float]:
+  """(centre, half-width) of the range centre +- half cut to [lo, hi] (config floats: static).
+  A range inside [lo, hi] comes back unchanged, so its draws are exactly the uncut ones."""
+  a, b = max(centre - half, lo), min(centre + half, hi)
+  if a > b:
+    raise ValueError(f"start range {centre - half:g}..{centre + half:g} lies outside "
+                     f"init.cube_xy_clip's {lo:g}..{hi:g}")
+  if (a, b) == (centre - half, centre + half):
+    return centre, half
+  return 0.5 * (a + b), 0.5 * (b - a)
 
 
 def delta_align_quat(quat):
@@ -546,7 +575,7 @@ class HandCubeFlip(Env):
         "geom_rbound": n["geom_rbound"] * one(self._cube_geom, edge),
         # The local bounding box plain MuJoCo's and MuJoCo Warp's collision filters test before
         # the narrow phase ([ngeom, 6]; MJX-JAX does not read it). Left at 2 cm, a 2.2 cm cube
-        # sank ~1 mm further into the palm before any contact was made (session 20).
+        # sank ~1 mm further into the palm before any contact was made.
         "geom_aabb": n["geom_aabb"] * one(self._cube_geom[:, None] * AABB_HALF_SIZES, edge),
         # Position servos: force = kp q* - kp q (gain kp, bias -kp).
         "actuator_gainprm": n["actuator_gainprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
@@ -558,18 +587,24 @@ class HandCubeFlip(Env):
     """(qpos [nq], ctrl [12]) of a start from NUM_START_UNIFORMS uniforms u in [0, 1).
 
     Cube face A up at config.init.cube_pos +- cube_xy_noise (its height follows the cube's
-    edge; with cube_y_slots, y is one of those centres, equally likely, +- cube_xy_noise[1]),
+    edge; with cube_y_slots, y is one of those centres, equally likely, +- cube_xy_noise[1];
+    each range cut to init.cube_xy_clip, uniform over what is left),
     yaw cube_yaw +- cube_yaw_noise (less the headings within cube_yaw_gap of cube_yaw), actuated
     joints in [0, finger_noise] with their coupled joints following, at rest (ctrl = q, 0).
     """
     c = self._config.init
     sym = 2.0 * u - 1.0
-    xy = xp.asarray(c.cube_pos[:2]) + sym[:2] * xp.asarray(c.cube_xy_noise)
+    x_lo, x_hi, y_lo, y_hi = c.cube_xy_clip
+    x_c, x_n = _cut(c.cube_pos[0], c.cube_xy_noise[0], x_lo, x_hi)
+    y_c, y_n = _cut(c.cube_pos[1], c.cube_xy_noise[1], y_lo, y_hi)
+    xy = xp.asarray([x_c, y_c]) + sym[:2] * xp.asarray([x_n, y_n])
     if c.cube_y_slots:  # one uniform picks the slot and the offset in it: no extra draws
       k = len(c.cube_y_slots)
       pick = xp.minimum(xp.floor(u[1] * k), k - 1)
-      centre = xp.asarray(c.cube_y_slots)[pick.astype(int)]
-      xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * c.cube_xy_noise[1]])
+      cut = [_cut(y, c.cube_xy_noise[1], y_lo, y_hi) for y in c.cube_y_slots]
+      centre = xp.asarray([cc for cc, _ in cut])[pick.astype(int)]
+      half = xp.asarray([hh for _, hh in cut])[pick.astype(int)]
+      xy = xp.stack([xy[0], centre + (2.0 * (u[1] * k - pick) - 1.0) * half])
     if c.cube_yaw_gap > 0:  # the same one uniform, mapped onto the two bands either side
       span = c.cube_yaw_noise - c.cube_yaw_gap
       side = xp.where(sym[2] < 0, -1.0, 1.0)   # not sign(): 0 would land inside the gap

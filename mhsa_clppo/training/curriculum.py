@@ -15,8 +15,8 @@ measures success against the new target. Episodes finishing in the same step all
 With B parallel envs both counts are at least B (`batch_kwargs`): the first episodes to finish
 after training starts are the short ones, successes, while every failure runs to the time limit,
 so a rate over the first 200 finished episodes of 4,096 envs says "success" long before one
-episode per env has ended (session 11, before this floor: Initial -> Final inside the first
-update of a 4,096-env run whose success at the 0.7 target was ~10%). At least one episode per
+episode per env has ended (without this floor: Initial -> Final inside the first update of a
+4,096-env run whose success at the 0.7 target was ~10%). At least one episode per
 env in the window and in the phase makes it a rate over the whole batch. At B <= 200 (the CPU
 runs) the paper-sized 200 stands unchanged.
 """

@@ -27,7 +27,7 @@ import optax
 from brax.envs.base import Env, State
 from flax import struct
 
-from mhsa_clppo import envs
+from mhsa_clppo import config as config_lib, envs
 from mhsa_clppo.training import acting, curriculum as cl, networks, ppo
 
 summarize = acting.summarize
@@ -67,11 +67,18 @@ def default_config(algo: str = "ddpg", env_name: str = envs.DEFAULT_ENV) -> ml_c
   return c
 
 
+# Every numeric setting's valid range (as ppo.RANGES).
+RANGES = {
+    **ppo.COMMON_RANGES,
+    **dict.fromkeys(("batch_size", "buffer_size", "grad_steps"), ppo.COUNT),
+    **dict.fromkeys(("exploration_noise", "learning_starts"), ppo.NONNEG),
+    "tau": ppo.RATE,
+}
+
+
 def validate(c: ml_collections.ConfigDict) -> None:
-  for k in ("num_envs", "unroll_length", "batch_size", "buffer_size", "grad_steps", "total_steps",
-            "updates_per_call"):
-    if int(c[k]) <= 0:
-      raise ValueError(f"{k} must be positive, got {c[k]}")
+  """Raises ValueError with a one-line reason for settings the trainer can't run."""
+  config_lib.check_ranges(c, RANGES)
   if c.buffer_size < c.num_envs * c.unroll_length:
     raise ValueError(f"buffer_size ({c.buffer_size}) must hold one rollout "
                      f"({c.num_envs * c.unroll_length} transitions)")

@@ -47,7 +47,8 @@ def as_trained(saved: Dict[str, Any]) -> Dict[str, Any]:
     return saved
   if "num_minibatches" in saved and "trained_num_minibatches" not in saved:
     raise LoadError("this slim export does not record the number of minibatches it trained "
-                    "with (exported before session 8): resume from the full run instead")
+                    "with (exported by an older version that did not record it): resume from the "
+                    "full run instead")
   out = {k: v for k, v in saved.items() if k not in METADATA_KEYS}
   out["num_envs"] = saved["trained_num_envs"]
   if "num_minibatches" in saved:
@@ -73,9 +74,9 @@ def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
     saved.pop(k, None)
   init = saved.get("env", {}).get("init")
   if isinstance(init, dict):
-    # Saved before the start region had a yaw centre and y slots (session 7): yaw was centred
+    # Saved before the start region had a yaw centre and y slots: yaw was centred
     # on 0 and y uniform, whereas the benchmark's defaults are now pi and the finger grooves;
-    # before the yaw gap (session 13) every heading in the range was drawn.
+    # before the yaw gap existed every heading in the range was drawn.
     saved["env"] = dict(saved["env"], init={"cube_yaw": 0.0, "cube_y_slots": [],
                                             "cube_yaw_gap": 0.0, **init})
   try:

@@ -56,7 +56,7 @@ def _logits_t(st: jax.Array, p1, p2, p3, p4) -> jax.Array:
 # and loops over 27 numbers), and the sums over the batch for the parameter cotangents are long
 # row reductions. In the [B, h, n, n] layout the softmax's reductions run over a minor axis of
 # 27, which the GPU does poorly: there the core took ~0.45 ms forward and ~1 ms forward +
-# backward on 8,192 samples of an H100 (`benchmarks/mhsa_layer.py`, session 7), far above its
+# backward on 8,192 samples of an H100 (`benchmarks/mhsa_layer.py`), far above its
 # arithmetic.
 def _fused_fwd(s, p1, p2, p3, p4, a_v, b_v):
   """y [B, n] as factored_attention's, and what the backward pass needs: the inputs and two
@@ -89,7 +89,7 @@ def core_cotangents(st, p1, p2, p3, a_v, vals, alpha, z, g, hold_dl: bool = Fals
   s_j p1 + p2 (by s_i), s_i p1 + p3 (by s_j) and s_i s_j, s_i, s_j, 1 (by p1..p4).
   hold_dl: write dlogits to memory once (an optimisation barrier) so that XLA cannot fuse its
   recomputation into each reduction; only `benchmarks/mhsa_layer.py`'s mhsa_saved experiment
-  (slower than without it: core VJP 1,060 vs 995 us on an H100, session 33).
+  (slower than without it: core VJP 1,060 vs 995 us on an H100).
   """
   si, sj = st[None, :, None, :], st[None, None, :, :]
   col = lambda p: p[..., None]
@@ -132,7 +132,7 @@ class MHSA(nn.Module):
   and since W^O and the to-state projection are one affine map (per head: u_h [d], c []),
     y_i = c + sum_h sum_j alpha[h, i, j] (s_j a[h, j] + b[h, j]),  a, b = [h, n].
   Per sample this touches [h, n, n] numbers and no [n, h*d] tensor or tiny batched matmul; on
-  an H100 it made the SGD phase of an MHSA-CL-PPO update 2.9x faster (benchmarks/, issue 6). The
+  an H100 it made the SGD phase of an MHSA-CL-PPO update 2.9x faster (benchmarks/). The
   parameters (names, shapes, initialisers) are those of the plain layer, which
   `tests/test_training.py` keeps as the reference it must match.
 
@@ -164,7 +164,7 @@ class MHSA(nn.Module):
     # Parameter-only products, each projection applied once to its inputs stacked: on a GPU
     # every separate tiny product is a kernel launch in the forward pass and two more in the
     # backward. Batched, the actor's gradient has 27 dot_generals instead of 62 (its MLP alone
-    # has 8; `benchmarks/mhsa_layer.py` counts them): session 6 measured the MHSA SGD step at ~0.4 ms over PPO's per minibatch, far
+    # has 8; `benchmarks/mhsa_layer.py` counts them): on an H100 the MHSA SGD step took ~0.4 ms over PPO's per minibatch, far
     # more than its [B, 3, 27, 27] arithmetic, which is what launch latency would explain.
     def token_affine(name):
       """(A, B) [n, h, d] of projection `name`: proj(e_i) = s_i A_i + B_i."""
@@ -204,7 +204,7 @@ class Actor(nn.Module):
   init_std: float = 0.6
   min_std: float = 1e-3
   # > 0: std capped there. The env clips actions to [-1, 1], so without a cap an entropy bonus
-  # is maximised by an ever wider Gaussian at no cost in the env (session 6: std -> about e^18).
+  # is maximised by an ever wider Gaussian at no cost in the env (measured: std -> about e^18).
   max_std: float = 0.0
   mhsa_fused_grad: bool = True    # MHSA.fused_grad: its hand-written VJP (False: plain autodiff)
   mhsa_pallas: bool = False       # MHSA.pallas: its core as Pallas kernels

@@ -5,22 +5,22 @@ Same values as `networks.factored_attention` / `networks.fused_attention`:
   alpha[h, i] = softmax_j(s_i s_j P1 + s_i P2 + s_j P3 + P4)[h, i],
 for s [B, n] and P1..P4 [h, n, n], a, b [h, n] (parameter-only products, made outside).
 
-Why a kernel: session 13's profile of the SGD phase on an H200 found it device-bound (93% busy)
-at 0.525 ms of kernels per SGD step against PPO's 0.170 ms, and issue 13's 0.7x target needs that
-phase ~1.6x faster. Under XLA the [h, n, n, B] work of the backward pass is spread over several
-fusions that each recompute or reread it. Here one program owns BLOCK samples of one head and
-ROWS of its 27 query rows, keeps every [n, BLOCK] row in registers and loops over its query rows,
-so each number of the [h, n, n, B] tensor is made once per pass and never touches memory. The
-batch is the minor axis (one lane per sample, as in `networks._fused_fwd`); the 27 tokens are
-padded to 32 because Triton's tensors have power-of-two sizes, the padded keys given logit -1e30
-so their weight is 0.
+Why a kernel: a profile of the SGD phase on an H200 found it device-bound (93% busy) at 0.525 ms of
+kernels per SGD step against PPO's 0.170 ms, and the 0.7x target (MHSA-CL-PPO training on MuJoCo
+Warp at >= 0.7x the env-only steps/s) needs that phase ~1.6x faster. Under XLA the [h, n, n, B]
+work of the backward pass is spread over several fusions that each recompute or reread it. Here one
+program owns BLOCK samples of one head and ROWS of its 27 query rows, keeps every [n, BLOCK] row in
+registers and loops over its query rows, so each number of the [h, n, n, B] tensor is made once per
+pass and never touches memory. The batch is the minor axis (one lane per sample, as in
+`networks._fused_fwd`); the 27 tokens are padded to 32 because Triton's tensors have power-of-two
+sizes, the padded keys given logit -1e30 so their weight is 0.
 
-The grid is (B / BLOCK, h, ceil(27 / ROWS)). With every row in one program (ROWS 32, sessions
-14-37) there were too few warps to hide latency and the kernels lost to XLA; split over 7 row
-chunks with 2 warps per 32 samples (32x2x4, the default) the SGD phase of an update at 4,096 envs
-took 48.9 ms against XLA's 76.6 ms in the same profile (an H100, session 40), and MHSA-CL-PPO
-training on MuJoCo Warp ran at 0.70x the env-only rate (0.62x with XLA's layer). It is the
-trainer's default on one GPU (`ppo.uses_pallas`).
+The grid is (B / BLOCK, h, ceil(27 / ROWS)). With every row in one program (ROWS 32, the kernel's
+first layout) there were too few warps to hide latency and the kernels lost to XLA; split over 7
+row chunks with 2 warps per 32 samples (32x2x4, the default) the SGD phase of an update at 4,096
+envs took 48.9 ms against XLA's 76.6 ms in the same profile (an H100), and MHSA-CL-PPO training on
+MuJoCo Warp ran at 0.70x the env-only rate (0.62x with XLA's layer). It is the trainer's default on
+one GPU (`ppo.uses_pallas`).
 
 Lowered with Pallas's Triton backend on a GPU; elsewhere run by Pallas's interpreter (correct
 but slow: for the tests). The batch's sums for the parameter cotangents are written per
@@ -41,7 +41,7 @@ N = 32          # tokens padded to a power of two
 NEG = -1e30     # logit of a padded key: exp(NEG - max) == 0 in float32
 # Samples per program and Triton warps per program (a power of two each); benchmarks/
 # mhsa_layer.py --pallas-configs and profile_sgd.py --pallas-config sweep them with ROWS. In the
-# scanned SGD phase on an H100 (session 40, ms per phase): 32x2x4 48.9, 32x1x2 51.9, 64x2x4 51.9,
+# scanned SGD phase on an H100 (ms per phase): 32x2x4 48.9, 32x1x2 51.9, 64x2x4 51.9,
 # 32x1x4 54.4, 128x4x4 54.3, 16x1x4 54.8, 32x1x8 62.2; XLA's layer 76.6-78.1.
 BLOCK = 32
 NUM_WARPS = 2

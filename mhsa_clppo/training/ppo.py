@@ -26,7 +26,7 @@ import optax
 from brax.envs.base import Env, State
 from flax import struct
 
-from mhsa_clppo import envs
+from mhsa_clppo import config as config_lib, envs
 from mhsa_clppo.training import acting, curriculum as cl, losses, networks
 
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo")
@@ -74,7 +74,7 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # pass forward, one backward, same values) where they compile: training on one GPU
   # (`uses_pallas`); on a CPU or over several devices the XLA layer runs whatever this says. On
   # an H100 with MuJoCo Warp it made MHSA-CL-PPO training 1.14x faster (SGD phase 74 -> 46 ms an
-  # update at 4,096 envs; benchmarks/results/gpu_h100_warp_{xla_s40,pallas}.json, session 40).
+  # update at 4,096 envs; benchmarks/results/gpu_h100_warp_{xla_s40,pallas}.json).
   c.mhsa_pallas = True
   c.init_std = 0.6
   c.curriculum = ml_collections.ConfigDict()
@@ -90,12 +90,29 @@ def default_config(algo: str = "mhsa-cl-ppo",
   return c
 
 
+# Every numeric setting's valid range, (lo, hi, lo included, hi included): out of range is one
+# line naming the key, the value and the range (config.check_ranges). COMMON_RANGES are the
+# settings every trainer module shares (ddpg.py uses them too).
+_INF = config_lib.INF
+COUNT, NONNEG, POSITIVE = (1, _INF, True, False), (0, _INF, True, False), (0, _INF, False, False)
+RATE, UNIT = (0, 1, False, True), (0, 1, True, True)
+COMMON_RANGES = {
+    **dict.fromkeys(("num_envs", "unroll_length", "hidden", "total_steps", "updates_per_call",
+                     "checkpoint_every", "num_devices"), COUNT),
+    "seed": NONNEG, "lr_actor": RATE, "lr_critic": RATE, "gamma": UNIT, "max_grad_norm": POSITIVE,
+}
+RANGES = {
+    **COMMON_RANGES,
+    **dict.fromkeys(("num_minibatches", "num_epochs", "num_heads", "head_dim"), COUNT),
+    **dict.fromkeys(("entropy_coef", "target_kl", "max_std", "curriculum.min_phase_episodes"), NONNEG),
+    **dict.fromkeys(("init_std", "curriculum.window", "curriculum.ramp_episodes"), POSITIVE),
+    "gae_lambda": UNIT, "clip_eps": (0, 1, False, False), "curriculum.advance_threshold": RATE,
+}
+
+
 def validate(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError with a one-line reason for settings the trainer can't run."""
-  for k in ("num_envs", "unroll_length", "num_minibatches", "num_epochs", "total_steps",
-            "updates_per_call"):
-    if int(c[k]) <= 0:
-      raise ValueError(f"{k} must be positive, got {c[k]}")
+  config_lib.check_ranges(c, RANGES)
   if float(c.get("target_kl", 0.0)) < 0:
     raise ValueError(f"target_kl must be >= 0 (0 = off), got {c.target_kl}")
   max_std = float(c.get("max_std", 0.0))

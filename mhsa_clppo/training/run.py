@@ -334,7 +334,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     mgr.close()
   result = dict(rows[0][-1]) if rows[0] else {}
   result.update(first_update_s=first_update_s, total_wall_s=time.time() - t_start,
-                final_state=state, interrupted=interrupted,
+                final_state=state, interrupted=interrupted, last_checkpoint=last_ckpt,
+                checkpoint_dir=str(dirs[0] / "checkpoints"), tb_dir=str(dirs[0] / "tb"),
                 resumed_at_env_steps=update0 * agent.steps_per_update,
                 trained_env_steps=(u - update0) * agent.steps_per_update)
   return result

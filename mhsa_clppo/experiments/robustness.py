@@ -1,0 +1,161 @@
+"""The one-factor robustness table: a policy against one physics factor at a time, in MJX and in
+plain MuJoCo (`python scripts/robustness.py`).
+
+Every row evaluates the checkpoint's deterministic policy on the same episode seeds in the env it
+was trained on, with every domain-randomisation range pinned at its nominal value (so that a
+policy trained on `UnderactuatedHandCubeFlipDR` meets one factor at a time) and observation noise
+off, and then one factor moved. The factors act through the env's own rules (`sample_dr`,
+`model_fields`, `start_state`, `observation`, the latency queue), which MJX and the plain-MuJoCo
+twin share, so a row changes the physics both engines see (tests read it back from the models).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from mhsa_clppo.envs import hand_cube
+
+# The cells a row keeps of each backend's evaluation.
+CELL_KEYS = ("success_rate", "success_ci95", "paper_success_rate", "stays_flipped_rate",
+             "drop_rate", "timeout_rate", "avg_steps", "device")
+
+
+def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
+  """{row name: env-config overrides (dotted keys)} for an env config of the hand-cube env.
+
+  Rows: nominal; contact friction x0.5 / x0.7 / x1.5; cube mass x0.5 / x2; cube edge 1.8 / 2.2
+  cm; start positions spread x2 / x4 (positions only: the x and y ranges widened about their
+  centres, cut to the hand by init.cube_xy_clip; headings unchanged); headings over the full
+  circle (yaw gap 0, range +-pi); command latency +1 / +2 control steps; servo kp x0.7 / x1.3;
+  joint damping x2; observation noise at the DR variant's levels.
+  """
+  lat = int(env_cfg.latency_steps)
+  edge = hand_cube.NOMINAL_EDGE
+  pin = lambda v: (v, v)
+  base = {"randomize.enabled": True, "randomize.friction": pin(1.0), "randomize.cube_mass": pin(1.0),
+          "randomize.cube_edge": pin(edge), "randomize.actuator_gain": pin(1.0),
+          "randomize.damping": pin(1.0), "randomize.latency": pin(lat),
+          **{f"obs_noise.{k}": 0.0 for k in hand_cube.NOISE_SLICES}}
+  dx, dy = env_cfg.init.cube_xy_noise
+  noise = hand_cube.dr_config().obs_noise
+  rows = {
+      "nominal": {},
+      "friction x0.5": {"randomize.friction": pin(0.5)},
+      "friction x0.7": {"randomize.friction": pin(0.7)},
+      "friction x1.5": {"randomize.friction": pin(1.5)},
+      "cube mass x0.5": {"randomize.cube_mass": pin(0.5)},
+      "cube mass x2": {"randomize.cube_mass": pin(2.0)},
+      "cube edge 1.8 cm": {"randomize.cube_edge": pin(0.018)},
+      "cube edge 2.2 cm": {"randomize.cube_edge": pin(0.022)},
+      "start positions x2": {"init.cube_xy_noise": (2 * dx, 2 * dy)},
+      "start positions x4": {"init.cube_xy_noise": (4 * dx, 4 * dy)},
+      "headings full circle": {"init.cube_yaw_gap": 0.0, "init.cube_yaw_noise": float(np.pi)},
+      "latency +1 step": {"randomize.latency": pin(lat + 1)},
+      "latency +2 steps": {"randomize.latency": pin(lat + 2)},
+      "servo kp x0.7": {"randomize.actuator_gain": pin(0.7)},
+      "servo kp x1.3": {"randomize.actuator_gain": pin(1.3)},
+      "joint damping x2": {"randomize.damping": pin(2.0)},
+      "observation noise": {f"obs_noise.{k}": float(noise[k]) for k in hand_cube.NOISE_SLICES},
+  }
+  return {name: {**base, **over} for name, over in rows.items()}
+
+
+def mismatch(old: Dict[str, Any], new: Dict[str, Any]) -> str:
+  """Why a saved table `old` cannot take cells of the run `new` (another policy, env, episode
+  count or seed), or "" where it can."""
+  for k in ("checkpoint", "env", "episodes", "seed"):
+    if old.get(k) != new[k]:
+      return f"{k} differs: {old.get(k)!r} in the file, {new[k]!r} now"
+  if list(old.get("env_set") or []) != new["env_set"]:
+    return f"env_set differs: {old.get('env_set')!r} in the file, {new['env_set']!r} now"
+  return ""
+
+
+def merge(old: Dict[str, Any], new: Dict[str, Any]) -> Dict[str, Any]:
+  """`old` with `new`'s cells (row x backend) put in: a rerun of some cells of a saved table
+  (`mismatch` says whether it may), recorded under "updates"."""
+  out = dict(old, rows=[dict(r) for r in old["rows"]])
+  by_name = {r["name"]: r for r in out["rows"]}
+  for row in new["rows"]:
+    if row["name"] in by_name:
+      by_name[row["name"]].update(row)
+    else:
+      out["rows"].append(row)
+  out["backends"] = list(dict.fromkeys(list(old.get("backends", [])) + new["backends"]))
+  out["updates"] = list(old.get("updates", [])) + [
+      {"rows": [r["name"] for r in new["rows"]], "backends": new["backends"], "wall_s": new["wall_s"]}]
+  return out
+
+
+def run_table(loaded, names: Sequence[str], backends: Sequence[str], episodes: int, seed: int,
+              env_set: Sequence[str] = (), log: Optional[Callable[[str], None]] = None) -> Dict[str, Any]:
+  """Evaluates `loaded` (loading.Loaded) on each row of `one_factor` named in `names`, in each
+  backend ("mjx", "mujoco"): the result dict the script writes as JSON. Raises ValueError for an
+  unknown row, or one of evaluate.ERRORS / EvaluationError."""
+  from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
+  table = one_factor(loaded.env.config)
+  unknown = [r for r in names if r not in table]
+  if unknown:
+    raise ValueError(f"unknown row {unknown[0]!r}; rows: {', '.join(table)}")
+  result = {"checkpoint": str(loaded.step_dir), "algo": loaded.algo, "env": str(loaded.config.env_name),
+            "env_set": list(env_set), "env_steps_trained": loaded.env_steps, "episodes": episodes,
+            "seed": seed, "backends": list(backends), "success_rule": loaded.env.success_rule,
+            "rows": []}
+  if loaded.init_from:   # a warm-started policy (train.py --init-from): what it was trained on before
+    result["init_from"] = loaded.init_from
+  t0 = time.time()
+  for i, name in enumerate(names):
+    row = {"name": name, "overrides": table[name]}
+    here = loading.with_env(loaded, table[name])
+    for b in backends:
+      e = ev.evaluate(here, episodes=episodes, seed=seed, backend=b)
+      row[b] = {k: e.get(k) for k in CELL_KEYS}
+    result["rows"].append(row)
+    if log is not None:
+      log(f"[{i + 1}/{len(names)}, {time.time() - t0:.0f} s] {name}: " + ", ".join(
+          f"{b} {100 * row[b]['success_rate']:.1f}%" for b in backends))
+  result["wall_s"] = time.time() - t0
+  return result
+
+
+def table_lines(result: Dict[str, Any]) -> List[str]:
+  """The markdown table of a result: success with its interval and drops per backend."""
+  backends = result["backends"]
+  lines = ["| perturbation | " + " | ".join(f"{b} success (95% CI) | {b} drop" for b in backends) + " |",
+           "|---|" + "---:|---:|" * len(backends)]
+  cell = lambda r, b: (f"{100 * r[b]['success_rate']:.1f}% ({100 * r[b]['success_ci95'][0]:.1f}-"
+                       f"{100 * r[b]['success_ci95'][1]:.1f}) | {100 * r[b]['drop_rate']:.1f}%"
+                       if b in r else "- | -")
+  lines += [f"| {r['name']} | " + " | ".join(cell(r, b) for b in backends) + " |" for r in result["rows"]]
+  return lines
+
+
+def plot(result: Dict[str, Any], path: pathlib.Path) -> None:
+  """A bar chart of success per row and backend with 95% intervals."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  rows, backends = result["rows"], result["backends"]
+  x = np.arange(len(rows))
+  width = 0.8 / len(backends)
+  fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(rows)), 4))
+  nan = {"success_rate": np.nan, "success_ci95": (np.nan, np.nan)}   # a cell not run
+  for i, b in enumerate(backends):
+    rate = np.array([100 * r.get(b, nan)["success_rate"] for r in rows])
+    lo = np.array([100 * r.get(b, nan)["success_ci95"][0] for r in rows])
+    hi = np.array([100 * r.get(b, nan)["success_ci95"][1] for r in rows])
+    ax.bar(x + (i - (len(backends) - 1) / 2) * width, rate, width, yerr=[rate - lo, hi - rate],
+           capsize=2, label={"mjx": "MJX", "mujoco": "plain MuJoCo"}.get(b, b))
+  ax.set_xticks(x, [r["name"] for r in rows], rotation=35, ha="right", fontsize=8)
+  ax.set_ylabel("success (%), 95% interval")
+  ax.set_title(f"{result['algo']} on {result['env']}, {result['episodes']} episodes per bar", fontsize=10)
+  ax.grid(axis="y", alpha=0.3)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
