@@ -268,6 +268,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   if int(video_episodes) <= 0:
     raise ValueError(f"video_episodes must be positive, got {video_episodes}")
   video = _check_out_path(video, VIDEO_EXTS, "video")
+  if video is not None:
+    media.check_video_format(video)
   thumbnail = _check_out_path(thumbnail, (".png",), "thumbnail")
   attention = _check_out_path(attention, (".png", ".pdf", ".svg"), "attention")
   if thumbnail is not None and video is None:

@@ -117,12 +117,17 @@ def _ffmpeg_available() -> bool:
     return False
 
 
-def video_path(out: pathlib.Path, log: Callable[[str], None] = print) -> pathlib.Path:
-  """`out`, or its .gif twin when an mp4 is asked for and imageio-ffmpeg is missing (said in log)."""
+def check_video_format(out: pathlib.Path) -> None:
+  """Raises RenderError (one line) for an mp4 without imageio-ffmpeg: checked before any episode
+  runs, so that nothing is written in another format than the one asked for."""
   if out.suffix.lower() == ".mp4" and not _ffmpeg_available():
-    gif = out.with_suffix(".gif")
-    log(f"note: mp4 needs imageio-ffmpeg (pip install -e '.[video]'), not installed: writing {gif} (GIF)")
-    return gif
+    raise RenderError(f"--video {out}: mp4 needs imageio-ffmpeg, not installed (pip install -e "
+                      f"'.[video]'); or ask for {out.with_suffix('.gif').name}")
+
+
+def video_path(out: pathlib.Path, log: Callable[[str], None] = print) -> pathlib.Path:
+  """`out` (its format checked by check_video_format), said in log."""
+  check_video_format(out)
   log(f"video: writing {out} ({'mp4 with imageio-ffmpeg' if out.suffix.lower() == '.mp4' else 'GIF'})")
   return out
 

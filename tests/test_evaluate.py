@@ -531,3 +531,14 @@ def test_evaluate_says_whether_deterministic_gpu_ops_are_in_force():
   assert in_force("late") == "False"
   assert in_force("late", XLA_FLAGS="--xla_gpu_deterministic_ops=true") == "True"
   assert in_force("early", XLA_FLAGS="--xla_gpu_deterministic_ops=false") == "False"
+
+
+def test_mp4_without_ffmpeg_is_one_line_before_any_episode(run_dir, tmp_path, capsys, monkeypatch):
+  """An mp4 asked for without the video extra stops at once with one line (no GIF written in
+  its place, no evaluation run)."""
+  from mhsa_clppo import media  # pylint: disable=import-outside-toplevel
+  monkeypatch.setattr(media, "_ffmpeg_available", lambda: False)
+  out = tmp_path / "x.mp4"
+  _assert_error(*_cli(["--checkpoint", run_dir, "--video", out, "--episodes", "2"], capsys),
+                "imageio-ffmpeg", "x.gif")
+  assert not list(tmp_path.iterdir())

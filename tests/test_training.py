@@ -657,7 +657,7 @@ def test_vmapped_seeds_equal_single_runs(tmp_path):
 def test_bad_config_is_rejected():
   with pytest.raises(ValueError, match="divisible"):
     ppo.make_agent(toy_cfg(num_minibatches=7))
-  with pytest.raises(ValueError, match="positive"):
+  with pytest.raises(ValueError, match=r"num_envs = 0 is out of range: it must lie in \[1, inf\)"):
     ppo.validate(toy_cfg(num_envs=0))
   with pytest.raises(ValueError, match="unknown algo"):
     ppo.default_config("a2c")
