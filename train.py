@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--resume", action="store_true",
                  help="continue from the latest checkpoint in --out, with the settings it was "
                       "started with unless flags here override them (error if there is none)")
+  p.add_argument("--resume-from-intact", action="store_true",
+                 help="--resume, and if the latest checkpoint is damaged, set it aside "
+                      "(<step>.damaged, not deleted) and continue from the newest intact one")
   p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                  help="start a new run from what another run learned (networks, optimisers, "
                       "observation normaliser, curriculum phase; a run folder or an export in "
@@ -190,6 +193,7 @@ def closing_line(result) -> str:
 
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
+  args.resume = args.resume or args.resume_from_intact
   if args.algo is not None and args.algo not in ALGOS:
     print(f"error: unknown --algo {args.algo!r}; choose from {', '.join(ALGOS)}", file=sys.stderr)
     return 2
@@ -222,7 +226,7 @@ def main(argv=None) -> int:
     with stop_signals() as should_stop:
       result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds,
                          plot=not args.no_plot, should_stop=should_stop,
-                         init_from=args.init_from)
+                         init_from=args.init_from, from_intact=args.resume_from_intact)
   except (ValueError, KeyError, run.ConfigMismatch, checkpoint.CheckpointError,
           loading.LoadError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e

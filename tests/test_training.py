@@ -701,3 +701,29 @@ def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
   assert "resumed from" in log and log.count("update ") >= 4
   assert train.main(["--out", str(out), "--resume", "--init-from", str(out)]) == 2
   assert "--init-from starts a new run" in capsys.readouterr().err
+
+
+def test_resume_with_a_damaged_latest_checkpoint_names_and_takes_the_intact_one(tmp_path):
+  """A damaged latest checkpoint stops --resume with one line naming the newest intact one;
+  with from_intact (train.py --resume-from-intact) the run continues from that one, the damaged
+  folder set aside as <step>.damaged, nothing deleted."""
+  from mhsa_clppo.training import checkpoint  # pylint: disable=import-outside-toplevel
+  cfg = toy_cfg(total_steps=32 * 8 * 3, updates_per_call=1, checkpoint_every=1)
+  run.train(cfg, tmp_path, log=lambda _: None, plot=False)
+  ckpts = tmp_path / "checkpoints"
+  assert sorted(int(d.name) for d in ckpts.iterdir() if d.name.isdigit()) == [1, 2, 3]
+  for p in (ckpts / "3" / "state").rglob("*"):       # truncate every data file of update 3
+    if p.is_file() and "/d/" in str(p):
+      p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+  longer = toy_cfg(total_steps=32 * 8 * 5, updates_per_call=1, checkpoint_every=1)
+  with pytest.raises(checkpoint.CheckpointError) as e:
+    run.train(longer, tmp_path, resume=True, log=lambda _: None, plot=False)
+  msg = str(e.value)
+  assert "damaged" in msg and "newest intact one is update 2" in msg and "--resume-from-intact" in msg
+  assert "\n" not in msg and (ckpts / "3").is_dir()            # nothing moved without asking
+  logs = []
+  res = run.train(longer, tmp_path, resume=True, from_intact=True, log=logs.append, plot=False)
+  assert res["update"] == 5 and res["resumed_at_env_steps"] == 2 * 32 * 8
+  assert (ckpts / "3.damaged").is_dir()
+  assert any("set aside as 3.damaged" in line for line in logs), logs
+  assert checkpoint.latest(tmp_path)[0] == 5

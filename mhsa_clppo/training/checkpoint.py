@@ -194,7 +194,9 @@ def _short_reason(e: Exception, step_dir: pathlib.Path) -> str:
       pass
     what = f"array {arrays[0]}" if arrays else "an array"
     return (f"{what} could not be read from {f or 'its files'}: damaged or truncated"
-            + (f" ({code.group(1)})" if code else ""))
+            + (f" ({code.group(1)})" if code else "")
+            + "; use another step folder of the run (train.py --resume-from-intact picks the "
+            "newest intact one)")
   return text[:200]
 
 
@@ -203,6 +205,26 @@ def _quiet_orbax_logs() -> None:
   checkpoints written without a CheckpointManager); errors are raised, so keep only those."""
   import logging  # pylint: disable=import-outside-toplevel
   logging.getLogger("absl").setLevel(logging.ERROR)
+
+
+def older_steps(step_dir: pathlib.Path) -> list:
+  """[(step, folder)] of the complete checkpoints beside `step_dir` older than it, newest first."""
+  root = step_dir.parent
+  return sorted(((int(d.name), d) for d in root.iterdir()
+                 if d.is_dir() and d.name.isdigit() and (d / "state").is_dir()
+                 and int(d.name) < int(step_dir.name)), reverse=True)
+
+
+def set_aside(step_dir: pathlib.Path) -> pathlib.Path:
+  """Renames a damaged step folder to <step>.damaged (kept for inspection, no longer a step
+  orbax or a resume would pick up); returns the new path."""
+  dest = step_dir.with_name(step_dir.name + ".damaged")
+  n = 1
+  while dest.exists():
+    dest = step_dir.with_name(f"{step_dir.name}.damaged{n}")
+    n += 1
+  step_dir.rename(dest)
+  return dest
 
 
 def latest(run_dir: str | pathlib.Path) -> Optional[Tuple[int, pathlib.Path]]:

@@ -165,14 +165,52 @@ def config_warnings(cfg: ml_collections.ConfigDict) -> List[str]:
   return out
 
 
+def _intact_step(found, template, from_intact: bool, num_seeds: int, log):
+  """(step, folder) to resume from: the latest checkpoint if it restores; if it is damaged, a
+  CheckpointError that names the newest intact one, or, with from_intact, that one (the damaged
+  newer folders set aside as <step>.damaged, nothing deleted)."""
+  try:
+    checkpoint.restore_learner(found[1], template)
+    return found
+  except checkpoint.CheckpointError as e:
+    damage = str(e)
+  intact = None
+  for step, sd in checkpoint.older_steps(found[1]):
+    try:
+      checkpoint.restore_learner(sd, template)
+      intact = (step, sd)
+      break
+    except checkpoint.CheckpointError:
+      continue
+  if intact is None:
+    raise checkpoint.CheckpointError(f"--resume: the latest checkpoint is damaged ({damage}) and no "
+                                     f"older one is intact: start afresh without --resume "
+                                     f"(nothing was deleted)")
+  if not from_intact or num_seeds > 1:
+    how = ("resume from it with --resume-from-intact (the damaged one is kept, renamed)"
+           if num_seeds == 1 else "resume each seed's folder on its own")
+    raise checkpoint.CheckpointError(f"--resume: the latest checkpoint is damaged ({damage}); the "
+                                     f"newest intact one is update {intact[0]} ({intact[1]}): {how}")
+  for step, sd in [found] + checkpoint.older_steps(found[1]):
+    if step <= intact[0]:
+      break
+    log(f"resume: {sd} is damaged: set aside as {checkpoint.set_aside(sd).name}")
+  log(f"resume: continuing from the newest intact checkpoint, update {intact[0]}")
+  return intact
+
+
 def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool = False,
           num_seeds: int = 1, log: Callable[[str], None] = print,
           plot: bool = True, should_stop: Callable[[], bool] = lambda: False,
-          init_from: Optional[str | pathlib.Path] = None) -> Dict[str, Any]:
+          init_from: Optional[str | pathlib.Path] = None,
+          from_intact: bool = False) -> Dict[str, Any]:
   """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings).
 
   init_from: a checkpoint to warm-start a fresh run from (`warm_start`), e.g. a nominal policy
   fine-tuned on the domain-randomised env; its record is saved in the run's config.
+  from_intact: with resume, a damaged latest checkpoint is set aside (<step>.damaged) and the
+  newest intact one continued; without it, a damaged latest checkpoint is an error that names
+  the intact one (`_intact_step`).
 
   should_stop: polled after every call of `updates_per_call` updates; True saves that update
   and returns early (`interrupted`), as train.py's SIGINT/SIGTERM handler asks. A
@@ -191,7 +229,6 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     raise ValueError("MuJoCo Warp physics trains one seed on one device: drop --num-seeds / "
                      "--devices, or pass --env-set impl=jax")
   cfg_dict = cfg.to_dict()
-  mgrs = [checkpoint.manager(d) for d in dirs]
 
   # Seed k of a vmapped group is exactly the run `--seed cfg.seed + k`.
   seeds = [cfg.seed + k for k in range(num_seeds)]
@@ -211,19 +248,25 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       found = checkpoint.latest(d)
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
+      found = _intact_step(found, template, from_intact, num_seeds, log)
       raw = checkpoint.read_config(found[1])
       slim = loading.is_slim_export(raw)
       saved = loading.as_trained(raw)
       if "init_from" in saved:   # a warm-started run keeps its provenance across resumes
         seed_cfgs[len(states)]["init_from"] = saved["init_from"]
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
+      unreadable = None
       if not slim and saved.get("physics", physics) == physics:
-        states.append(checkpoint.restore(found[1], template))
-        continue
+        try:
+          states.append(checkpoint.restore(found[1], template))
+          continue
+        except checkpoint.CheckpointError as e:   # the learner restored (_intact_step): the env
+          unreadable = str(e)                      # batch is what is damaged, and disposable
       # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
-      # Data layouts) or cut to one env (a slim export): restore the learner, start a fresh env
-      # batch (as the first update does).
+      # Data layouts), cut to one env (a slim export) or is unreadable: restore the learner,
+      # start a fresh env batch (as the first update does).
       why = ("is a slim export (one env)" if slim else
+             f"has an unreadable env batch ({unreadable})" if unreadable else
              f"ran its envs on {saved['physics']} physics, this run on {physics}")
       log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
       got = checkpoint.restore_learner(found[1], template)
@@ -243,6 +286,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       log(f"warm start from {source['checkpoint']} ({source['env_name']}"
           f"{'' if steps is None else f', {steps:,} env steps'}): its networks, optimisers, "
           f"normaliser and curriculum; fresh update counter, RNG and env batch")
+  # After the resume (which may have set a damaged step aside): the managers list the steps.
+  mgrs = [checkpoint.manager(d) for d in dirs]
   for d, c in zip(dirs, seed_cfgs):
     d.mkdir(parents=True, exist_ok=True)
     (d / "config.json").write_text(json.dumps(c, indent=2))
