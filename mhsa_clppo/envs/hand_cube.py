@@ -374,12 +374,10 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
 
 
 def _cut(centre: float, half: float, lo: float, hi: float) -> Tuple[float, float]:
-  """(centre, half-width) of the range centre +- half cut to [lo, hi] (config floats: static).
-  A range inside [lo, hi] comes back unchanged, so its draws are exactly the uncut ones."""
+  """(centre, half-width) of the range centre +- half cut to [lo, hi] (config floats: static;
+  validate_config ensures they overlap). A range inside [lo, hi] comes back unchanged, so its
+  draws are exactly the uncut ones."""
   a, b = max(centre - half, lo), min(centre + half, hi)
-  if a > b:
-    raise ValueError(f"start range {centre - half:g}..{centre + half:g} lies outside "
-                     f"init.cube_xy_clip's {lo:g}..{hi:g}")
   if (a, b) == (centre - half, centre + half):
     return centre, half
   return 0.5 * (a + b), 0.5 * (b - a)
