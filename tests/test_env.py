@@ -26,7 +26,7 @@ ENV_NAME = "UnderactuatedHandCubeFlipLegacy"   # the first hand: these tests pin
 B = 16                     # batch size of every compiled call below
 CUBE_Q = slice(-7, None)   # the cube's free joint is the last joint in qpos
 CUBE_POS, CUBE_QUAT = slice(-7, -4), slice(-4, None)
-TERMS = ("align", "potential", "success", "drop")
+TERMS = ("align", "potential", "success", "drop", "hold")
 
 
 # --- shared compiled functions --------------------------------------------------------------
@@ -262,6 +262,7 @@ def test_hold_counter_rules_on_hand_made_states():
     o = out(qpos, qvel, hold)
     hold = o["hold"]
     assert list(hold) == [t, t] and bool(o["success"]) == (t == env.hold_steps)
+    assert bool(o["held"])                        # the hold reward term's flag
   assert env.at_rest_on_hand(qpos, qvel, xp=np)
   spin = qvel.copy()
   spin[env.cube_dadr + 3] = 1.01 * c.max_ang_speed
@@ -271,7 +272,7 @@ def test_hold_counter_rules_on_hand_made_states():
   high[env.cube_qadr + 2] = env.palm_pos[2] + c.z[1] + 1e-3
   for qp, qv in ((qpos, spin), (qpos, fast), (high, qvel)):
     assert not env.at_rest_on_hand(qp, qv, xp=np)
-    assert list(out(qp, qv, hold)["hold"]) == [0, 0]
+    assert list(out(qp, qv, hold)["hold"]) == [0, 0] and not bool(out(qp, qv, hold)["held"])
   # Tilted to delta_align 0.85: above a 0.7 target, below the final 0.9.
   tilt = qpos.copy()
   ang = np.arccos(2 * 0.85 - 1)                       # angle between face E and +z
@@ -282,7 +283,7 @@ def test_hold_counter_rules_on_hand_made_states():
   # hold_steps 0: the paper's instantaneous rule, no rest needed.
   paper = envs.load(ENV_NAME, config_overrides={"hold_steps": 0})
   o = paper.outcome(qpos, spin, 0.9, np.bool_(False), np.zeros(2, np.int32), xp=np)
-  assert bool(o["success"]) and bool(o["final_success"])
+  assert bool(o["success"]) and bool(o["final_success"]) and not bool(o["held"])
   assert "one control step" in paper.success_rule and "10 consecutive" in env.success_rule
 
 
@@ -323,8 +324,9 @@ def test_reward_terms_on_hand_made_values(sim):
   env = sim.env
   f = lambda x: jnp.asarray(x, jnp.float32)
 
-  def terms(align, prev, success=False, dropped=False):
-    t = env.reward_terms(f(align), f(prev), jnp.asarray(success), jnp.asarray(dropped))
+  def terms(align, prev, success=False, dropped=False, held=False):
+    t = env.reward_terms(f(align), f(prev), jnp.asarray(success), jnp.asarray(dropped),
+                         jnp.asarray(held))
     assert set(t) == set(TERMS)
     return {k: float(v) for k, v in t.items()}
 
@@ -338,6 +340,7 @@ def test_reward_terms_on_hand_made_values(sim):
   assert terms(0.95, 0.95, success=False)["success"] == 0.0
   assert terms(0.5, 0.5, dropped=True)["drop"] == -10.0
   assert terms(0.5, 0.5, dropped=False)["drop"] == 0.0
+  assert terms(0.95, 0.95, held=True)["hold"] == 0.0          # the paper's reward: scale 0
   every = terms(0.95, 0.85, success=True)
   assert sum(every.values()) == pytest.approx(0.05 * 0.95 + 8.0 * 0.1 + 70.0, rel=1e-5)
   # Batched, and the scales come from the config.
@@ -349,6 +352,10 @@ def test_reward_terms_on_hand_made_values(sim):
                                                 "reward_config.scales.potential": 2.0})
   t = other.reward_terms(f(0.7), f(0.6), jnp.asarray(False), jnp.asarray(True))
   assert float(t["drop"]) == -5.0 and float(t["potential"]) == pytest.approx(0.2, rel=1e-5)
+  shaped = envs.load(ENV_NAME, config_overrides={"reward_config.scales.hold": 1.5})
+  t = shaped.reward_terms(f([0.9, 0.9]), f([0.9, 0.9]), jnp.array([False, False]),
+                          jnp.array([False, False]), jnp.array([True, False]))
+  np.testing.assert_allclose(np.asarray(t["hold"]), [1.5, 0.0])
 
 
 def test_drop_ends_the_episode_with_penalty(sim, state0, joint_range):

@@ -114,7 +114,8 @@ class HandCubeMujoco:
       d.qpos[:], d.qvel[:], d.qfrc_actuator[:], d.act[:], d.time = saved
     out = env.outcome(d.qpos, d.qvel, target, unstable, ep.hold, xp=np)
     ep.hold = out["hold"]
-    terms = env.reward_terms(out["align"], align_prev, out["success"], out["dropped"], xp=np)
+    terms = env.reward_terms(out["align"], align_prev, out["success"], out["dropped"], out["held"],
+                             xp=np)
     reward = 0.0 if unstable else float(sum(terms.values()))
     info = dict(align=float(out["align"]), align_prev=float(align_prev),
                 success=float(out["success"]), final_success=float(out["final_success"]),
