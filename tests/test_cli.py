@@ -143,3 +143,10 @@ def test_plotting_cli_draws_a_run_and_refuses_a_missing_file(tmp_path, capsys):
   assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG" and "5 points" in capsys.readouterr().out
   assert plotting.main([str(tmp_path / "none.jsonl"), str(tmp_path / "d.png")]) == 2
   assert not (tmp_path / "d.png").exists()
+  # Several runs: one comparison figure; labels must match the inputs one to one.
+  (tmp_path / "n.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[:3]))
+  two = [str(tmp_path / "m.jsonl"), str(tmp_path / "n.jsonl")]
+  assert plotting.main(two + [str(tmp_path / "e.png"), "--labels", "a", "b"]) == 0
+  assert (tmp_path / "e.png").read_bytes()[:4] == b"\x89PNG" and "2 runs" in capsys.readouterr().out
+  assert plotting.main(two + [str(tmp_path / "f.png"), "--labels", "a"]) == 2
+  assert "2 inputs" in capsys.readouterr().err and not (tmp_path / "f.png").exists()
