@@ -1,52 +1,44 @@
-"""benchmarks/steps_per_second.py and plot_scaling.py on the toy env: every measurement path
-(env only, our trainer, Brax's PPO with the device_put_replicated shim, SGD alone), the plan,
-the summary's ratios and targets, the markdown and the plot, without compiling MJX; the --impl
-(jax / warp) plan and cross-impl summary on fabricated rows, and one tiny MuJoCo Warp env-only
-measurement on the CPU."""
+"""mhsa_clppo.bench and the benchmarks/ CLIs on the toy env: every measurement path (env only,
+our trainer, Brax's PPO with the device_put_replicated shim, SGD alone), the plan, an isolated
+worker, the summary's ratios and targets, the markdown and the plot, without compiling MJX; the
+--impl (jax / warp) plan and cross-impl summary on fabricated rows, and one tiny MuJoCo Warp
+env-only measurement on the CPU."""
 
 import argparse
-import importlib.util
 import json
-import pathlib
+import os
 
 import pytest
 
+from benchmarks import mhsa_layer as mhsa_layer_cli
+from benchmarks import profile_sgd as profile_sgd_cli
+from benchmarks import steps_per_second as cli
 from mhsa_clppo import envs
+from mhsa_clppo.bench import measure, mhsa_layer, plot_scaling, profile_sgd, report, startup
+from mhsa_clppo.bench import plan as bench_plan
 from tests.toy_env import ToyReach, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _load(name):
-  spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod
-
-
-sps = _load("steps_per_second")
-plot_scaling = _load("plot_scaling")
 
 
 def test_minibatches_divide_both_trainers_batches():
   for n in (1, 4, 8, 16, 64, 4096, 65536):
-    m = sps.num_minibatches(n)
-    assert n % m == 0 and (n * sps.UNROLL) % m == 0 and m <= 16
-  assert sps.num_minibatches(4096) == 16
+    m = measure.num_minibatches(n)
+    assert n % m == 0 and (n * measure.UNROLL) % m == 0 and m <= 16
+  assert measure.num_minibatches(4096) == 16
 
 
 def test_plan_puts_target_measurements_first():
-  args = sps.build_parser().parse_args(["--train-num-envs", "4096", "16384"])
-  plan = sps.build_plan(args, gpu=True)
+  args = cli.build_parser().parse_args(["--train-num-envs", "4096", "16384"])
+  plan = bench_plan.build_plan(args, gpu=True)
   first = [(p["kind"], p.get("algo"), p["num_envs"]) for p in plan[:4]]
   assert first == [("env", None, 4096), ("train", "mhsa-cl-ppo", 4096), ("train", "brax-ppo", 4096),
                    ("train", "ppo", 4096)]
   envs_sizes = [p["num_envs"] for p in plan if p["kind"] == "env"]
-  assert sorted(envs_sizes) == sorted(sps.GPU_ENV_SWEEP)
+  assert sorted(envs_sizes) == sorted(bench_plan.GPU_ENV_SWEEP)
   assert plan[-1]["num_envs"] == 16384 and plan[-1]["kind"] == "train"
-  args = sps.build_parser().parse_args(["--quick", "--skip-brax", "--no-split"])
-  plan = sps.build_plan(args, gpu=False)
+  args = cli.build_parser().parse_args(["--quick", "--skip-brax", "--no-split"])
+  plan = bench_plan.build_plan(args, gpu=False)
   assert {p["kind"] for p in plan} == {"env", "train"}
   assert not any(p.get("impl") == "brax" for p in plan)
 
@@ -64,13 +56,13 @@ def test_summary_ratios_and_targets():
        "sgd_s_per_update": 64 * 32 / 700.0 / 2, "mhsa_fused_grad": False, "status": "ok"},
       {"kind": "env", "impl": "ours", "num_envs": 256, "status": "oom"},
   ]
-  s = sps.summarize(res, [], {"backend": "gpu", "device": "x"})
+  s = report.summarize(res, [], {"backend": "gpu", "device": "x"})
   (r,) = s["ratios"]
   assert r["ours_train_over_ours_env"] == pytest.approx(0.7) and r["train_over_env_met"]
   assert r["ours_train_over_brax_train"] == pytest.approx(1.4) and not r["ours_over_brax_met"]
   assert r["sgd_share"] == pytest.approx(0.25)    # the default gradients' row, not autodiff's
   assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 5, "oom": 1}
-  md = sps.markdown(res, [], s)
+  md = report.markdown(res, [], s)
   assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | NOT met |" in md
   assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
   # On MuJoCo Warp, MHSA-CL-PPO's bar is 0.7; PPO's stays 0.6.
@@ -78,28 +70,28 @@ def test_summary_ratios_and_targets():
            "status": "ok"}] + [
       {"kind": "train", "impl": "ours", "algo": a, "num_envs": 64, "steps_per_s": 650.0,
        "physics": "warp", "status": "ok"} for a in ("mhsa-cl-ppo", "ppo")]
-  s = sps.summarize(warp, [], {"backend": "gpu", "device": "x"})
+  s = report.summarize(warp, [], {"backend": "gpu", "device": "x"})
   got = {r["algo"]: (r["target_train_over_env"], r["train_over_env_met"]) for r in s["ratios"]}
   assert got == {"mhsa-cl-ppo": (0.7, False), "ppo": (0.6, True)}
-  assert "| warp | mhsa-cl-ppo | 64 | 0.650 | >= 0.7: NOT met |" in sps.markdown(warp, [], s)
+  assert "| warp | mhsa-cl-ppo | 64 | 0.650 | >= 0.7: NOT met |" in report.markdown(warp, [], s)
 
 
 def test_sgd_autodiff_times_mhsa_cl_ppo_twice_side_by_side():
-  args = sps.build_parser().parse_args(["--train-num-envs", "4096", "--sgd-autodiff"])
-  plan = sps.build_plan(args, gpu=True, impls=["jax"])
+  args = cli.build_parser().parse_args(["--train-num-envs", "4096", "--sgd-autodiff"])
+  plan = bench_plan.build_plan(args, gpu=True, impls=["jax"])
   sgd = [(p["algo"], p.get("mhsa_fused_grad", True)) for p in plan if p["kind"] == "sgd"]
   assert sgd == [("mhsa-cl-ppo", True), ("mhsa-cl-ppo", False), ("ppo", True)]
-  assert len({sps.spec_key(p) for p in plan}) == len(plan)
-  plan = sps.build_plan(sps.build_parser().parse_args(["--train-num-envs", "4096"]), gpu=True,
+  assert len({bench_plan.spec_key(p) for p in plan}) == len(plan)
+  plan = bench_plan.build_plan(cli.build_parser().parse_args(["--train-num-envs", "4096"]), gpu=True,
                         impls=["jax"])
   assert all("mhsa_fused_grad" not in p for p in plan)
 
 
 def test_impl_plan_measures_each_backend_side_by_side():
-  args = sps.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+  args = cli.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
                                         "--train-num-envs", "4096", "16384", "--skip-ppo"])
   assert args.impl == ["jax", "warp"]
-  plan = sps.build_plan(args, gpu=True, impls=["jax", "warp"])
+  plan = bench_plan.build_plan(args, gpu=True, impls=["jax", "warp"])
   first = [(p["kind"], p.get("algo"), p["physics"]) for p in plan[:6]]
   assert first == [("env", None, "jax"), ("train", "mhsa-cl-ppo", "jax"), ("env", None, "warp"),
                    ("train", "mhsa-cl-ppo", "warp"), ("train", "brax-ppo", "jax"),
@@ -110,18 +102,18 @@ def test_impl_plan_measures_each_backend_side_by_side():
     for n in (4096, 16384):
       got = sorted(p["env_impl"] for p in plan if (p["kind"], p.get("algo"), p["num_envs"]) == (kind, algo, n))
       assert got == ["jax", "warp"], (kind, algo, n)
-  assert len({sps.spec_key(p) for p in plan}) == len(plan)   # precompile keys tell them apart
-  assert sps.build_parser().parse_args([]).impl == ["auto"]
+  assert len({bench_plan.spec_key(p) for p in plan}) == len(plan)   # precompile keys tell them apart
+  assert cli.build_parser().parse_args([]).impl == ["auto"]
 
 
 def test_impl_degrades_for_an_env_without_impl_setting():
-  assert not sps.env_has_impl("ToyReach") and sps.env_has_impl(sps.ENV_NAME)
-  assert sps.resolve_impls(["jax", "warp"], "ToyReach") == [None]
-  assert sps.resolve_impls(["jax", "warp", "jax"], sps.ENV_NAME) == ["jax", "warp"]
-  args = sps.build_parser().parse_args(["--env", "ToyReach", "--impl", "jax", "warp", "--quick"])
-  plan = sps.build_plan(args, gpu=False)
+  assert not measure.env_has_impl("ToyReach") and measure.env_has_impl(measure.ENV_NAME)
+  assert measure.resolve_impls(["jax", "warp"], "ToyReach") == [None]
+  assert measure.resolve_impls(["jax", "warp", "jax"], measure.ENV_NAME) == ["jax", "warp"]
+  args = cli.build_parser().parse_args(["--env", "ToyReach", "--impl", "jax", "warp", "--quick"])
+  plan = bench_plan.build_plan(args, gpu=False)
   assert {p["physics"] for p in plan} == {"n/a"} and {p["env_impl"] for p in plan} == {None}
-  r = sps.run_in_process({"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4,
+  r = bench_plan.run_in_process({"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4,
                           "steps": 5, "repeats": 1, "env_impl": "warp"})
   assert r["status"] == "ok" and r["physics"] == "n/a"
 
@@ -146,7 +138,7 @@ def _cross_impl_rows():
 
 def test_cross_impl_summary_and_warp_targets():
   rows = _cross_impl_rows()
-  s = sps.summarize(rows, [], {"backend": "gpu", "device": "H100"})
+  s = report.summarize(rows, [], {"backend": "gpu", "device": "H100"})
   assert s["physics"] == ["jax", "warp"]
   by = {(r["physics"], r["algo"], r["num_envs"]): r for r in s["ratios"]}
   assert by[("jax", "mhsa-cl-ppo", 4096)]["ours_train_over_ours_env"] == pytest.approx(0.25)
@@ -166,7 +158,7 @@ def test_cross_impl_summary_and_warp_targets():
   ref = t[("warp_train_over_reference_jax_train", 4096)]
   assert ref["value"] == pytest.approx(3e6 / 255_000) and ref["met"]
   assert x["targets_met"] is False   # 16384: 0.625 < 0.7
-  md = sps.markdown(rows, [], s)
+  md = report.markdown(rows, [], s)
   assert "| env | warp | 4096 | 4,000,000 |" in md
   assert "| train ours mhsa-cl-ppo | warp | 32768 | - |" in md and "skipped |" in md
   assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.7: met | 3.00 | met |" in md
@@ -177,9 +169,9 @@ def test_cross_impl_summary_and_warp_targets():
   assert "255,000" in md
   # One backend only (or old rows without "physics", read as jax): no cross-impl block.
   jax_only = [r for r in rows if r["physics"] == "jax"]
-  assert sps.summarize(jax_only, [], {"backend": "gpu"})["cross_impl"] is None
+  assert report.summarize(jax_only, [], {"backend": "gpu"})["cross_impl"] is None
   old = [{k: v for k, v in r.items() if k != "physics"} for r in jax_only]
-  assert sps.summarize(old, [], {"backend": "gpu"})["ratios"][0]["physics"] == "jax"
+  assert report.summarize(old, [], {"backend": "gpu"})["ratios"][0]["physics"] == "jax"
 
 
 def test_plot_tells_backends_apart_and_reads_old_files(tmp_path):
@@ -216,7 +208,7 @@ def test_warp_env_only_on_cpu_two_envs():
   """One real MuJoCo Warp env-only measurement (Warp's CPU device, 2 envs): about 25 s here with
   Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""
   pytest.importorskip("warp")
-  r = sps.run_in_process({"kind": "env", "impl": "ours", "env": sps.ENV_NAME, "num_envs": 2,
+  r = bench_plan.run_in_process({"kind": "env", "impl": "ours", "env": measure.ENV_NAME, "num_envs": 2,
                           "steps": 5, "repeats": 1, "env_impl": "warp", "physics": "warp"})
   assert r["status"] == "ok", r.get("error")
   assert r["physics"] == "warp" and r["env_impl"] == "warp"
@@ -232,13 +224,13 @@ def test_every_measurement_runs_on_the_toy_env(tmp_path):
            dict(common, kind="train", impl="brax", algo="brax-ppo", updates=2),
            dict(common, kind="sgd", impl="ours", algo="mhsa-cl-ppo"),
            dict(common, kind="sgd", impl="ours", algo="mhsa-cl-ppo", mhsa_fused_grad=False)]
-  results = [sps.run_in_process(s) for s in specs]
+  results = [bench_plan.run_in_process(s) for s in specs]
   for r in results:
     assert r["status"] == "ok", r
     assert r["steps_per_s"] > 0 and r["compile_s"] >= 0
   assert [r["mhsa_fused_grad"] for r in results[3:]] == [True, False]
   brax = results[2]
-  assert brax["steps_per_call"] == 2 * 8 * sps.UNROLL and brax["num_minibatches"] == 8
+  assert brax["steps_per_call"] == 2 * 8 * measure.UNROLL and brax["num_minibatches"] == 8
   assert brax["batch_size"] == 1
   # Brax's second epoch must not compile again (the shim's sharding matches pmap's outputs).
   assert brax["call_s"][0] < 0.2 * brax["first_epoch_s"]
@@ -253,9 +245,17 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
   fake.write_text("import time\nprint('preamble', flush=True)\n"
                   "print('update     5/295 | steps 10,240 |   195 sps | ep_reward 1', flush=True)\n"
                   "time.sleep(60)\n")
-  monkeypatch.setattr(sps, "REPO", tmp_path)
-  r = sps.train_py_first_update("t", tmp_path, {}, timeout_s=30)
+  monkeypatch.setattr(measure, "REPO", tmp_path)
+  r = startup.train_py_first_update("t", tmp_path, {}, timeout_s=30)
   assert r["status"] == "ok" and r["first_log_s"] < 20 and r["target_met"]
+
+
+def test_isolated_worker_measures_in_its_own_process_and_records_failures():
+  env = measure.repo_on_path(dict(os.environ, JAX_PLATFORMS="cpu"))
+  r = bench_plan.run_isolated({"kind": "probe", "num_envs": 1}, 120, env)
+  assert r["status"] == "ok" and r["backend"] == "cpu" and r["env"] == measure.ENV_NAME
+  r = bench_plan.run_isolated({"kind": "nonsense", "num_envs": 1}, 120, env)
+  assert r["status"] == "error" and "unknown measurement" in r["error"]
 
 
 def test_run_plan_stops_a_series_after_oom_and_keeps_the_budget():
@@ -271,26 +271,26 @@ def test_run_plan_stops_a_series_after_oom_and_keeps_the_budget():
       return dict(spec, status="oom", error="RESOURCE_EXHAUSTED: Out of memory")
     return dict(spec, status="ok", steps_per_s=1e3, compile_s=1.0)
 
-  res = sps.run_plan(plan, fake, budget=0.0, t0=0.0, pre={}, info={})
+  res = bench_plan.run_plan(plan, fake, budget=0.0, t0=0.0, pre={}, info={})
   assert [r["status"] for r in res] == ["ok", "oom", "skipped", "skipped", "ok"]
   assert calls == [8, 16, 64]
   import time
-  res = sps.run_plan(plan[:1], fake, budget=10.0, t0=time.perf_counter(), pre={}, info={})
+  res = bench_plan.run_plan(plan[:1], fake, budget=10.0, t0=time.perf_counter(), pre={}, info={})
   assert res[0]["status"] == "skipped" and "budget" in res[0]["reason"]
 
 
 def test_precompile_share_keeps_the_leading_measurements_a_budget_can_reach():
-  args = sps.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+  args = cli.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
                                         "--train-num-envs", "4096", "16384"])
-  plan = sps.build_plan(args, gpu=True, impls=["jax", "warp"])
+  plan = bench_plan.build_plan(args, gpu=True, impls=["jax", "warp"])
   compiled = [s for s in plan if s["kind"] in ("env", "train")]
-  assert sps.precompile_share(plan, 0) == compiled          # no budget: the whole sweep
-  share = sps.precompile_share(plan, 270)
+  assert bench_plan.precompile_share(plan, 0) == compiled          # no budget: the whole sweep
+  share = bench_plan.precompile_share(plan, 270)
   assert share == compiled[:len(share)] and 1 <= len(share) < len(compiled)
   # the 270 s budget that once skipped Warp training now compiles it first
   assert ("train", "mhsa-cl-ppo", "warp") in [(s["kind"], s.get("algo"), s["env_impl"]) for s in share]
-  assert sum(sps.estimate_s(s, [], precompiled=True) for s in share) <= 0.5 * 270
-  assert len(sps.precompile_share(plan, 1)) == 1            # always the first one
+  assert sum(bench_plan.estimate_s(s, [], precompiled=True) for s in share) <= 0.5 * 270
+  assert len(bench_plan.precompile_share(plan, 1)) == 1            # always the first one
 
 
 def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
@@ -298,7 +298,7 @@ def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
   import jax
   from brax.envs.wrappers import training as brax_training
   env = envs.load("ToyReach")
-  ours = sps.brax_batch_axis_wrap_fn(4)(env, episode_length=3)
+  ours = measure.brax_batch_axis_wrap_fn(4)(env, episode_length=3)
   theirs = brax_training.wrap(env, episode_length=3)
   keys = jax.random.split(jax.random.PRNGKey(0), 4)
   s_o, s_t = jax.jit(ours.reset)(keys), jax.jit(theirs.reset)(keys)
@@ -314,12 +314,10 @@ def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
   assert resets >= 8   # every env ended at least twice, so the swap was exercised
 
 
-mhsa_layer = _load("mhsa_layer")
-
 
 def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   out = tmp_path / "m.json"
-  assert mhsa_layer.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
+  assert mhsa_layer_cli.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
   data = json.loads(out.read_text())
   rows = data["results"]
   assert str(tmp_path) not in json.dumps(data["meta"])  # the JSON is committed
@@ -344,7 +342,7 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert sorted(bf16) == ["core_fwd", "core_vjp"] and all(1e-4 < e < 0.1 for e in bf16.values()), bf16
   from mhsa_clppo.training import networks
   assert networks.fused_attention.__name__ == "fused_attention"
-  assert mhsa_layer.main(["--batch", "0"]) == 2
+  assert mhsa_layer_cli.main(["--batch", "0"]) == 2
   assert mhsa_layer.parse_config("64x2") == (64, 2, 32)
   assert mhsa_layer.parse_config("64x2x4") == (64, 2, 4)
   for bad in ("24x1", "32", "axb", "32x1x6", "32x1x4x2"):
@@ -353,13 +351,12 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
 
 
 def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
-  prof = _load("profile_sgd")
   from mhsa_clppo.training import pallas_attention
   for name in ("BLOCK", "NUM_WARPS", "ROWS"):   # --pallas-config sets them; put them back after
     monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
-  assert prof._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
+  assert profile_sgd._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
-  assert prof.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
+  assert profile_sgd_cli.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
                     "--calls", "1", "--pallas", "--pallas-config", "16x1x8", "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
   assert [(r["algo"], r["mhsa_pallas"]) for r in rows] == [
@@ -367,7 +364,7 @@ def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
   assert (rows[1]["block"], rows[1]["num_warps"], rows[1]["rows"]) == (16, 1, 8)
   assert "block" not in rows[0]
   for r in rows:
-    assert r["sgd_steps"] == 8 * sps.num_minibatches(8) and r["wall_ms"] > 0
+    assert r["sgd_steps"] == 8 * measure.num_minibatches(8) and r["wall_ms"] > 0
     assert r["kernels_per_step"] > 0 and 0 < r["busy_ms_per_step"] <= 1.01 * r["wall_ms_per_step"]
     assert r["top_ops"] and all(0 < o["share"] <= 1.0 for o in r["top_ops"])
 

@@ -1,0 +1,93 @@
+"""`python train.py` (default args, a fresh --out) from launch to its first update line: cold
+(an empty XLA cache folder) and warm (the cache the cold run wrote)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Dict, List, Optional
+
+from mhsa_clppo.bench import measure
+from mhsa_clppo.bench.report import emit, portable
+from mhsa_clppo.bench.targets import TARGETS
+
+FIRST_LOG = re.compile(r"^\s*update\s+\d+/\d+\s*\|")
+FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after start")
+
+
+def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str, str],
+                          timeout_s: float, extra_args: Optional[List[str]] = None) -> Dict[str, Any]:
+  """Runs `python train.py --out <fresh dir>` and stops it at its first log line."""
+  out = workdir / f"run-{label}"
+  cmd = [sys.executable, str(measure.REPO / "train.py"), "--out", str(out)] + list(extra_args or [])
+  env = measure.repo_on_path(dict(os.environ, PYTHONUNBUFFERED="1", **extra_env))
+  row = {"kind": "startup", "label": label, "cmd": portable(" ".join(cmd[1:])),
+         "env": {k: portable(v) for k, v in extra_env.items()}, "status": "error"}
+  t0 = time.perf_counter()
+  proc = subprocess.Popen(cmd, cwd=measure.REPO, env=env, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, bufsize=1)
+  tail: List[str] = []
+  try:
+    deadline = t0 + timeout_s
+    for line in proc.stdout:
+      tail = (tail + [line.rstrip()])[-20:]
+      m = FIRST_UPDATE_LINE.search(line)
+      if FIRST_LOG.match(line) and "first_log_s" not in row:
+        row["first_log_s"] = time.perf_counter() - t0
+        row["first_log_line"] = line.strip()
+        break
+      if m:
+        row["reported_first_update_s"] = float(m.group(1))
+      if time.perf_counter() > deadline:
+        row["error"] = f"no update line within {timeout_s:.0f} s"
+        break
+  finally:
+    if proc.poll() is None:
+      proc.terminate()
+      try:
+        proc.wait(timeout=20)
+      except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+  if "first_log_s" in row:
+    row["status"] = "ok"
+    jsonl = out / "metrics.jsonl"
+    if jsonl.exists() and jsonl.read_text().strip():
+      first = json.loads(jsonl.read_text().splitlines()[0])
+      # run.train's own clock starts after the imports; the first log covers updates_per_call updates.
+      row["in_process_first_update_s"] = first.get("wall_s")
+      row["updates_in_first_log"] = first.get("update")
+  else:
+    row.setdefault("error", "train.py ended without an update line")
+    row["tail"] = tail
+  row["target_s"] = TARGETS["startup_first_update_s"]["max"]
+  row["target_met"] = row.get("first_log_s", math.inf) <= row["target_s"]
+  return row
+
+
+def run_startup(args) -> List[Dict[str, Any]]:
+  """The cold and warm rows (first a cold one without any cache with --startup-strict-cold),
+  each printed as it comes."""
+  rows = []
+  with tempfile.TemporaryDirectory(prefix="sps-startup-") as tmp:
+    tmp = pathlib.Path(tmp)
+    cache = tmp / "xla-cache"
+    plan = []
+    if args.startup_strict_cold:
+      plan.append(("cold-no-cache", {"MHSA_CLPPO_NO_CACHE": "1"}))
+    # An empty cache folder is a cold start too (nothing to load); it also fills the cache
+    # that the warm run then reads.
+    plan.append(("cold", {"MHSA_CLPPO_CACHE": str(cache)}))
+    plan.append(("warm", {"MHSA_CLPPO_CACHE": str(cache)}))
+    for label, extra in plan:
+      r = train_py_first_update(label, tmp, extra, args.startup_timeout)
+      rows.append(r)
+      emit(r)
+  return rows

@@ -1,0 +1,23 @@
+"""The speed targets the benchmark's summary judges its rows by, keyed by what they bound.
+
+"min": the measured value must be at least this, "max": at most. The throughput targets are for
+one GPU (on a CPU the tables show them for reference); the start-up time is for a CPU.
+"""
+
+TARGETS = {
+    # Our training env steps/s over env-only steps/s, same num_envs and physics.
+    "train_over_env": {"min": 0.6},
+    # `algo`'s training on MuJoCo Warp over Warp env-only steps/s at each num_envs (that row's
+    # bar in place of train_over_env).
+    "warp_train_over_warp_env": {"min": 0.7, "algo": "mhsa-cl-ppo"},
+    # Our training over Brax's PPO training, same env, batch and physics.
+    "ours_over_brax": {"min": 1.5},
+    # `algo`'s training on Warp over the same on JAX (MJX) at `num_envs`: this run's, and beside
+    # it (shown, not deciding) the fixed reference rate below.
+    "warp_train_over_jax_train": {
+        "min": 2.0, "algo": "mhsa-cl-ppo", "num_envs": 4096, "reference_sps": 255_000.0,
+        "reference": ("MHSA-CL-PPO training on JAX (MJX) physics at 4,096 envs on one H200, "
+                      "measured earlier, with version 0.1 (a fixed reference, not this run)")},
+    # `python train.py` (default args) from launch to its first update line, seconds.
+    "startup_first_update_s": {"max": 60.0},
+}
