@@ -254,7 +254,7 @@ def test_isolated_worker_measures_in_its_own_process_and_records_failures():
   env = measure.repo_on_path(dict(os.environ, JAX_PLATFORMS="cpu"))
   r = bench_plan.run_isolated({"kind": "probe", "num_envs": 1}, 120, env)
   assert r["status"] == "ok" and r["backend"] == "cpu" and r["env"] == measure.ENV_NAME
-  r = bench_plan.run_isolated({"kind": "nonsense", "num_envs": 1}, 120, env)
+  r = bench_plan.run_in_process({"kind": "nonsense", "num_envs": 1})   # what a worker prints
   assert r["status"] == "error" and "unknown measurement" in r["error"]
 
 

@@ -20,7 +20,6 @@ import time
 from typing import Any, Dict, List, Optional
 
 from mhsa_clppo.bench import measure, report, startup
-from mhsa_clppo.bench.measure import UNROLL
 
 CPU_ENV_SWEEP = (1, 4, 16, 64, 256)
 QUICK_ENV_SWEEP = (4, 64, 256)   # each size is one more MJX compile, ~45 s on 2 cores
@@ -186,7 +185,7 @@ def env_steps_for(num_envs: int, target: int) -> int:
 
 
 def updates_for(num_envs: int, target: int) -> int:
-  return max(1, round(target / (num_envs * UNROLL)))
+  return max(1, round(target / (num_envs * measure.UNROLL)))
 
 
 def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> List[Dict[str, Any]]:
@@ -268,9 +267,9 @@ def estimate_s(spec: Dict[str, Any], done: List[Dict[str, Any]], precompiled: bo
   if spec["kind"] == "env":
     steps = spec["num_envs"] * spec["steps"]
   elif spec["kind"] == "train":
-    steps = spec["num_envs"] * UNROLL * spec["updates"]
+    steps = spec["num_envs"] * measure.UNROLL * spec["updates"]
   else:
-    steps = spec["num_envs"] * UNROLL
+    steps = spec["num_envs"] * measure.UNROLL
   return compile_s + calls * steps / max(last["steps_per_s"], 1e-9) + 8.0
 
 
