@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import pathlib
 
 
 def enable_compile_cache() -> None:
@@ -19,6 +20,18 @@ def enable_compile_cache() -> None:
   jax.config.update("jax_compilation_cache_dir", path)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def print_now(line: str) -> None:
+  """Prints a progress line flushed, so that a job's log shows it while the job runs on."""
+  print(line, flush=True)
+
+
+def relative(path, root) -> str:
+  """`path` relative to the folder `root` where it lies inside it, else absolute: how reports
+  and committed files name a file, without the folder of the machine that wrote them."""
+  path, root = pathlib.Path(path).resolve(), pathlib.Path(root).resolve()
+  return str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
 
 
 class ArgError(Exception):

@@ -1,4 +1,4 @@
-"""train.py's command line: overrides through the one config path, and every bad input gets one
+"""train.py's command line (mhsa_clppo.training.cli): overrides through the one config path, and every bad input gets one
 line on stderr, exit code 2 and no output written (table-driven; nothing here compiles)."""
 
 from __future__ import annotations
@@ -7,13 +7,13 @@ import json
 
 import pytest
 
-import train
 from mhsa_clppo import config as config_lib, training
+from mhsa_clppo.training import cli
 
 
 def _cfg(argv, tmp_path):
-  args = train.build_parser().parse_args(["--out", str(tmp_path / "run"), *argv])
-  return train.make_config(args)[0]
+  args = cli.build_parser().parse_args(["--out", str(tmp_path / "run"), *argv])
+  return cli.make_config(args)[0]
 
 
 def test_set_and_dotted_env_set_reach_the_config(tmp_path):
@@ -24,6 +24,21 @@ def test_set_and_dotted_env_set_reach_the_config(tmp_path):
   assert cfg.env.init.cube_yaw_noise == 0.1 and cfg.env.drop.max_dist == 0.08
   assert tuple(cfg.env.init.cube_xy_noise) == (0.001, 0.002)
   assert isinstance(cfg.curriculum.window, float)       # int 50 widened to the field's float
+
+
+def test_the_grid_builds_its_configs_as_train_py_does(tmp_path):
+  from mhsa_clppo.experiments import grid  # pylint: disable=import-outside-toplevel
+  flags = ["--algo", "cl-ppo", "--env", "UnderactuatedHandCubeFlipWide", "--total-steps", "640",
+           "--seed", "3", "--num-envs", "16", "--set", "lr_actor=1e-4", "--env-set",
+           "init.finger_noise=0.01"]
+  want = _cfg(flags, tmp_path)
+  got = grid.config("cl-ppo", "cpu", 640, 3, 16, ["lr_actor=1e-4"], ["init.finger_noise=0.01"],
+                    "UnderactuatedHandCubeFlipWide")
+  assert dict(got.to_dict(), num_devices=want.num_devices) == want.to_dict()
+  assert got.num_minibatches == cli.CPU_DEFAULTS["num_minibatches"] and got.env.init.finger_noise == 0.01
+  # On a GPU both size the run by GPU_DEFAULTS; without --env the grid trains the benchmark.
+  gpu = grid.config("ppo", "gpu", 640, 0)
+  assert gpu.num_envs == cli.GPU_DEFAULTS["num_envs"] and gpu.env_name == "UnderactuatedHandCubeFlip"
 
 
 def test_overrides_are_copies_and_type_checked():
@@ -89,7 +104,7 @@ BAD = [
 @pytest.mark.parametrize("argv,needle", BAD, ids=[" ".join(a) for a, _ in BAD])
 def test_bad_input_is_one_line_and_writes_nothing(argv, needle, tmp_path, capsys):
   out = tmp_path / "run"
-  rc = train.main(["--out", str(out), "--no-plot", *argv])
+  rc = cli.main(["--out", str(out), "--no-plot", *argv])
   _, err = capsys.readouterr()
   lines = [l for l in err.splitlines() if l.strip() and "Failed to import warp" not in l]
   assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
@@ -100,11 +115,11 @@ def test_bad_input_is_one_line_and_writes_nothing(argv, needle, tmp_path, capsys
 def test_out_that_is_a_file_and_resume_with_nothing(tmp_path, capsys):
   f = tmp_path / "a_file"
   f.write_text("keep me")
-  assert train.main(["--out", str(f)]) == 2
+  assert cli.main(["--out", str(f)]) == 2
   assert "is a file" in capsys.readouterr().err and f.read_text() == "keep me"
   (tmp_path / "empty").mkdir()
   for target in (tmp_path / "empty", tmp_path / "missing"):
-    assert train.main(["--out", str(target), "--resume"]) == 2
+    assert cli.main(["--out", str(target), "--resume"]) == 2
     err = capsys.readouterr().err
     assert "no checkpoint to resume" in err and "drop --resume" in err
   assert not (tmp_path / "missing").exists() and not any((tmp_path / "empty").iterdir())
@@ -123,7 +138,7 @@ def test_no_import_noise_without_warp():
 def test_first_stop_signal_sets_a_flag_and_the_second_raises(capsys):
   import os, signal  # pylint: disable=import-outside-toplevel,multiple-imports
   before = signal.getsignal(signal.SIGTERM)
-  with train.stop_signals() as should_stop:
+  with cli.stop_signals() as should_stop:
     assert not should_stop()
     os.kill(os.getpid(), signal.SIGTERM)      # handled here, between bytecodes: no exception
     assert should_stop()

@@ -70,7 +70,7 @@ def test_every_numeric_setting_has_a_range():
 
 
 def test_train_cli_rejects_a_negative_learning_rate(capsys):
-  import train  # pylint: disable=import-outside-toplevel
-  assert train.main(["--set", "lr_actor=-1", "--total-steps", "1000", "--num-envs", "4"]) == 2
+  from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
+  assert cli.main(["--set", "lr_actor=-1", "--total-steps", "1000", "--num-envs", "4"]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "lr_actor = -1.0 is out of range" in err[0], err

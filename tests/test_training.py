@@ -526,12 +526,9 @@ def test_resume_equals_uninterrupted(tmp_path):
 def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
   """A slim export (one env, one minibatch: what the device tool can carry back) resumes with the
   settings it was trained with: the learner exactly as saved, a fresh env batch."""
-  import importlib.util
-  spec = importlib.util.spec_from_file_location("grid", ROOT / "scripts" / "grid.py")
-  grid = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(grid)
+  from mhsa_clppo.training import slim  # pylint: disable=import-outside-toplevel
   half = run.train(toy_cfg(), tmp_path / "part", log=lambda _: None, plot=False)
-  assert grid.main(["export", "--run", str(tmp_path / "part"), "--out", str(tmp_path / "slim")]) == 0
+  slim.write(tmp_path / "part", tmp_path / "slim", ROOT)
   saved = json.loads((tmp_path / "slim" / "config.json").read_text())
   assert (saved["num_envs"], saved["trained_num_envs"], saved["trained_num_minibatches"]) == (1, 32, 4)
   lines = []
@@ -686,20 +683,20 @@ def test_resume_compiles_the_update_once(tmp_path):
 
 
 def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
-  import train  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
   out = tmp_path / "run"
   common = ["--env", "ToyReach", "--out", str(out), "--no-plot"]
-  assert train.main(common + ["--num-envs", "32", "--unroll-length", "8", "--num-minibatches", "4",
+  assert cli.main(common + ["--num-envs", "32", "--unroll-length", "8", "--num-minibatches", "4",
                               "--epochs", "1", "--updates-per-call", "2", "--checkpoint-every", "2",
                               "--total-steps", str(32 * 8 * 4)]) == 0
-  assert train.main(["--out", str(out), "--resume", "--no-plot", "--total-steps", str(32 * 8 * 8)]) == 0
+  assert cli.main(["--out", str(out), "--resume", "--no-plot", "--total-steps", str(32 * 8 * 8)]) == 0
   saved = json.loads((out / "config.json").read_text())
   assert saved["checkpoint_every"] == 2 and saved["updates_per_call"] == 2 and saved["num_envs"] == 32
   steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
   assert steps[-3:] == [4, 6, 8]            # every 2 updates after the resume too (3 kept)
   log = capsys.readouterr().out
   assert "resumed from" in log and log.count("update ") >= 4
-  assert train.main(["--out", str(out), "--resume", "--init-from", str(out)]) == 2
+  assert cli.main(["--out", str(out), "--resume", "--init-from", str(out)]) == 2
   assert "--init-from starts a new run" in capsys.readouterr().err
 
 

@@ -18,7 +18,7 @@ from mhsa_clppo import config as config_lib, training
 from mhsa_clppo.training import checkpoint, networks
 
 
-# Written beside the trainer settings: by `scripts/grid.py export` (what was trained, on which
+# Written beside the trainer settings: by a slim export (slim.write: what was trained, on which
 # backend), and the physics backend the saved env batch ran on (run.train).
 METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "trained_num_minibatches",
                  "trained_physics", "physics")
@@ -31,30 +31,6 @@ LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
 
 class LoadError(Exception):
   """A checkpoint whose config cannot be turned back into an agent (one-line message)."""
-
-
-def is_slim_export(saved: Dict[str, Any]) -> bool:
-  """Whether a saved config is a slim export's (`scripts/grid.py export`: its env batch cut to
-  one env, what was trained recorded as trained_*)."""
-  return "trained_num_envs" in saved
-
-
-def as_trained(saved: Dict[str, Any]) -> Dict[str, Any]:
-  """A saved config with the settings it was trained with. A slim export (one env, one
-  minibatch, for evaluation) records those as trained_*; a run resumed from it trains on with
-  them. Other configs come back unchanged."""
-  if not is_slim_export(saved):
-    return saved
-  if "num_minibatches" in saved and "trained_num_minibatches" not in saved:
-    raise LoadError("this slim export does not record the number of minibatches it trained "
-                    "with (exported by an older version that did not record it): resume from the "
-                    "full run instead")
-  out = {k: v for k, v in saved.items() if k not in METADATA_KEYS}
-  out["num_envs"] = saved["trained_num_envs"]
-  if "num_minibatches" in saved:
-    out["num_minibatches"] = saved["trained_num_minibatches"]
-  out["physics"] = saved.get("trained_physics", saved.get("physics"))
-  return out
 
 
 def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:

@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, loading,
+from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, slim,
                                  trainer_module)
 
 # One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
@@ -69,7 +69,7 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
   another algorithm, CheckpointError for networks of other shapes (one line each)."""
   step_dir = checkpoint.find_step_dir(source)
   raw = checkpoint.read_config(step_dir)
-  saved = loading.as_trained(raw)
+  saved = slim.as_trained(raw)
   algo = agent.cfg.algo
   if saved.get("algo") != algo:
     raise ConfigMismatch(f"--init-from: {step_dir} is a {saved.get('algo')} checkpoint; this run "
@@ -250,13 +250,13 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
       found = _intact_step(found, template, from_intact, num_seeds, log)
       raw = checkpoint.read_config(found[1])
-      slim = loading.is_slim_export(raw)
-      saved = loading.as_trained(raw)
+      exported = slim.is_slim(raw)
+      saved = slim.as_trained(raw)
       if "init_from" in saved:   # a warm-started run keeps its provenance across resumes
         seed_cfgs[len(states)]["init_from"] = saved["init_from"]
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
       unreadable = None
-      if not slim and saved.get("physics", physics) == physics:
+      if not exported and saved.get("physics", physics) == physics:
         try:
           states.append(checkpoint.restore(found[1], template))
           continue
@@ -265,7 +265,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       # The env batch was simulated by another physics backend (MJX vs MuJoCo Warp: different
       # Data layouts), cut to one env (a slim export) or is unreadable: restore the learner,
       # start a fresh env batch (as the first update does).
-      why = ("is a slim export (one env)" if slim else
+      why = ("is a slim export (one env)" if exported else
              f"has an unreadable env batch ({unreadable})" if unreadable else
              f"ran its envs on {saved['physics']} physics, this run on {physics}")
       log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
