@@ -27,7 +27,10 @@ import json
 import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+import jax
+
+from mhsa_clppo import evaluate as ev
+from mhsa_clppo.experiments import checks
 
 
 def main(argv=None) -> int:
@@ -49,39 +52,14 @@ def main(argv=None) -> int:
   if args.episodes <= 0 or args.other_num_envs <= 0:
     print("error: --episodes and --other-num-envs must be positive", file=sys.stderr)
     return 2
-  sys.path.insert(0, str(ROOT))
   if args.x64:
-    import jax  # pylint: disable=import-outside-toplevel
     jax.config.update("jax_enable_x64", True)
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   try:
     loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
-    run = lambda **kw: ev.evaluate(loaded, episodes=args.episodes, seed=args.seed,
-                                   return_episodes=True, **kw)
-    runs = {"mjx": run(backend="mjx")}
-    runs["other"] = (run(backend="mujoco") if args.against == "mujoco" else
-                     run(backend="mjx", num_envs=args.other_num_envs))
+    res = checks.paired(loaded, args.episodes, args.seed, args.against, args.other_num_envs)
   except ev.ERRORS + (ev.EvaluationError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  a = np.array(runs["mjx"]["per_episode"]["outcome"])
-  b = np.array(runs["other"]["per_episode"]["outcome"])
-  either = (a == ev.SUCCESS) | (b == ev.SUCCESS)
-  other = "mujoco" if args.against == "mujoco" else "other"   # the JSON keys of the second run
-  res = {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
-         "episodes": args.episodes, "seed": args.seed, "mjx_float": "float64" if args.x64 else "float32",
-         "mjx_impl": str(loaded.env.impl),
-         "mjx_success_rate": runs["mjx"]["success_rate"],
-         "against": ("plain MuJoCo" if args.against == "mujoco" else
-                     f"MJX with {args.other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),
-         f"{other}_success_rate": runs["other"]["success_rate"],
-         "same_outcome": float(np.mean(a == b)),
-         "episodes_with_a_success": int(either.sum()),
-         "same_outcome_where_either_succeeded": float(np.mean(a[either] == b[either])) if either.any() else None,
-         "mjx_device": runs["mjx"]["device"],
-         f"{other}_device": runs["other"]["device"],
-         **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
   print(json.dumps(res, indent=1))
   if args.out:
     pathlib.Path(args.out).write_text(json.dumps(res, indent=1))

@@ -16,9 +16,10 @@ always uses the env's reset, seed 0 by default).
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
+
+from mhsa_clppo import render
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -56,132 +57,23 @@ def parse_args(argv=None) -> argparse.Namespace:
   return args
 
 
-class Sim:
-  """The flip in plain MuJoCo (the env's twin) or through the MJX env, exposing an MjData for
-  the renderer. Both use the env's own actuation (mapping, latency, slew)."""
-
-  def __init__(self, args):
-    import jax  # pylint: disable=import-outside-toplevel
-    import mujoco  # pylint: disable=import-outside-toplevel
-    import numpy as np  # pylint: disable=import-outside-toplevel
-    from mhsa_clppo import envs  # pylint: disable=import-outside-toplevel
-    from mhsa_clppo.envs import hand_cube, hand_cube_mujoco  # pylint: disable=import-outside-toplevel
-    self.np, self.mujoco, self.jax = np, mujoco, jax
-    self.env = envs.load(args.env)
-    self.twin = hand_cube_mujoco.HandCubeMujoco(self.env)
-    self.m = self.env.mj_model
-    self.d = mujoco.MjData(self.m)
-    self.use_mjx = args.mjx
-    seed = 0 if (args.mjx and args.seed is None) else args.seed
-    if seed is not None:         # the env's own randomised reset (one jit of reset)
-      self.state0 = jax.jit(self.env.reset)(jax.random.PRNGKey(seed))
-      self.qpos0 = np.asarray(self.state0.pipeline_state.qpos)
-      self.ctrl0 = np.asarray(self.state0.pipeline_state.ctrl)
-    else:                        # nominal start: the middle of the start distribution
-      u = np.r_[np.full(3, 0.5), np.zeros(hand_cube.NUM_START_UNIFORMS - 3)]   # joints at 0
-      self.qpos0, self.ctrl0 = self.env.start_state(u, xp=np)
-    if self.use_mjx:
-      self.step_fn = jax.jit(self.env.step)
-    self.reset()
-
-  def reset(self) -> None:
-    if self.use_mjx:
-      self.state = self.state0
-    self.ep, _ = self.twin.start(self.qpos0, self.ctrl0)
-    self.d = self.ep.data
-    self.mujoco.mj_forward(self.m, self.d)
-
-  def align(self) -> float:
-    from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
-    return float(hand_cube.delta_align_quat(self.env.cube_quat(self.d.qpos)))
-
-  def step(self, action) -> None:
-    np = self.np
-    if self.use_mjx:
-      self.state = self.step_fn(self.state, action)
-      self.d.qpos[:] = np.asarray(self.state.pipeline_state.qpos)
-      self.mujoco.mj_forward(self.m, self.d)
-      return
-    self.twin.step(self.ep, np.asarray(action))
-
-
-def _label(img, text):
-  from PIL import ImageDraw, ImageFont  # pylint: disable=import-outside-toplevel
-  draw = ImageDraw.Draw(img)
-  try:
-    font = ImageFont.load_default(size=max(12, img.height // 16))
-  except TypeError:  # Pillow < 10.1
-    font = ImageFont.load_default()
-  draw.rectangle([0, 0, img.width, max(12, img.height // 16) + 8], fill=(0, 0, 0))
-  draw.text((6, 3), text, fill=(255, 255, 255), font=font)
-  return img
-
-
 def main(argv=None) -> int:
   args = parse_args(argv)
-  sys.path.insert(0, str(ROOT))
-  import mhsa_clppo  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import  (GL backend, before mujoco)
-  import mujoco  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from PIL import Image  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo import scripted  # pylint: disable=import-outside-toplevel
-
-  sim = Sim(args)
-  if args.camera not in [sim.m.camera(i).name for i in range(sim.m.ncam)]:
-    raise SystemExit(f"unknown camera {args.camera!r}; the XML has "
-                     f"{[sim.m.camera(i).name for i in range(sim.m.ncam)]}")
-  renderer = mujoco.Renderer(sim.m, args.height, args.width)
-
-  def frame(text):
-    renderer.update_scene(sim.d, args.camera)
-    img = Image.fromarray(renderer.render())
-    return img if args.no_label else _label(img, text)
-
-  if not args.flip:
-    images = [frame(f"{args.camera}   delta_align {sim.align():.2f}")]
-  else:
-    rate = scripted.DEFAULT_RATE if args.rate is None else (args.rate or None)
-    c = sim.env.config
-    release_at = None
-    act = lambda t: np.asarray(scripted.flip_action(t, sim.env, rate=rate, release_at=release_at))
-    # Simulate once to find the span: until the flip completes (delta_align > 0.99), then open the
-    # fingers again for --release steps so that the top face is in view; then take the frames.
-    n = args.steps
-    if n is None:
-      flipped_at = None
-      for t in range(c.episode_length):
-        sim.step(act(t))
-        if sim.align() > 0.99:
-          flipped_at = t + 1
-          break
-      n = flipped_at or c.episode_length
-      sim.reset()
-    if args.release > 0:
-      release_at, n = n, n + args.release
-    shots = sorted(set(np.linspace(0, n, args.frames).round().astype(int).tolist()))
-    images = []
-    for t in range(n + 1):
-      if t in shots:
-        images.append(frame(f"step {t} ({t * c.ctrl_dt:.2f} s)  align {sim.align():.2f}"))
-      if t < n:
-        sim.step(act(t))
-    print(f"flip from cube x0 = {sim.qpos0[-7]:.4f} m: delta_align {sim.align():.3f} after {n} "
-          f"control steps (fingers released at {release_at}); frames at steps {shots}")
-  strip = Image.new("RGB", (sum(i.width for i in images) + 4 * (len(images) - 1), args.height),
-                    (255, 255, 255))
-  x = 0
-  for img in images:
-    strip.paste(img, (x, 0))
-    x += img.width + 4
+  sim = render.Sim(args.env, use_mjx=args.mjx, seed=args.seed)
+  try:
+    strip, said = render.render(sim, args.camera, args.width, args.height, flip=args.flip,
+                                frames=args.frames, steps=args.steps, release=args.release,
+                                rate=args.rate, labelled=not args.no_label)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  if said:
+    print(said)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   strip.save(out, optimize=True)
   print(f"wrote {out} ({out.stat().st_size // 1024} KB, {strip.width}x{strip.height}, "
         f"camera {args.camera})")
-  try:
-    renderer.close()
-  except Exception:  # pylint: disable=broad-except
-    pass  # osmesa's context teardown can fail harmlessly
   return 0
 
 

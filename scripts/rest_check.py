@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import sys
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from mhsa_clppo import config as config_lib, envs
+from mhsa_clppo.experiments import checks
 
 
 def main(argv=None) -> int:
@@ -47,99 +47,19 @@ def main(argv=None) -> int:
   if args.starts <= 0 or args.steps <= 0:
     print("error: --starts and --steps must be positive", file=sys.stderr)
     return 2
-  sys.path.insert(0, str(ROOT))
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo import config as config_lib, envs  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
   try:
     env = envs.load(args.env, config_overrides=config_lib.parse_sets(args.env_set, "--env-set"))
   except (ValueError, KeyError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  sim = hand_cube_mujoco.HandCubeMujoco(env)
-  rng = np.random.default_rng(args.seed)
-  hold = np.r_[-np.ones(6), np.zeros(6)]
   if args.place_e_up:
-    return _place_e_up(env, sim, rng, hold, args)
-  moved, flipped, rows = 0, 0, []
-  for _ in range(args.starts):
-    ep, _ = sim.reset(rng)
-    p0 = env.cube_pos_palm(ep.data.qpos)
-    q = env.cube_quat(ep.data.qpos)
-    yaw = float(np.angle(np.exp(2j * np.arctan2(q[3], q[0]))))
-    for _ in range(args.steps):
-      _, _, done, info = sim.step(ep, hold)
-      if done:
-        break
-    move = 1e3 * float(np.linalg.norm(env.cube_pos_palm(ep.data.qpos)[:2] - p0[:2]))
-    turn = abs(info["align"] - 0.5)
-    if move > args.max_move or turn > args.max_turn:
-      moved += 1
-      flipped += int(info["final_success"])
-      rows.append(f"  x {1e3 * p0[0]:.1f} mm, y {1e3 * p0[1]:+.1f} mm, yaw {yaw:+.2f}: moved "
-                  f"{move:.1f} mm, delta_align 0.50 -> {info['align']:.2f}")
-  print(f"{args.env}: {moved} of {args.starts} starts moved more than {args.max_move:g} mm or "
-        f"turned more than {args.max_turn:g} in delta_align within {args.steps} steps with the "
-        f"hand open; {flipped} of them ended E-up")
-  print("\n".join(rows[:10]))
+    res, lines = checks.place_e_up(env, args.env, args.starts, args.steps, args.seed)
+  else:
+    res, lines = checks.rest(env, args.env, args.env_set or [], args.starts, args.steps,
+                             args.max_move, args.max_turn, args.seed)
+  print("\n".join(lines))
   if args.json:
-    print(json.dumps({"env": args.env, "env_set": list(args.env_set or []), "starts": args.starts,
-                      "moved": moved, "flipped": flipped, "steps": args.steps}))
-  return 0
-
-
-def _place_e_up(env, sim, rng, hold, args) -> int:
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  e_up = np.array([np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0])   # -90 deg about y
-  lin, ang, z, dropped = [], [], [], 0
-  tail = max(1, args.steps // 4)
-  for _ in range(args.starts):
-    ep, _ = sim.reset(rng)
-    q, yaw = ep.data.qpos, rng.uniform(-np.pi, np.pi)
-    w, s = np.cos(yaw / 2), np.sin(yaw / 2)     # yaw about z, then E up: q_yaw * q_E
-    q[env.cube_qadr + 3:env.cube_qadr + 7] = [w * e_up[0], -s * e_up[2], w * e_up[2], s * e_up[0]]
-    q[env.cube_qadr:env.cube_qadr + 3] = env.palm_pos + [rng.uniform(-0.02, 0.06),
-                                                          rng.uniform(-0.035, 0.035), 0.025]
-    v, om = [], []
-    for _ in range(args.steps):
-      _, _, _, info = sim.step(ep, hold)
-      if info["dropped"]:
-        break
-      qv = ep.data.qvel
-      v.append(np.linalg.norm(qv[env.cube_dadr:env.cube_dadr + 3]))
-      om.append(np.linalg.norm(qv[env.cube_dadr + 3:env.cube_dadr + 6]))
-    if info["dropped"]:
-      dropped += 1
-      continue
-    lin.append(max(v[-tail:]))
-    ang.append(max(om[-tail:]))
-    z.append(1e3 * env.cube_pos_palm(ep.data.qpos)[2])
-  lin, ang, z = np.array(lin), np.array(ang), np.array(z)
-  rest = ang < 0.1
-  r = env.config.rest
-  over = int(np.sum(~rest & ((lin > r.max_lin_speed) | (ang > r.max_ang_speed))))
-  out = {"env": args.env, "starts": args.starts, "steps": args.steps, "dropped": dropped,
-         "at_rest": int(rest.sum()), "rolling": int((~rest).sum()), "rolling_over_threshold": over,
-         "rest_max_lin_speed": float(lin[rest].max()) if rest.any() else None,
-         "rest_max_ang_speed": float(ang[rest].max()) if rest.any() else None,
-         "rest_median_lin_speed": float(np.median(lin[rest])) if rest.any() else None,
-         "rest_median_ang_speed": float(np.median(ang[rest])) if rest.any() else None,
-         "rest_z_mm": [float(z[rest].min()), float(z[rest].max())] if rest.any() else None,
-         "rolling_max_lin_speed": float(lin[~rest].max()) if (~rest).any() else None,
-         "rolling_max_ang_speed": float(ang[~rest].max()) if (~rest).any() else None,
-         "thresholds": {"max_lin_speed": r.max_lin_speed, "max_ang_speed": r.max_ang_speed}}
-  print(f"{args.env}: {args.starts} cubes dropped E up onto the open hand, {args.steps} steps: "
-        f"{dropped} fell off, {out['at_rest']} came to rest, {out['rolling']} still rolling "
-        f"({over} of them over a threshold)")
-  if rest.any():
-    print(f"  at rest (last {tail} steps): speed <= {out['rest_max_lin_speed']:.1e} m/s, spin <= "
-          f"{out['rest_max_ang_speed']:.1e} rad/s, centre z {z[rest].min():.1f}..{z[rest].max():.1f} mm")
-  if (~rest).any():
-    print(f"  rolling: speed up to {out['rolling_max_lin_speed']:.3f} m/s, spin up to "
-          f"{out['rolling_max_ang_speed']:.2f} rad/s")
-  print(f"  held-success thresholds: speed < {r.max_lin_speed:g} m/s, spin < {r.max_ang_speed:g} rad/s")
-  if args.json:
-    print(json.dumps(out))
+    print(json.dumps(res))
   return 0
 
 

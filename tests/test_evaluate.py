@@ -273,60 +273,49 @@ def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
   assert stoch["per_episode"]["ret"] != res["per_episode"]["ret"]
 
 
-def test_paired_check_compares_the_same_episodes(run_dir, tmp_path, capsys):
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location("paired_check", ROOT / "scripts" / "paired_check.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  out = tmp_path / "paired.json"
-  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "4", "--out", str(out)]) == 0
-  d = json.loads(out.read_text())
-  assert d["episodes"] == 4 and 0 <= d["same_outcome"] <= 1
+def test_paired_check_compares_the_same_episodes(loaded):
+  from mhsa_clppo.experiments import checks  # pylint: disable=import-outside-toplevel
+  d = checks.paired(loaded, 4, 0)
+  assert d["episodes"] == 4 and 0 <= d["same_outcome"] <= 1 and d["mjx_float"] == "float32"
   assert d["start"]["cube_yaw_noise"] >= 0 and "MuJoCo" in d["mujoco_device"]
   # Rates from the same 4 episodes: they can differ by at most the episodes that differ.
   assert abs(d["mjx_success_rate"] - d["mujoco_success_rate"]) <= 1 - d["same_outcome"] + 1e-9
-  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "0"]) == 2
-  assert "--episodes and --other-num-envs must be positive" in capsys.readouterr().err
   # MJX against itself with another batch size: the chaos ceiling of the agreement.
-  assert mod.main(["--checkpoint", str(run_dir), "--episodes", "4", "--against", "mjx-batch",
-                   "--other-num-envs", "2", "--out", str(out)]) == 0
-  d = json.loads(out.read_text())
+  d = checks.paired(loaded, 4, 0, against="mjx-batch", other_num_envs=2)
   assert d["against"].startswith("MJX with 2 episodes at once") and "other_success_rate" in d
+  assert "mujoco_success_rate" not in d
 
 
 @pytest.mark.slow
-def test_robustness_script_evaluates_rows_in_both_simulators(run_dir, tmp_path, capsys):
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location("robustness", ROOT / "scripts" / "robustness.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  out, png = tmp_path / "r.json", tmp_path / "r.png"
-  assert mod.main(["--checkpoint", str(run_dir), "--rows", "friction x0.5", "--episodes", "2",
-                   "--out", str(out), "--plot", str(png), "--env-set", "init.finger_noise=0.02"]) == 0
-  d = json.loads(out.read_text())
+def test_robustness_rows_in_both_simulators_and_a_rerun_of_some_cells(run_dir, tmp_path):
+  from mhsa_clppo.experiments import robustness as rob  # pylint: disable=import-outside-toplevel
+  env_set = ["init.finger_noise=0.02"]
+  here = loading.load_with_env_set(run_dir, env_set)
+  d = rob.run_table(here, ["friction x0.5"], ["mjx", "mujoco"], 2, 0, env_set=env_set)
   assert d["env_set"] == ["init.finger_noise=0.02"]
   (row,) = d["rows"]
-  assert row["name"] == "friction x0.5" and row["overrides"]["randomize.friction"] == [0.5, 0.5]
+  assert row["name"] == "friction x0.5" and row["overrides"]["randomize.friction"] == (0.5, 0.5)
   assert "MuJoCo" in row["mujoco"]["device"] and 0 <= row["mjx"]["success_rate"] <= 1
-  assert png.stat().st_size > 1000 and "| friction x0.5 |" in capsys.readouterr().out
-  # --update reruns cells of a saved table: the row's mjx cell and the other row are new, the
-  # mujoco cell is kept, and the rerun is recorded.
-  kept = row["mujoco"]
-  args = ["--checkpoint", str(run_dir), "--episodes", "2", "--backends", "mjx", "--out", str(out),
-          "--env-set", "init.finger_noise=0.02", "--update", "--rows"]
-  assert mod.main(args + ["friction x0.5", "nominal"]) == 0
-  d = json.loads(out.read_text())
-  assert [r["name"] for r in d["rows"]] == ["friction x0.5", "nominal"]
-  assert d["rows"][0]["mujoco"] == kept and "mujoco" not in d["rows"][1]
-  assert d["updates"][-1]["rows"] == ["friction x0.5", "nominal"] and d["backends"] == ["mjx", "mujoco"]
-  assert "| nominal |" in capsys.readouterr().out
-  assert mod.main(args[:3] + ["3"] + args[4:] + ["nominal"]) == 2   # other episodes: refused
-  assert "episodes differs" in capsys.readouterr().err
-  assert json.loads(out.read_text()) == d
-  assert mod.main(["--checkpoint", str(run_dir), "--rows", "nope"]) == 2
-  assert "unknown row 'nope'" in capsys.readouterr().err
-  assert mod.main(["--checkpoint", str(run_dir), "--env-set", "init.nope=1"]) == 2
-  assert "nope" in capsys.readouterr().err
+  png = tmp_path / "r.png"
+  rob.plot(d, png)
+  assert png.stat().st_size > 1000 and any(l.startswith("| friction x0.5 |") for l in rob.table_lines(d))
+  # A rerun of some cells of the saved table (robustness.py --update): the row's mjx cell and the
+  # other row are new, the mujoco cell is kept, and the rerun is recorded.
+  kept = json.loads(json.dumps(row["mujoco"]))
+  saved = json.loads(json.dumps(d))
+  new = rob.run_table(here, ["friction x0.5", "nominal"], ["mjx"], 2, 0, env_set=env_set)
+  assert rob.mismatch(saved, new) == ""
+  m = rob.merge(saved, new)
+  assert [r["name"] for r in m["rows"]] == ["friction x0.5", "nominal"]
+  assert m["rows"][0]["mujoco"] == kept and "mujoco" not in m["rows"][1]
+  assert m["updates"][-1]["rows"] == ["friction x0.5", "nominal"] and m["backends"] == ["mjx", "mujoco"]
+  assert any(l.startswith("| nominal |") for l in rob.table_lines(m))
+  assert "episodes differs" in rob.mismatch(saved, dict(new, episodes=3))
+  assert "env_set differs" in rob.mismatch(saved, dict(new, env_set=[]))
+  with pytest.raises(ValueError, match="unknown row 'nope'"):
+    rob.run_table(here, ["nope"], ["mjx"], 2, 0)
+  with pytest.raises(ev.ERRORS, match="nope"):
+    loading.load_with_env_set(run_dir, ["init.nope=1"])
 
 
 # --- errors: one line on stderr, exit code 2, nothing written --------------------------------

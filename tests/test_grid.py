@@ -1,16 +1,16 @@
-"""scripts/grid.py: the report is regenerated from the results JSON alone (no typed numbers)."""
+"""The grid (mhsa_clppo.experiments: grid.py runs it, report.py regenerates docs/results.md from
+the results JSON alone, no typed numbers), the task report and the slim export."""
 
-import importlib.util
 import json
 import pathlib
 import re
 
 import pytest
 
+from mhsa_clppo.experiments import grid, report, task_report
+from mhsa_clppo.training import slim
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("grid", ROOT / "scripts" / "grid.py")
-grid = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(grid)
 
 
 def _record(algo, successes, avg_steps):
@@ -33,7 +33,7 @@ def test_report_tables_come_from_the_json(tmp_path):
   (res / "mhsa-cl-ppo.json").write_text(json.dumps(_record("mhsa-cl-ppo", [0.5, 0.7], [30.0, 20.0])))
   (res / "NOTES.md").write_text("## analysis here\n")
   doc = tmp_path / "r.md"
-  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  assert report.write(ROOT, results=[str(res)], doc=str(doc)) == (doc, tmp_path / "r_curves.png")
   md = doc.read_text()
   assert "| PPO (Baseline) | 98.50 ± 0.50 | 99.00, 98.00 | 0.00 ± 0.00 | 1.50 ± 0.50 | 40.57 |" in md
   assert "| MHSA-CL-PPO (Proposed) | 60.00 ± 10.00 | 50.00, 70.00 | 0.00 ± 0.00 | 40.00 ± 10.00 | 82.31 |" in md
@@ -49,7 +49,7 @@ def test_report_tables_come_from_the_json(tmp_path):
       seed["eval"]["success_ci95"] = ci
   (res / "cl-ppo.json").write_text(json.dumps(cl))
   (res / "ppo.json").write_text(json.dumps(ppo))
-  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  report.write(ROOT, results=[str(res)], doc=str(doc))
   md = doc.read_text()
   assert "| CL-PPO | 41.00 ± 1.00 | 40.00 (39.00-41.00), 42.00 (41.00-43.00) | 0.00 ± 0.00 | 59.00 ± 1.00 | 45.01 |" in md
   assert "| PPO (Baseline) < CL-PPO | +10.50 | not separated (intervals overlap) |" in md
@@ -57,13 +57,13 @@ def test_report_tables_come_from_the_json(tmp_path):
   assert "| CL-PPO < MHSA-CL-PPO (Proposed) | +19.00 | separated, as the paper orders them |" in md
   ppo["seeds"][1]["eval"].update(success_rate=0.30, success_ci95=[0.29, 0.31])
   (res / "ppo.json").write_text(json.dumps(ppo))
-  assert grid.main(["report", "--results", str(res), "--doc", str(doc)]) == 0
+  report.write(ROOT, results=[str(res)], doc=str(doc))
   assert "| PPO (Baseline) < CL-PPO | +16.00 | separated, as the paper orders them |" in doc.read_text()
   assert f"--doc {doc}" in md and "## analysis here" in md
   assert (tmp_path / "r_curves.png").stat().st_size > 1000
 
 
-def test_report_puts_budgets_side_by_side(tmp_path, capsys):
+def test_report_puts_budgets_side_by_side(tmp_path):
   small, big = tmp_path / "10m", tmp_path / "20m"
   for folder, steps, rows in ((small, 4000, ("ppo", "cl-ppo")), (big, 8000, ("ppo", "ddpg", "mhsa-ppo"))):
     folder.mkdir()
@@ -80,8 +80,7 @@ def test_report_puts_budgets_side_by_side(tmp_path, capsys):
       (folder / f"{algo}.json").write_text(json.dumps(rec))
   doc = tmp_path / "r.md"
   # Given largest first: the report still goes smallest budget first.
-  assert grid.main(["report", "--results", str(big), str(small), "--doc", str(doc),
-                    "--appendix", ""]) == 0
+  report.write(ROOT, results=[str(big), str(small)], doc=str(doc), appendix="")
   md = doc.read_text()
   assert "| Algorithm | 0.0M env steps | 0.0M env steps | paper |" in md
   assert "| PPO (Baseline) | 30.00 ± 10.00 | 70.00 ± 10.00 | 40.57 |" in md
@@ -92,16 +91,16 @@ def test_report_puts_budgets_side_by_side(tmp_path, capsys):
   assert "(resumed: the last process trained 2,000 of the 16,000 env steps; wall time and rate are its part's) | 167 | MuJoCo Warp |" in md
   assert "Training physics by budget: 0.0M: MJX-JAX; 0.0M: MJX-JAX, MuJoCo Warp." in md
   assert "Appendix" not in md
-  assert grid.main(["report", "--results", str(small), str(tmp_path / "none"), "--doc", str(doc)]) == 2
-  assert "none" in capsys.readouterr().err
+  with pytest.raises(ValueError, match=f"no results in {tmp_path / 'none'}"):
+    report.write(ROOT, results=[str(small), str(tmp_path / "none")], doc=str(doc))
 
 
-def test_report_and_export_fail_clearly_without_results(tmp_path, capsys):
-  assert grid.main(["report", "--results", str(tmp_path), "--doc", str(tmp_path / "r.md")]) == 2
-  assert "no results" in capsys.readouterr().err
-  assert grid.main(["export", "--best", "mhsa-cl-ppo", "--results", str(tmp_path),
-                    "--out", str(tmp_path / "x")]) == 2
-  assert "no mhsa-cl-ppo.json" in capsys.readouterr().err
+def test_report_and_export_fail_clearly_without_results(tmp_path):
+  with pytest.raises(ValueError, match="no results in"):
+    report.write(ROOT, results=[str(tmp_path)], doc=str(tmp_path / "r.md"))
+  with pytest.raises(ValueError, match="no mhsa-cl-ppo.json"):
+    grid.export(str(tmp_path / "x"), ROOT, best="mhsa-cl-ppo", runs="runs/grid", results=str(tmp_path))
+  assert not (tmp_path / "r.md").exists() and not (tmp_path / "x").exists()
 
 
 def test_task_report_comes_from_the_result_files(tmp_path):
@@ -125,35 +124,28 @@ def test_task_report_comes_from_the_result_files(tmp_path):
           for k in range(1, 4)]
   (res / "metrics_ppo.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
   doc, png = tmp_path / "t.md", tmp_path / "t.png"
-  mod = _load_script("task_report")
-  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  assert task_report.write(res, doc, png, ROOT)
   text = doc.read_text()
   assert "| E | best constant action | 1.2% | 1.0-2.0% | 1,000 | D (jax) |" in text
   assert "| eval_ppo | ppo | n/a | 1,234 | 1,000 | 50.00% | 40.00-60.00% |" in text and png.stat().st_size > 1000
   assert ("| probe_overhang-s0 | mhsa-cl-ppo | x 15-17.5 mm, y -10..+10 mm, yaw +-0.5 | 1,234 | 1,000 | 50.00% |"
           in text)
-  assert mod.smooth([0.0, 1.0, 2.0, 3.0], k=2) == [0.0, 0.5, 1.5, 2.5]
+  assert task_report.smooth([0.0, 1.0, 2.0, 3.0], k=2) == [0.0, 0.5, 1.5, 2.5]
   rows = [{"env_steps": 6e6 + k, "final_success_rate": 0.001 * k, "success_rate": 0.01 * k, "entropy": 2.0,
            "approx_kl": 0.01, "episode_reward": 1.0, "align_target": 0.7, "wall_s": 1.0,
            "steps_per_second": 1.0} for k in (1, 3)]
   (res / "metrics_probe-x.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
-  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  task_report.write(res, doc, png, ROOT)
   assert "| probe-x | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 | 8.0 |" in doc.read_text()
   # An update-size lever run gets the lever figure beside its run at the paper's settings.
   (res / "metrics_probe-x-s0.jsonl").write_text("\n".join(_json.dumps(r) for r in rows))
   (res / "metrics_probe-x-kl02.jsonl").write_text("\n".join(_json.dumps(dict(r, epochs=2.0)) for r in rows))
-  assert mod.main(["--results", str(res), "--doc", str(doc), "--plot", str(png)]) == 0
+  task_report.write(res, doc, png, ROOT)
   assert "| probe-x-kl02 | 5-10 | 2 | 2.00% | 0.200% | 2.00 | 0.0100 | 2.0 |" in doc.read_text()
   assert "task_probe_levers.png" in doc.read_text() and (tmp_path / "task_probe_levers.png").stat().st_size > 1000
   assert "| x in [15, 17.5) mm | 2 | 2 | 100.0% |" in text and "| y in [-15, -5) mm | 1 | 0 | 0.0% |" in text
-  assert mod.main(["--results", str(tmp_path / "nope")]) == 2
-
-
-def _load_script(name):
-  s = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
-  m = importlib.util.module_from_spec(s)
-  s.loader.exec_module(m)
-  return m
+  with pytest.raises(ValueError, match="no results folder"):
+    task_report.write(tmp_path / "nope", doc, png, ROOT)
 
 
 def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
@@ -174,20 +166,22 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   mgr.close()
   with pytest.raises(checkpoint.CheckpointError, match="env_state"):
     checkpoint.restore(d / "checkpoints" / "7", state)       # the whole state cannot be read back
-  assert grid.main(["export", "--run", str(d), "--out", str(tmp_path / "slim")]) == 0
-  slim = loading.load(tmp_path / "slim")
-  assert slim.step == 7 and slim.config.num_envs == 1
+  assert slim.write(d, tmp_path / "slim", ROOT) == d / "checkpoints" / "7"
+  exported = loading.load(tmp_path / "slim")
+  assert exported.step == 7 and exported.config.num_envs == 1
   saved = json.loads((tmp_path / "slim" / "config.json").read_text())
   assert saved["trained_physics"] == "warp" and saved["trained_num_envs"] == cfg.num_envs
-  for x, y in zip(jax.tree.leaves(slim.params.actor_params), jax.tree.leaves(state.actor_params)):
+  for x, y in zip(jax.tree.leaves(exported.params.actor_params), jax.tree.leaves(state.actor_params)):
     np.testing.assert_array_equal(x, y)
   # Exporting again into the same folder replaces the earlier export (gpu_grid.sh reruns do);
   # a folder that holds anything else is refused.
-  assert grid.main(["export", "--run", str(d), "--out", str(tmp_path / "slim")]) == 0
+  slim.write(d, tmp_path / "slim", ROOT)
   assert [p.name for p in (tmp_path / "slim" / "checkpoints").iterdir()] == ["7"]
-  assert grid.main(["export", "--run", str(d), "--out", str(d)]) == 2
+  with pytest.raises(ValueError, match="holds no earlier export"):
+    slim.write(d, d, ROOT)
   assert (d / "checkpoints" / "7").exists()
-  assert grid.main(["export", "--run", str(tmp_path / "slim"), "--out", str(tmp_path / "slim")]) == 2
+  with pytest.raises(ValueError, match="holds the run to export"):
+    slim.write(tmp_path / "slim", tmp_path / "slim", ROOT)
   assert (tmp_path / "slim" / "checkpoints" / "7").exists()
 
 
@@ -195,18 +189,17 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
 def test_grid_run_trains_warp_seeds_one_by_one_and_resumes(tmp_path, monkeypatch):
   monkeypatch.setattr(grid, "physics_of", lambda cfg: "warp")   # as on a GPU with warp-lang
   runs, res = tmp_path / "runs", tmp_path / "res"
-  tiny = ["--algos", "ppo", "--seeds", "2", "--num-envs", "8", "--episodes", "4", "--out", str(runs),
-          "--results", str(res)] + [a for kv in ("unroll_length=8", "num_minibatches=2", "num_epochs=1",
-                                                 "hidden=32", "updates_per_call=1", "checkpoint_every=1")
-                                    for a in ("--set", kv)]
-  assert grid.main(["run", "--total-steps", "64"] + tiny) == 0
+  tiny = dict(seeds=2, seed=0, num_envs=8, episodes=4, out=str(runs), results=str(res),
+              sets=["unroll_length=8", "num_minibatches=2", "num_epochs=1", "hidden=32",
+                    "updates_per_call=1", "checkpoint_every=1"], log=lambda _: None)
+  assert grid.run(["ppo"], total_steps=64, **tiny)
   rec = json.loads((res / "ppo.json").read_text())
   assert [s["seed"] for s in rec["seeds"]] == [0, 1] and rec["num_seeds"] == 2
   for k in (0, 1):   # the vmapped group's folders, each a single-seed run with its own seed
     d = runs / "ppo" / f"seed{k}"
     assert json.loads((d / "config.json").read_text())["seed"] == k
     assert (d / "checkpoints" / "1").is_dir()
-  assert grid.main(["run", "--total-steps", "128", "--resume"] + tiny) == 0
+  assert grid.run(["ppo"], total_steps=128, resume=True, **tiny)
   for k in (0, 1):
     rows = [json.loads(l) for l in (runs / "ppo" / f"seed{k}" / "metrics.jsonl").read_text().splitlines()]
     assert [r["update"] for r in rows] == [1, 2]
@@ -218,7 +211,7 @@ def test_report_robustness_table_from_json(tmp_path):
     (tmp_path / f"{stem}.json").write_text(json.dumps(
         {"env": "UnderactuatedHandCubeFlip", "env_steps_trained": 4_000_000, "episodes": 1000,
          "rows": [row("nominal", p), row("friction x0.5", p / 2)]}))
-  lines = grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json")))
+  lines = report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json")))
   table = [l for l in lines if l.startswith("| ")]
   assert "benchmark-a (4.0M steps): MJX" in table[0] and "benchmark-b" in table[0]
   assert table[1] == "| nominal | 40.0 (37.0-43.0) | n/a | 60.0 (57.0-63.0) | n/a |"
@@ -228,14 +221,14 @@ def test_report_robustness_table_from_json(tmp_path):
   (tmp_path / "benchmark-c.json").write_text(json.dumps(
       {"env": "UnderactuatedHandCubeFlipDR", "env_steps_trained": 4_000_000, "episodes": 1000,
        "rows": [row("nominal", 0.5)]}))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "`UnderactuatedHandCubeFlip` / `UnderactuatedHandCubeFlipDR`" in text and "pinned" in text
   assert "--env-set" not in text
   # A policy met on another env than its own: the heading names the overrides.
   (tmp_path / "benchmark-d.json").write_text(json.dumps(
       {"env": "UnderactuatedHandCubeFlip", "env_steps_trained": 4_000_000, "episodes": 1000,
        "env_set": ["init.cube_yaw_gap=0.8"], "rows": [row("nominal", 0.8)]}))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "benchmark-d (4.0M steps; --env-set init.cube_yaw_gap=0.8): MJX" in text
   assert "unless its heading names --env-set overrides" in text
   # A warm-started DR policy (train.py --init-from): both stages of its training.
@@ -243,7 +236,7 @@ def test_report_robustness_table_from_json(tmp_path):
       {"env": "UnderactuatedHandCubeFlipDR", "env_steps_trained": 3_000_000, "episodes": 1000,
        "init_from": {"checkpoint": "checkpoints/x/checkpoints/9", "env_steps_trained": 182_845_440,
                      "env_name": "UnderactuatedHandCubeFlip"}, "rows": [row("nominal", 0.7)]}))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "benchmark-e (182.8M steps on Flip, then 3.0M steps on FlipDR): MJX" in text
   # A warm start of a warm start: every stage, first to last.
   (tmp_path / "benchmark-f.json").write_text(json.dumps(
@@ -253,7 +246,7 @@ def test_report_robustness_table_from_json(tmp_path):
                      "init_from": {"checkpoint": "c/9", "env_steps_trained": 182_845_440,
                                    "env_name": "UnderactuatedHandCubeFlip"}},
        "rows": [row("nominal", 0.7)]}))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert ("benchmark-f (182.8M steps on Flip, then 3.0M steps on FlipDR, then 3.0M steps on "
           "FlipDR): MJX") in text
   (tmp_path / "benchmark-f.json").unlink()
@@ -262,23 +255,23 @@ def test_report_robustness_table_from_json(tmp_path):
   d = json.loads((tmp_path / "benchmark-a.json").read_text())
   d["updates"] = [{"rows": ["friction x0.5"], "backends": ["mujoco"], "wall_s": 9.0}]
   (tmp_path / "benchmark-a.json").write_text(json.dumps(d))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert "(`scripts/robustness.py --update`): benchmark-a: friction x0.5 (mujoco)." in text
   # Several reruns of one file: one entry, a cell's engines merged, rows grouped by engines.
   d["updates"] += [{"rows": ["nominal", "friction x0.5"], "backends": ["mjx"], "wall_s": 9.0},
                    {"rows": ["latency +1 step"], "backends": ["mujoco"], "wall_s": 9.0}]
   (tmp_path / "benchmark-a.json").write_text(json.dumps(d))
-  text = "".join(grid.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
+  text = "".join(report.robustness_lines(sorted(tmp_path.glob("benchmark-*.json"))))
   assert ("benchmark-a: friction x0.5 (mujoco, mjx), nominal (mjx), latency +1 step (mujoco)."
           in text), text
-  assert grid.robustness_lines([]) == []
+  assert report.robustness_lines([]) == []
 
 
 def test_transfer_table_from_json(tmp_path):
   ev = lambda p, env, det: {"success_rate": p, "success_ci95": [p - 0.01, p + 0.01], "drop_rate": 0.02,
                             "timeout_rate": 1 - p - 0.02, "avg_steps": 30.0, "episodes": 10000,
                             "seed": 0, "device": "gpu (X)", "env": env, "deterministic_gpu_ops": det}
-  assert grid.transfer_lines(tmp_path) == []              # no <budget>/transfer.json: no table
+  assert report.transfer_lines(tmp_path, ROOT) == []              # no <budget>/transfer.json: no table
   b = tmp_path / "50m"
   b.mkdir()
   rec = _record("mhsa-cl-ppo", [0.79], [28.0])
@@ -292,7 +285,7 @@ def test_transfer_table_from_json(tmp_path):
        "evaluated_on": "UnderactuatedHandCubeFlipDR", "env_set": ["randomize.enabled=True", "a=1"],
        "command": "python -m mhsa_clppo.evaluate", "eval": ev(0.75, "UnderactuatedHandCubeFlip", True),
        "training": {"wall_s": 100.0, "env_steps_per_second": 2000, "command": "python train.py"}}]}))
-  lines = grid.transfer_lines(tmp_path)
+  lines = report.transfer_lines(tmp_path, ROOT)
   table = [l for l in lines if l.startswith("| ")]
   # The record's single seed, with its training; the other row as the checkpoint's env + overrides.
   assert table[1] == ("| `checkpoints/dr` | `...FlipDR` (0) | `...FlipDR` | 79.00 (78.00-80.00) | 2.00 | "
@@ -306,7 +299,7 @@ def test_transfer_table_from_json(tmp_path):
   rec["num_seeds"] = 2        # a row names one seed of a record
   (b / "mhsa-cl-ppo.json").write_text(json.dumps(rec))
   with pytest.raises(ValueError, match="has 2 seeds"):
-    grid.transfer_lines(tmp_path)
+    report.transfer_lines(tmp_path, ROOT)
 
 
 def test_seed_spread_table_from_seed_groups(tmp_path):
@@ -318,9 +311,9 @@ def test_seed_spread_table_from_seed_groups(tmp_path):
   (tmp_path / "a.json").write_text(json.dumps(rec(0.80, 0.70)))
   (tmp_path / "b.json").write_text(json.dumps(rec(0.76, 0.64, env_set=None)))
   (tmp_path / "c.json").write_text(json.dumps({**rec(0.5, 0.5), "rows": rec(0.5, 0.5)["rows"][:1]}))
-  assert grid.seed_spread_lines(tmp_path) == []          # no seed_groups.json: no table
+  assert report.seed_spread_lines(tmp_path) == []          # no seed_groups.json: no table
   (tmp_path / "seed_groups.json").write_text(json.dumps({"recipe R": {"s0": "a.json", "s1": "b.json"}}))
-  lines = grid.seed_spread_lines(tmp_path)
+  lines = report.seed_spread_lines(tmp_path)
   table = [l for l in lines if l.startswith("| ")]
   assert table[0].startswith("| perturbation | MJX s0 | MJX s1 | MuJoCo s0 | MuJoCo s1 | MJX mean")
   assert table[1] == "| nominal | 80.0 | 76.0 | 78.0 | 74.0 | 78.0 ± 2.0 | 4.0 | 76.0 ± 2.0 | 4.0 |"
@@ -332,15 +325,15 @@ def test_seed_spread_table_from_seed_groups(tmp_path):
   assert "Largest range over the seeds in a row: MJX 6.0 points (median 5.0), plain MuJoCo 4.0" in "".join(lines)
   # A row one seed lacks is left out; files of different recipes are refused, naming the field.
   (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s2": "c.json"}}))
-  assert [l.split(" |")[0] for l in grid.seed_spread_lines(tmp_path) if l.startswith("| ")][1:] == [
+  assert [l.split(" |")[0] for l in report.seed_spread_lines(tmp_path) if l.startswith("| ")][1:] == [
       "| nominal", "| mean of the rows (MJX 1, MuJoCo 1)"]
   (tmp_path / "d.json").write_text(json.dumps(rec(0.8, 0.7, env_steps_trained=4_000_000)))
   (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json", "s3": "d.json"}}))
   with pytest.raises(ValueError, match="env_steps_trained=4000000.*not seeds of one recipe"):
-    grid.seed_spread_lines(tmp_path)
+    report.seed_spread_lines(tmp_path)
   (tmp_path / "seed_groups.json").write_text(json.dumps({"R": {"s0": "a.json"}}))
   with pytest.raises(ValueError, match="two or more seeds"):
-    grid.seed_spread_lines(tmp_path)
+    report.seed_spread_lines(tmp_path)
 
 
 _MACHINE_PATH = re.compile(r'(^|[\s"\'=:(])(/(tmp|work|home|root|Users|mnt|var|opt|data)/|[A-Za-z]:\\)')

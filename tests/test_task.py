@@ -394,41 +394,33 @@ def test_robustness_start_rows_stay_on_the_fingers():
   assert np.histogram(yaw, bins=8, range=(0, 2 * np.pi))[0].min() > 30   # every octant drawn
 
 
-def test_rest_check_script_counts_starts(capsys):
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location("rest_check", ROOT / "scripts" / "rest_check.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  assert mod.main(["--starts", "3", "--steps", "5", "--json"]) == 0
-  res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+def test_rest_check_counts_starts_and_reads_cubes_at_rest(bench):
+  from mhsa_clppo.experiments import checks  # pylint: disable=import-outside-toplevel
+  res, lines = checks.rest(bench, "UnderactuatedHandCubeFlip", [], 3, 5, 2.0, 0.03, 0)
   assert res["starts"] == 3 and 0 <= res["flipped"] <= res["moved"] <= 3
-  assert mod.main(["--starts", "0"]) == 2
-  assert mod.main(["--env-set", "init.cube_yawnoise=1"]) == 2
+  assert lines[0].startswith(f"UnderactuatedHandCubeFlip: {res['moved']} of 3 starts moved")
+  out, lines = checks.place_e_up(bench, "UnderactuatedHandCubeFlip", 3, 8, 0)
+  assert out["dropped"] + out["at_rest"] + out["rolling"] == 3
+  assert out["thresholds"]["max_lin_speed"] == bench.config.rest.max_lin_speed
+  assert lines[-1].startswith("  held-success thresholds: speed <")
 
 
 @pytest.mark.slow
-def test_contact_check_compares_the_two_engines_per_geom_pair(tmp_path):
-  """scripts/contact_check.py on the shipped policy: one row per geom pair in contact (all of
-  them cube pairs: hand geoms never collide with each other), the comparison at a second solver
-  setting, and a one-line error for a bad argument."""
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location("contact_check", ROOT / "scripts" / "contact_check.py")
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  out = tmp_path / "c.json"
-  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--episodes", "3",
-                   "--steps", "12", "--every", "3", "--more-iterations", "20",
-                   "--json", str(out)]) == 0
-  rec = json.loads(out.read_text())
+def test_contact_check_compares_the_two_engines_per_geom_pair():
+  """The contact check on the shipped policy: one row per geom pair in contact (all of them cube
+  pairs: hand geoms never collide with each other), the comparison at a second solver setting,
+  and the what-ifs on the palm-cube contact."""
+  from mhsa_clppo.experiments import checks  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
+  loaded = loading.load(ROOT / "checkpoints" / "mhsa-cl-ppo")
+  rec = checks.contacts(loaded, 3, 12, 3, 20, 0.0, None, 0)
   assert rec["pairs"] and all(r["states"] > 0 and "cube" in r["pair"] for r in rec["pairs"])
   assert [a["solver_iterations"] for a in rec["acceleration"]][1] == 20
   assert all(a["states_in_contact"] > 0 for a in rec["acceleration"])
-  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--every", "0"]) == 2
+  lines = checks.contact_lines(rec)
+  assert lines[0].startswith("| geom pair |") and len(lines) == 2 + len(rec["pairs"]) + 2
   # The what-ifs: the palm box's cube contact as capsules (one pair in the table), plus a margin.
-  assert mod.main(["--checkpoint", str(ROOT / "checkpoints" / "mhsa-cl-ppo"), "--episodes", "3",
-                   "--steps", "12", "--every", "3", "--more-iterations", "0", "--margin", "0.0002",
-                   "--palm-capsules", "0.01", "0.004", "--json", str(out)]) == 0
-  rec = json.loads(out.read_text())
+  rec = checks.contacts(loaded, 3, 12, 3, 0, 0.0002, (0.01, 0.004), 0)
   assert rec["margin"] == 0.0002 and rec["palm_capsules"] == [0.01, 0.004]
   labels = [r["pair"] for r in rec["pairs"]]
   assert not any(l.startswith("palm-") for l in labels)       # the box no longer collides
