@@ -2,9 +2,9 @@
 
 Trainer configs and env configs are `ml_collections.ConfigDict`s; the trainer's holds the env's
 whole config under `env`, so `--env-set init.cube_yaw_noise=0.1` is the same override as
-`--set env.init.cube_yaw_noise=0.1`. Every caller (train.py, envs.load, scripts/grid.py, the
-checkpoint loader) goes through `apply_overrides`, so a typo or a wrong type is one clear
-`ConfigError` everywhere.
+`--set env.init.cube_yaw_noise=0.1`. Every caller (train.py and the grid through
+training/cli.py, envs.load, the checkpoint loader) goes through `apply_overrides`, so a typo or a
+wrong type is one clear `ConfigError` everywhere.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""The shell helpers under scripts/ stop with a clear message on bad input (no GPU needed)."""
+"""The command lines under scripts/ (and train.py): the Python ones are thin wrappers of the
+package whose --help works and whose bad input is one line and exit code 2; the shell helpers
+stop with a clear message on bad input (no GPU needed)."""
 import hashlib
 import io
 import json
@@ -12,6 +14,61 @@ import zipfile
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+PY_SCRIPTS = sorted(ROOT.glob("scripts/*.py")) + [ROOT / "train.py"]
+
+# Each (command line relative to the project folder, text of its one-line error); {tmp} is a
+# scratch folder. Checked before anything is loaded or trained.
+BAD_INPUT = [
+    ("train.py --num-envs 0", "--num-envs must be positive, got 0"),
+    ("scripts/grid.py report --results {tmp}/none", "no results in {tmp}/none"),
+    ("scripts/grid.py export --best ppo --results {tmp} --out {tmp}/x", "no ppo.json in {tmp}"),
+    ("scripts/baselines.py --starts 0", "--starts must be positive"),
+    ("scripts/paired_check.py --checkpoint {tmp} --episodes 0", "--episodes and --other-num-envs"),
+    ("scripts/rest_check.py --starts 0", "--starts and --steps must be positive"),
+    ("scripts/rest_check.py --env-set init.cube_yawnoise=1", "cube_yawnoise"),
+    ("scripts/contact_check.py --checkpoint {tmp} --every 0", "--every"),
+    ("scripts/start_map.py --checkpoint {tmp} --episodes 0", "--episodes must be positive"),
+    ("scripts/task_report.py --results {tmp}/none", "no results folder {tmp}/none"),
+    ("scripts/robustness.py --checkpoint {tmp} --episodes 0", "--episodes must be positive"),
+]
+
+# Runs each command line of argv (JSON) as `python <script> ...` would, in this one process (one
+# import of JAX for all of them): its exit code, stdout and stderr.
+_DRIVER = r"""
+import contextlib, io, json, runpy, sys
+out = []
+for argv in json.loads(sys.argv[1]):
+  o, e, code = io.StringIO(), io.StringIO(), 0
+  sys.argv = argv
+  with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
+    try:
+      runpy.run_path(argv[0], run_name="__main__")
+    except SystemExit as x:
+      code = x.code if isinstance(x.code, int) else 1
+  out.append([code, o.getvalue(), e.getvalue()])
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_python_scripts_are_thin_and_their_command_lines_work(tmp_path):
+  for f in PY_SCRIPTS:   # the logic is in the package: scripts import it as users do
+    text = f.read_text()
+    assert "sys.path" not in text and "import train" not in text, f.name
+  helps = [[str(f.relative_to(ROOT)), "--help"] for f in PY_SCRIPTS]
+  helps += [["scripts/grid.py", cmd, "--help"] for cmd in ("run", "report", "export")]
+  bad = [line.format(tmp=tmp_path).split() for line, _ in BAD_INPUT]
+  r = subprocess.run([sys.executable, "-c", _DRIVER, json.dumps(helps + bad)], cwd=ROOT,
+                     env=dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu"),
+                     capture_output=True, text=True, timeout=600)
+  got = json.loads(r.stdout.split("RESULT ")[-1]) if "RESULT " in r.stdout else None
+  assert got is not None, r.stderr[-3000:]
+  for argv, (code, out, err) in zip(helps, got):
+    assert code == 0 and out.startswith("usage: ") and not err, (argv, code, err[-500:])
+  for (line, needle), (code, out, err) in zip(BAD_INPUT, got[len(helps):]):
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), (line, code, err[-500:])
+    assert needle.format(tmp=tmp_path) in lines[0], (line, lines[0])
+  assert sorted(p.name for p in tmp_path.iterdir()) == []      # nothing written
 
 
 def _repo(tmp_path):

@@ -49,6 +49,12 @@ policy = loaded.policy(deterministic=True)
 act, _ = policy(jnp.zeros((1, env.observation_size)), jax.random.PRNGKey(0))
 out["checkpoint"] = [loaded.algo, loaded.env_steps, list(act.shape)]
 report()
+from mhsa_clppo.training import cli
+from mhsa_clppo import render
+from mhsa_clppo.experiments import baselines, checks, grid, report as results_report, start_map, task_report
+cfg = cli.device_config("ppo", None)
+out["cli"] = [int(cfg.num_envs), grid.ORDER[-1]]
+report()
 """
 
 
@@ -112,6 +118,9 @@ def test_wheel_holds_every_module_and_model(installed):
   missing = sorted(f"mhsa_clppo/xml/{p.relative_to(ROOT / 'xml').as_posix()}" for p in xml
                    if f"mhsa_clppo/xml/{p.relative_to(ROOT / 'xml').as_posix()}" not in names)
   assert not missing, f"model files not in the wheel: {missing}"
+  (meta,) = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
+  entry = zipfile.ZipFile(installed["wheel"]).read(meta).decode()
+  assert "mhsa-clppo-train = mhsa_clppo.training.cli:main" in entry, entry
 
 
 @pytest.mark.slow
@@ -142,4 +151,6 @@ def test_wheel_install_runs_outside_the_checkout(installed):
   # 3. the committed checkpoint restores and acts
   assert "checkpoint" in out, f"the committed checkpoint does not load from a wheel install{where}"
   assert out["checkpoint"][0] == "mhsa-cl-ppo" and out["checkpoint"][2] == [1, 12], out
+  # 4. the command-line logic and the experiments are in the package, not in the checkout
+  assert out.get("cli") == [64, "mhsa-cl-ppo"], f"train.py's config or the grid do not import{where}"
   assert res.returncode == 0, where

@@ -1,4 +1,7 @@
-"""Experiments users run on trained policies: the one-factor robustness table (robustness.py).
+"""Experiments users run on the task and on trained policies, one module each: the paper's grid
+(grid.py) and its report (report.py, docs/results.md), the one-factor robustness table
+(robustness.py), the no-learning baselines (baselines.py), checks of the simulation (checks.py),
+the start map (start_map.py) and the task report (task_report.py, docs/task_results.md).
 
 The command-line wrappers live in scripts/; the logic, and what tests import, lives here.
 """
