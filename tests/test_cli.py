@@ -39,6 +39,9 @@ def test_the_grid_builds_its_configs_as_train_py_does(tmp_path):
   # On a GPU both size the run by GPU_DEFAULTS; without --env the grid trains the benchmark.
   gpu = grid.config("ppo", "gpu", 640, 0)
   assert gpu.num_envs == cli.GPU_DEFAULTS["num_envs"] and gpu.env_name == "UnderactuatedHandCubeFlip"
+  # A plain `python train.py` on a CPU trains the RH56DFX hand (Easy), under the held rule.
+  plain = _cfg([], tmp_path)
+  assert plain.env_name == cli.CPU_ENV == "UnderactuatedHandCubeFlipEasy" and plain.env.hold_steps == 10
 
 
 def test_overrides_are_copies_and_type_checked():

@@ -32,9 +32,10 @@ CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_mini
 GPU_DEFAULTS = dict(num_envs=4096, total_steps=50_000_000, unroll_length=32, num_minibatches=16,
                     updates_per_call=20, checkpoint_every=100)
 # The env a plain `python train.py` trains on a CPU: the benchmark needs tens of millions of env
-# steps before anything shows (docs/task.md), the first hand's easy flip visibly learns in a few
-# minutes of a laptop CPU. On a GPU the default is the benchmark.
-CPU_ENV = "UnderactuatedHandCubeFlipLegacy"
+# steps before anything shows (docs/task.md). The RH56DFX hand's Easy variant, under the held
+# rule, goes from ~46% (random actions) to ~95% held success and through all three curriculum
+# phases in under 100k env steps, minutes of a laptop CPU. On a GPU the default is the benchmark.
+CPU_ENV = "UnderactuatedHandCubeFlipEasy"
 # Flags that set a trainer config key of the same meaning.
 FLAG_KEYS = dict(num_envs="num_envs", total_steps="total_steps", seed="seed",
                  unroll_length="unroll_length", num_minibatches="num_minibatches",
