@@ -17,6 +17,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import EngFormatter  # noqa: E402
 import numpy as np  # noqa: E402
 
 
@@ -48,6 +49,8 @@ def learning_curve(rows: Sequence[Dict], out_png: str | pathlib.Path, title: str
   if rows and "align_target" in rows[0]:
     ax2.plot(steps, [r["align_target"] for r in rows], "k--", label="curriculum target", alpha=0.6)
   ax2.set_ylim(-0.02, 1.02)
+  for ax in (ax1, ax2):
+    ax.xaxis.set_major_formatter(EngFormatter())   # 200k, 50M: full numbers run together
   ax2.set_xlabel("env steps")
   ax2.set_ylabel("rate")
   ax2.grid(alpha=0.3)
@@ -70,6 +73,7 @@ def compare_curves(runs: Dict[str, Sequence[Dict]], out_png: str | pathlib.Path,
       ax.plot(steps, [r[key] for r in rows], color=f"C{i}", label=label)
   for ax, name in zip(axes, ("success (current target)", "success (final criterion)")):
     ax.set_xlabel("env steps")
+    ax.xaxis.set_major_formatter(EngFormatter())
     ax.set_title(name, fontsize=10)
     ax.grid(alpha=0.3)
   axes[0].set_ylabel("rate (training episodes)")
