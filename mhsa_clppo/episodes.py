@@ -9,8 +9,9 @@ the same state.
 
 mjx: num_envs slots batched on the device (jit(vmap) env inside a lax.while_loop over the steps;
 a slot whose episode ends starts the next episode index, CHUNK_ROUNDS x num_envs episodes per
-device call). mujoco: the env's plain-MuJoCo twin (envs/hand_cube_mujoco.py), float64, a few
-episodes at a time in a Python loop: a cross-check of the MJX physics that does not scale.
+chunk, in device calls of a quarter episode length each, between which the progress moves).
+mujoco: the env's plain-MuJoCo twin (envs/hand_cube_mujoco.py), float64, a few episodes at a
+time in a Python loop: a cross-check of the MJX physics that does not scale.
 """
 
 from __future__ import annotations
@@ -49,11 +50,44 @@ class RunnerError(Exception):
   """An episode runner that cannot run this checkpoint (one-line message)."""
 
 
-def progress_bar(n: int, enabled: bool):
-  """A tqdm bar of finished episodes on stderr (the CLI's long runs); disabled: a no-op."""
-  from tqdm import tqdm  # pylint: disable=import-outside-toplevel
-  return tqdm(total=n, unit="episode", file=sys.stderr, disable=not enabled, leave=False,
-              dynamic_ncols=True)
+class Progress:
+  """Finished episodes on stderr while a runner works: a tqdm bar (count, rate, time left) on a
+  terminal; elsewhere (a log file, CI) a line at each further 10% of the episodes, at most one
+  per 10 s, so that logs stay short. Disabled (library calls): nothing."""
+
+  EVERY_FRACTION, EVERY_S = 0.1, 10.0
+
+  def __init__(self, total: int, enabled: bool = True, stream=None):
+    self.total, self.done = total, 0
+    self.stream = stream or sys.stderr
+    self.bar = None
+    self.t0 = self.t_line = time.time()
+    self.line_done = 0
+    self.enabled = enabled
+    if enabled and self.stream.isatty():
+      from tqdm import tqdm  # pylint: disable=import-outside-toplevel
+      self.bar = tqdm(total=total, unit="episode", file=self.stream, leave=False, dynamic_ncols=True)
+
+  def update(self, done: int) -> None:
+    """`done` episodes of `total` have finished (a running count, not an increment)."""
+    new, self.done = done - self.done, done
+    if not self.enabled or new <= 0:
+      return
+    if self.bar is not None:
+      self.bar.update(new)
+      return
+    now = time.time()
+    if (done - self.line_done >= self.EVERY_FRACTION * self.total and now - self.t_line >= self.EVERY_S
+        and done < self.total):
+      rate = done / max(now - self.t0, 1e-9)
+      print(f"evaluated {done:,}/{self.total:,} episodes ({100 * done / self.total:.0f}%), "
+            f"{rate:,.1f} episodes/s, about {(self.total - done) / rate:.0f} s left",
+            file=self.stream, flush=True)
+      self.t_line, self.line_done = now, done
+
+  def close(self) -> None:
+    if self.bar is not None:
+      self.bar.close()
 
 
 def outcome_code(success, dropped, unstable, xp=jnp):
@@ -78,13 +112,20 @@ def actions(loaded: Loaded, deterministic: bool, params, obs, act_keys, t):
   return jax.vmap(lambda o, k: policy(o[None], k)[0][0])(obs, keys)
 
 
-def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_attention: bool):
-  """jit(fn(state, root_key, e0, n_total)): runs episodes e0 .. min(e0 + C, n_total) - 1 to the end.
+def _mjx_chunk_fns(loaded: Loaded, num_envs: int, deterministic: bool, with_attention: bool):
+  """(start, advance), jitted, that run episodes e0 .. min(e0 + C, n_total) - 1 to the end.
 
-  C = CHUNK_ROUNDS * num_envs episodes per call (static, so n_total does not recompile). The
+  start(params, root_key, e0, n_total) -> carry: the chunk's first num_envs episodes reset.
+  advance(params, root_key, e0, n_total, carry, t_stop) -> (carry, (ended, running)): the batch
+  stepped on until every episode of the chunk has ended or the chunk's step counter reaches
+  t_stop; ended counts its finished episodes. Called with t_stop rising in steps, it runs the
+  same steps as one loop would, and the host reports progress in between.
+
+  C = CHUNK_ROUNDS * num_envs episodes per chunk (static, so n_total does not recompile). The
   num_envs slots start with the first episodes; a slot whose episode ends takes the next index
   (reset with that episode's own key) until the chunk's episodes are all started, so slots idle
-  only in the chunk's last episode length. Per-episode results come back in episode order [C].
+  only in the chunk's last episode length. Per-episode results (carry[-1]) are in episode order
+  [C].
   """
   env = acting.wrap_env(loaded.env, loaded.episode_length, num_envs)
   B, C = num_envs, CHUNK_ROUNDS * num_envs
@@ -95,30 +136,13 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
   target = jnp.full((B,), loaded.env.final_target, hand_cube.real_dtype())
   attention = loaded.attention_fn() if with_attention else None
 
-  def chunk_fn(params, root, e0, n_total):
+  def parts(params, root, e0, n_total):
     end = jnp.minimum(e0 + C, n_total)
     attn = None if attention is None else (lambda obs: attention(params, obs))
 
     def fresh(idx):
       s = env.reset(episode_keys(root, idx)[0])
       return s.replace(info={**s.info, contract.TARGET: target})
-
-    idx = e0 + jnp.arange(B, dtype=jnp.int32)
-    s = fresh(idx)
-    heads = jax.eval_shape(attn, s.obs).shape[1] if attn is not None else 1
-    nq = s.pipeline_state.qpos.shape[-1]
-    local = idx - e0
-    rec_q = jnp.zeros((L + 1, R, nq)).at[0, local].set(s.pipeline_state.qpos, mode="drop")
-    rec_a = jnp.zeros((L + 1, R)).at[0, local].set(s.metrics["delta_align"], mode="drop")
-    zeros = jnp.zeros((B,))
-    slot = dict(idx=idx, active=idx < end, len=jnp.zeros((B,), jnp.int32), ret=zeros,
-                max_align=s.metrics["delta_align"], paper=jnp.zeros((B,), bool))
-    blank = lambda x: jnp.zeros((C,) + x.shape[1:], x.dtype)
-    out = dict(outcome=jnp.full((C,), -1, jnp.int32), length=jnp.zeros((C,), jnp.int32),
-               ret=jnp.zeros((C,)), final_align=jnp.zeros((C,)), max_align=jnp.zeros((C,)),
-               paper=jnp.zeros((C,), bool),
-               rec_qpos=rec_q, rec_align=rec_a, attn_sum=jnp.zeros((heads, n_obs, n_obs)),
-               attn_n=jnp.zeros(()), snap=jax.tree.map(blank, _snapshot(s)))
 
     def body(carry):
       t, s, slot, nxt_idx, out = carry
@@ -166,15 +190,35 @@ def _mjx_chunk_fn(loaded: Loaded, num_envs: int, deterministic: bool, with_atten
       out["rec_align"] = out["rec_align"].at[0, local].set(new.metrics["delta_align"], mode="drop")
       return t + 1, s, slot, nxt_idx + jnp.sum(done, dtype=jnp.int32), out
 
-    def cond(carry):
-      t, _, slot, _, _ = carry
-      return jnp.any(slot["active"]) & (t < (CHUNK_ROUNDS + 1) * L)
+    return end, attn, fresh, body
 
-    t, _, _, _, out = jax.lax.while_loop(
-        cond, body, (jnp.zeros((), jnp.int32), s, slot, e0 + B, out))
-    return dict(out, steps_run=t)
+  def start(params, root, e0, n_total):
+    end, attn, fresh, _ = parts(params, root, e0, n_total)
+    idx = e0 + jnp.arange(B, dtype=jnp.int32)
+    s = fresh(idx)
+    heads = jax.eval_shape(attn, s.obs).shape[1] if attn is not None else 1
+    nq = s.pipeline_state.qpos.shape[-1]
+    local = idx - e0
+    rec_q = jnp.zeros((L + 1, R, nq)).at[0, local].set(s.pipeline_state.qpos, mode="drop")
+    rec_a = jnp.zeros((L + 1, R)).at[0, local].set(s.metrics["delta_align"], mode="drop")
+    zeros = jnp.zeros((B,))
+    slot = dict(idx=idx, active=idx < end, len=jnp.zeros((B,), jnp.int32), ret=zeros,
+                max_align=s.metrics["delta_align"], paper=jnp.zeros((B,), bool))
+    blank = lambda x: jnp.zeros((C,) + x.shape[1:], x.dtype)
+    out = dict(outcome=jnp.full((C,), -1, jnp.int32), length=jnp.zeros((C,), jnp.int32),
+               ret=jnp.zeros((C,)), final_align=jnp.zeros((C,)), max_align=jnp.zeros((C,)),
+               paper=jnp.zeros((C,), bool),
+               rec_qpos=rec_q, rec_align=rec_a, attn_sum=jnp.zeros((heads, n_obs, n_obs)),
+               attn_n=jnp.zeros(()), snap=jax.tree.map(blank, _snapshot(s)))
+    return jnp.zeros((), jnp.int32), s, slot, e0 + B, out
 
-  return jax.jit(chunk_fn)
+  def advance(params, root, e0, n_total, carry, t_stop):
+    body = parts(params, root, e0, n_total)[3]
+    running = lambda c: jnp.any(c[2]["active"]) & (c[0] < (CHUNK_ROUNDS + 1) * L)
+    carry = jax.lax.while_loop(lambda c: running(c) & (c[0] < t_stop), body, carry)
+    return carry, (jnp.sum(carry[-1]["outcome"] >= 0), running(carry))
+
+  return jax.jit(start), jax.jit(advance)
 
 
 def _snapshot(state) -> Dict[str, Any]:
@@ -250,25 +294,36 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
              stays_steps: int = STAYS_STEPS) -> Dict[str, Any]:
   key = (num_envs, deterministic, with_attention, jax.config.jax_default_matmul_precision)
   if key not in loaded.cache:
-    loaded.cache[key] = [_mjx_chunk_fn(loaded, *key[:3]), None]
+    loaded.cache[key] = [_mjx_chunk_fns(loaded, *key[:3]), None]
   entry = loaded.cache[key]
   root = jax.random.PRNGKey(seed)
   args = (loaded.params, root, jnp.int32(0), jnp.int32(n))
   t0 = time.time()
   if entry[1] is None:
-    entry[1] = entry[0].lower(*args).compile()
-  compiled = entry[1]
+    start, advance = entry[0]
+    carry = jax.eval_shape(start, *args)
+    entry[1] = (start.lower(*args).compile(),
+                advance.lower(*args, carry, jnp.int32(0)).compile())
+  start, advance = entry[1]
   compile_s = time.time() - t0
   C = CHUNK_ROUNDS * num_envs
   chunks = math.ceil(n / C)
+  # Steps per device call: the progress bar moves every quarter of an episode's time limit.
+  piece = max(1, loaded.episode_length // 4)
   per = {k: [] for k in PER_EPISODE[:7]}
   snaps = []
   records, attn_sum, attn_n, steps = [], None, 0.0, 0
   t0 = time.time()
-  bar = progress_bar(n, log is not None and chunks > 1)
+  bar = Progress(n, enabled=log is not None)
   for c in range(chunks):
     e0 = c * C
-    o = jax.device_get(compiled(loaded.params, root, jnp.int32(e0), jnp.int32(n)))
+    e = (loaded.params, root, jnp.int32(e0), jnp.int32(n))
+    carry, t_stop, running = start(*e), 0, True
+    while running:
+      t_stop += piece
+      carry, (ended, running) = advance(*e, carry, jnp.int32(t_stop))
+      bar.update(e0 + int(ended))
+    o = jax.device_get(dict(carry[-1], steps_run=carry[0]))
     m = min(C, n - e0)
     if np.any(o["outcome"][:m] < 0):
       raise RunnerError("internal: an episode of the chunk did not finish")
@@ -286,7 +341,6 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
       attn_sum = o["attn_sum"] if attn_sum is None else attn_sum + o["attn_sum"]
       attn_n += float(o["attn_n"])
     steps += int(o["steps_run"])
-    bar.update(m)
   bar.close()
   per_ep = {k: np.concatenate(v) for k, v in per.items()}
   won = per_ep["outcome"] == SUCCESS
@@ -349,7 +403,7 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
   records, attn_sum, attn_n = [], None, 0.0
   t0 = time.time()
   rounds = math.ceil(n / B)
-  bar = progress_bar(n, log is not None and rounds > 1)
+  bar = Progress(n, enabled=log is not None)
   for r in range(rounds):
     idx = r * B + np.arange(B, dtype=np.int32)
     reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
@@ -401,6 +455,7 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
       final_align = np.where(done, flags["align"], final_align)
       max_align = np.where(active, np.maximum(max_align, flags["align"]), max_align)
       active = active & ~done
+      bar.update(r * B + int(np.sum((idx < n) & ~active)))
     stays = {}
     if won:
       slots = sorted(won)
@@ -419,7 +474,6 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
       per["stays_policy"].append(stays.get(i, (-1, -1))[1])
       records.append(dict(index=int(idx[i]), qpos=np.array(traj[i]), align=np.array(aligns[i]),
                           length=int(steps[i]), outcome=int(outcome[i])))
-    bar.update(int(np.sum(idx < n)))
   bar.close()
   per_ep = {k: np.asarray(v) for k, v in per.items()}
   if stays_steps <= 0:

@@ -6,6 +6,11 @@
   python -m mhsa_clppo.evaluate --checkpoint runs/x --video flip.gif --attention attention.png
   python -m mhsa_clppo.evaluate --checkpoint runs/x --backend mujoco        # plain MuJoCo, 200 eps
 
+Exit codes: 0; 2 bad input (one line on stderr, before any episode runs and with nothing
+written: every output path is checked first); 74 a file could not be written (a full disk):
+one line, no file left half-written; 1 the video could not be rendered. The table, and the
+JSON, come before the media files, so a media failure loses neither.
+
 --checkpoint takes a train.py --out folder (its latest step), its checkpoints/ folder or one
 step folder. The agent is rebuilt from the checkpoint's saved config alone (the trainer's
 default_config(algo) updated with it), the policy restored, and it (the trainer module's
@@ -226,6 +231,9 @@ def _check_out_path(path, exts, what) -> Optional[pathlib.Path]:
     raise EvaluationError(f"{what} {p} is a folder")
   if not p.parent.exists():
     raise EvaluationError(f"{what} {p}: no such folder {p.parent}")
+  reason = utils.unwritable(p.parent)
+  if reason is not None:
+    raise EvaluationError(f"{what} {p}: {reason}")
   return p
 
 
@@ -234,7 +242,8 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              video=None, video_episodes: int = 2, video_size=(480, 360), thumbnail=None,
              attention=None, matmul_precision: str = "highest", return_episodes: bool = False,
              stays_steps: int = runners.STAYS_STEPS,
-             log: Optional[Callable[[str], None]] = None) -> Dict[str, Any]:
+             log: Optional[Callable[[str], None]] = None,
+             on_result: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
   """Evaluates a checkpoint (a path, or a `Loaded` from `load` to reuse its compiled rollouts).
 
   Returns a JSON-able dict: success_rule (the env's, one line), hold_steps, success_rate (held
@@ -249,7 +258,13 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   matrix products on every device; "default" leaves JAX's default, which on a GPU is TF32 and
   changes MJX's contact solutions enough to move success rates by many points (measured here:
   61.8% vs 50.4% on an H200 for one checkpoint, whose CPU figure is 50.4%).
-  Raises EvaluationError or one of ERRORS with a one-line message.
+  on_result: called with the result once every number is in it, before the optional media
+  (video, thumbnail, attention map) are rendered and written: the CLI shows its table there, so
+  that a media failure (rendering, a full disk) loses none of it.
+  Every output path is checked up front (a folder that exists and takes a new file); each file
+  is written whole or not at all (utils.atomic_write).
+  Raises EvaluationError or one of ERRORS with a one-line message before the episodes run;
+  utils.WriteError (or RenderError) for a media file that could not be written after them.
   """
   t_start = time.time()
   say = log or (lambda _: None)   # None: a library call, no notes and no progress bar
@@ -316,13 +331,9 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     res["deterministic_gpu_ops"] = DETERMINISTIC_GPU_OPS
   if loaded.init_from:   # trained in two stages (train.py --init-from): where the first one ran
     res["init_from"] = loaded.init_from
-  # Render first (the step that can fail), then write every output.
-  save_video = None
+  picked = None
   if video is not None:
     picked = media.pick_episodes(out["records"], int(video_episodes), SUCCESS)
-    video = media.video_path(video, say)
-    save_video = media.render_video(loaded.env.mj_model, picked, video, loaded.env.dt,
-                                    OUTCOME_NAMES, SUCCESS, size=tuple(video_size))
     res["video"] = str(video)
     res["video_episodes"] = [dict(index=r["index"], outcome=OUTCOME_NAMES[r["outcome"]],
                                   steps=r["length"]) for r in picked]
@@ -336,12 +347,9 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
     order = np.argsort(-received)
     title = (f"{loaded.algo} (step {loaded.step}): MHSA attention over {int(out['attn_n']):,} states "
              f"x {mean_heads.shape[0]} heads, {backend}, {res['policy']} policy")
-    media.plot_attention(mean, names, attention, title)
     res["attention"] = dict(png=str(attention), states=int(out["attn_n"]), heads=int(mean_heads.shape[0]),
                             top_keys=[[names[i], float(received[i])] for i in order[:5]],
                             received={names[i]: float(received[i]) for i in range(len(names))})
-  if save_video is not None:
-    save_video(thumbnail)
   if loaded.env_set:   # "env" names the checkpoint's env; these made it another task
     res["env_set"] = list(loaded.env_set)
   res["wall_s"] = time.time() - t_start
@@ -353,6 +361,14 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
                               paper=pe["paper"].astype(int).tolist(),
                               **{k: pe[k].astype(int).tolist() for k in ("stays", "stays_policy")
                                  if k in pe})
+  if on_result is not None:
+    on_result(res)
+  if attention is not None:
+    with utils.atomic_write(attention) as tmp:
+      media.plot_attention(mean, names, tmp, title)
+  if video is not None:
+    media.render_video(loaded.env.mj_model, picked, media.video_path(video, say), loaded.env.dt,
+                       OUTCOME_NAMES, SUCCESS, size=tuple(video_size))(thumbnail)
   return res
 
 
@@ -362,7 +378,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--episodes", type=int, default=None,
                  help="episodes to run (default 10,000 with mjx, 200 with mujoco)")
   p.add_argument("--seed", type=int, default=0, help="evaluation seed (start states, action noise)")
-  p.add_argument("--json", action="store_true", help="print the result as one JSON object, last line")
+  p.add_argument("--json", nargs="?", const=True, default=None, metavar="OUT.json",
+                 help="print the result as one JSON object, last line; with a file name, write it "
+                      "there instead")
   p.add_argument("--stays-steps", type=int, default=runners.STAYS_STEPS,
                  help="control steps each success runs on to check it stays flipped (default "
                       f"{runners.STAYS_STEPS} = 1 s; 0 skips the check)")
@@ -397,6 +415,7 @@ def main(argv=None) -> int:
   except utils.ArgError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  shown = []   # set once the table is out: a failure after it is no bad input
   try:
     if args.backend not in BACKENDS:
       raise ValueError(f"unknown --backend {args.backend!r}; choose from {', '.join(BACKENDS)}")
@@ -416,22 +435,35 @@ def main(argv=None) -> int:
     if args.backend == "mujoco" and args.episodes is None:
       print(f"note: --backend mujoco steps plain MuJoCo in a Python loop; running "
             f"{DEFAULT_EPISODES['mujoco']} episodes (pass --episodes for more)", file=sys.stderr)
+    json_path = (None if args.json in (None, True) else
+                 _check_out_path(args.json, (".json",), "--json"))
     log = lambda s: print(s, file=sys.stderr, flush=True)
     target = (loading.load_with_env_set(args.checkpoint, args.env_set) if args.env_set
               else args.checkpoint)
-    res = evaluate(target, episodes=args.episodes, seed=args.seed,
-                   deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
-                   video=args.video, video_episodes=args.video_episodes,
-                   video_size=tuple(args.video_size), thumbnail=args.thumbnail,
-                   attention=args.attention, matmul_precision=args.matmul_precision,
-                   stays_steps=args.stays_steps, log=log)
-  except (EvaluationError,) + ERRORS as e:
-    print(f"error: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}",
-          file=sys.stderr)
-    return 2
-  print(format_table(res))
-  if args.json:
-    print(json.dumps(res))
+
+    def show(res):
+      """The table and the JSON, before any media file is rendered or written."""
+      print(format_table(res), flush=True)
+      if json_path is not None:
+        utils.write_text(json_path, json.dumps(res) + "\n")
+      elif args.json:
+        print(json.dumps(res), flush=True)
+      shown.append(True)
+
+    evaluate(target, episodes=args.episodes, seed=args.seed,
+             deterministic=not args.stochastic, num_envs=args.num_envs, backend=args.backend,
+             video=args.video, video_episodes=args.video_episodes,
+             video_size=tuple(args.video_size), thumbnail=args.thumbnail,
+             attention=args.attention, matmul_precision=args.matmul_precision,
+             stays_steps=args.stays_steps, log=log, on_result=show)
+  except utils.WriteError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return utils.EX_IOERR
+  except Exception as e:  # pylint: disable=broad-except
+    if not shown and not isinstance(e, (EvaluationError,) + ERRORS):
+      raise
+    print(f"error: {utils.first_line(e)}", file=sys.stderr)
+    return 1 if shown else 2   # after the table: a media file failed to render
   return 0
 
 

@@ -3,6 +3,10 @@
   python -m mhsa_clppo.export --checkpoint runs/x --onnx policy.onnx
   pip install "mhsa_clppo[onnx]"                    # jax2onnx, onnx, onnxruntime
 
+Exit codes: 0; 2 bad input, e.g. an --onnx folder that cannot be written (one line, nothing
+written); 74 the file could not be written, e.g. a full disk (one line; no .onnx is left, an
+older one stays as it was).
+
 The ONNX graph is the deterministic policy: observation normaliser (the running mean / std frozen
 at the checkpoint, clipped to +-10) -> actor (MHSA or plain MLP, PPO family; DDPG's mu(s) too)
 -> mean action. Input `obs` float32 [N, 27] (any N), output `action` float32 [N, 12] in [-1, 1],
@@ -97,11 +101,13 @@ def export_onnx(actor, actor_params, normalizer: networks.NormalizerState, path,
   onnx.helper.set_model_props(model, {str(k): v if isinstance(v, str) else json.dumps(v)
                                       for k, v in props.items()})
   onnx.checker.check_model(model)
-  onnx.save(model, str(path))
-  summary = {"onnx": str(path), "obs_size": obs_size, "action_size": action_size,
-             "opset": opset, "bytes": path.stat().st_size}
-  if check:
-    diff = check_onnx(path, fn, normalizer, n=int(check))
+  # Written and checked under a temporary name: a failed write or check leaves no file at
+  # `path` (and an older one there as it was).
+  with utils.atomic_write(path) as tmp:
+    onnx.save(model, str(tmp))
+    summary = {"onnx": str(path), "obs_size": obs_size, "action_size": action_size,
+               "opset": opset, "bytes": tmp.stat().st_size}
+    diff = check_onnx(tmp, fn, normalizer, n=int(check)) if check else None
     if diff is not None:
       summary["max_abs_diff"] = diff
       if not diff <= 1e-3:   # a wrong conversion is off by O(0.1); float32 rounding by ~1e-6
@@ -145,7 +151,7 @@ def load_checkpoint(path):
   try:
     loaded = loading.load(path)
   except evaluate.ERRORS as e:
-    raise ExportError(str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__) from None
+    raise ExportError(utils.first_line(e)) from None
   actor = loaded.agent.actor
   meta = {"algo": str(loaded.algo), "env_steps_trained": loaded.env_steps,
           "checkpoint_step": int(loaded.step), "checkpoint": str(loaded.step_dir),
@@ -195,6 +201,9 @@ def check_out_path(path) -> pathlib.Path:
     raise ExportError(f"--onnx {p} is a folder")
   if not p.parent.is_dir():
     raise ExportError(f"--onnx {p}: no such folder {p.parent}")
+  reason = utils.unwritable(p.parent)
+  if reason is not None:
+    raise ExportError(f"--onnx {p}: {reason}")
   return p
 
 
@@ -228,6 +237,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   except ExportError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  except utils.WriteError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return utils.EX_IOERR
   if args.json:
     print(json.dumps(res))
   else:

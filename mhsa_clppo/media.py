@@ -13,6 +13,7 @@ from typing import Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
+from mhsa_clppo import utils
 from mhsa_clppo.envs import hand_cube
 
 
@@ -82,7 +83,7 @@ def _render_frames(model, episodes: List[Dict], size, stride: int, hold: int, ct
     renderer = mujoco.Renderer(model, height=h, width=w)
   except Exception as e:  # no OpenGL context
     raise RenderError(f"offscreen rendering failed (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): "
-                          f"{str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}") from None
+                      f"{utils.first_line(e)}") from None
   per_episode = []
   try:
     for ep in episodes:
@@ -136,7 +137,7 @@ def render_video(model, episodes: List[Dict], out: pathlib.Path, ctrl_dt: float,
                  outcome_names: Dict[int, str], success_code: int, size=(480, 360)):
   """Renders the episodes (qpos trajectories of `model`) for `out` (GIF at 25 fps, mp4 at the
   control rate); returns a writer fn(thumbnail path or None) -> None that saves them, so nothing
-  is written if rendering fails."""
+  is written if rendering fails, and each file whole or not at all (utils.atomic_write)."""
   gif = out.suffix.lower() == ".gif"
   stride = 2 if gif else 1
   fps = 1.0 / (ctrl_dt * stride)
@@ -145,14 +146,15 @@ def render_video(model, episodes: List[Dict], out: pathlib.Path, ctrl_dt: float,
   flat = [f for ep in frames for f in ep]
 
   def save(thumbnail: Optional[pathlib.Path] = None) -> None:
-    if gif:
-      flat[0].save(out, save_all=True, append_images=flat[1:], duration=int(round(1000 / fps)),
-                   loop=0)
-    else:
-      import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
-      with imageio.get_writer(out, fps=fps, codec="libx264", quality=7) as wr:
-        for f in flat:
-          wr.append_data(np.asarray(f))
+    with utils.atomic_write(out) as tmp:
+      if gif:
+        flat[0].save(tmp, save_all=True, append_images=flat[1:], duration=int(round(1000 / fps)),
+                     loop=0)
+      else:
+        import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
+        with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7) as wr:
+          for f in flat:
+            wr.append_data(np.asarray(f))
     if thumbnail is not None:  # the first successful episode shown, else the first one
       first = next((i for i, ep in enumerate(episodes) if ep["outcome"] == success_code), 0)
       _thumbnail(frames[first], thumbnail)
@@ -170,4 +172,5 @@ def _thumbnail(frames, path: pathlib.Path) -> None:
   strip = Image.new("RGB", (3 * w, h))
   for i, f in enumerate(picks):
     strip.paste(f, (i * w, 0))
-  strip.save(path)
+  with utils.atomic_write(path) as tmp:
+    strip.save(tmp)

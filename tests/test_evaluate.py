@@ -158,6 +158,45 @@ def test_same_seed_same_numbers_and_episodes_independent_of_n(loaded, result, tm
   assert other["per_episode"]["ret"] != result["per_episode"]["ret"]
 
 
+def test_progress_moves_between_device_calls_and_changes_no_number(loaded, result, tmp_path,
+                                                                    capsys, monkeypatch):
+  """The MJX runner reports finished episodes after each device call (a quarter episode length
+  of steps; 13 episodes in 8 slots take several), and the numbers are those of the run without
+  progress. On a non-tty stderr each report past its limits (set to 0 here) is
+  a line."""
+  monkeypatch.setattr(ev.runners.Progress, "EVERY_FRACTION", 0.0)
+  monkeypatch.setattr(ev.runners.Progress, "EVERY_S", 0.0)
+  reports, update = [], ev.runners.Progress.update
+  monkeypatch.setattr(ev.runners.Progress, "update",
+                      lambda self, done: (reports.append(done), update(self, done))[1])
+  shown = _eval(loaded, tmp_path, log=lambda _: None)
+  assert _numbers(shown) == _numbers(result)
+  assert len(reports) >= 3, reports
+  assert reports == sorted(reports) and reports[-1] == EPISODES and 0 < reports[-2] < EPISODES
+  lines = [l for l in capsys.readouterr().err.splitlines() if l.startswith("evaluated ")]
+  assert lines and all(f"/{EPISODES} episodes" in l for l in lines), lines
+
+
+def test_progress_lines_on_a_non_tty(monkeypatch):
+  """Without a terminal: a line at each further 10% of the episodes, at most one per 10 s, none
+  at the end (the table follows)."""
+  import io  # pylint: disable=import-outside-toplevel
+  clock = [0.0]
+  monkeypatch.setattr(ev.runners.time, "time", lambda: clock[0])
+  out = io.StringIO()
+  bar = ev.runners.Progress(1000, stream=out)
+  for t, done in ((5, 300), (12, 350), (13, 400), (20, 420), (30, 460), (31, 600), (45, 1000)):
+    clock[0] = float(t)
+    bar.update(done)
+  bar.close()
+  lines = out.getvalue().splitlines()
+  assert lines == ["evaluated 350/1,000 episodes (35%), 29.2 episodes/s, about 22 s left",
+                   "evaluated 460/1,000 episodes (46%), 15.3 episodes/s, about 35 s left"], lines
+  quiet = io.StringIO()
+  ev.runners.Progress(10, enabled=False, stream=quiet).update(10)
+  assert not quiet.getvalue()
+
+
 def test_table_names_a_warm_starts_first_stage():
   res = json.loads((ROOT / "results" / "task" / "eval_benchmark-cpu-4m_10k.json").read_text())
   assert "warm-started" not in ev.format_table(res)

@@ -1,21 +1,29 @@
 """Orbax checkpoints of the whole learner state plus the run config as JSON.
 
 Layout: <run>/checkpoints/<update>/{state, config}. Orbax writes each step to a temporary folder
-and renames it when complete, so a kill during a save leaves the previous step as the latest
-readable one (an unfinished step is never listed).
+(<update>.orbax-checkpoint-tmp) and renames it when complete, so a kill during a save leaves the
+previous step as the latest readable one (an unfinished step is never listed); a save that fails
+(a full disk) removes its temporary folder, and a new manager removes those a kill left.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import os
 import pathlib
 import re
+import shutil
+import threading
 from typing import Any, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+
+from mhsa_clppo import utils
 
 
 class CheckpointError(Exception):
@@ -25,7 +33,7 @@ class CheckpointError(Exception):
 def manager(run_dir: str | pathlib.Path, max_to_keep: int = 3) -> ocp.CheckpointManager:
   path = pathlib.Path(run_dir).resolve() / "checkpoints"
   return ocp.CheckpointManager(path, options=ocp.CheckpointManagerOptions(
-      max_to_keep=max_to_keep, create=True))
+      max_to_keep=max_to_keep, create=True, cleanup_tmp_directories=True))
 
 
 def _flat(tree: Any) -> Dict[str, Any]:
@@ -47,10 +55,38 @@ def _unflat(flat: Dict[str, Any], template: Any) -> Any:
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state: Any, config: Dict[str, Any]) -> None:
-  """Saves `state` (any pytree of arrays) and `config` (JSON-able dict) as step `step`."""
-  mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
-                                         config=ocp.args.JsonSave(config)), force=True)
-  mgr.wait_until_finished()
+  """Saves `state` (any pytree of arrays) and `config` (JSON-able dict) as step `step`.
+
+  A failed save raises utils.WriteError (one line) and leaves no trace of `step`; the steps
+  saved before are untouched (orbax deletes old steps only after a save completes)."""
+  absl = logging.getLogger("absl")
+  level = absl.level
+  absl.setLevel(logging.CRITICAL)   # orbax's threads log each failed write with a traceback
+  try:
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
+                                           config=ocp.args.JsonSave(config)), force=True)
+    mgr.wait_until_finished()
+  except Exception as e:  # pylint: disable=broad-except  (TensorStore's errors are ValueErrors)
+    with contextlib.suppress(Exception):
+      mgr.wait_until_finished()
+    # The first failed write is raised while orbax's other writer threads go on filling the
+    # step's temporary folder: wait for them before removing it.
+    for t in threading.enumerate():
+      if type(t).__module__.startswith("orbax.") and t is not threading.current_thread():
+        t.join(timeout=60)
+    root = pathlib.Path(str(mgr.directory))
+    for tmp in root.glob(f"{step}.orbax-checkpoint-tmp*"):
+      shutil.rmtree(tmp, ignore_errors=True)
+    raise utils.WriteError(f"cannot write checkpoint {root / str(step)}: {_write_reason(e)}") from None
+  finally:
+    absl.setLevel(level)
+
+
+def _write_reason(e: Exception) -> str:
+  """'No space left on device' out of TensorStore's error text (its os_error_code), else the
+  exception's first line."""
+  code = re.search(r"os_error_code='?(\d+)", str(e))
+  return os.strerror(int(code.group(1))) if code else utils.os_reason(e)
 
 
 def find_step_dir(path: str | pathlib.Path) -> pathlib.Path:

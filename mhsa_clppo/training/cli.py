@@ -11,6 +11,10 @@ Examples:
 
 Writes to --out: config.json, metrics.jsonl, TensorBoard events (tb/), learning_curve.png and
 orbax checkpoints (checkpoints/<update>/) of the whole learner state.
+
+Exit codes: 0 done; 130 stopped by Ctrl-C / SIGTERM (checkpoint saved); 2 bad input, e.g. an
+--out that cannot be written (one line, nothing written); 74 a write failed during the run, e.g.
+a full disk (one line; no file is left half-written, the latest complete checkpoint is kept).
 """
 
 from __future__ import annotations
@@ -254,6 +258,9 @@ def main(argv=None) -> int:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     print(f"error: {msg}", file=sys.stderr)
     return 2
+  except (utils.WriteError, OSError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return utils.EX_IOERR
   first = result["first_update_s"]
   print(f"{'stopped' if result['interrupted'] else 'done'}: {result.get('env_steps', 0):,} env steps "
         f"logged in {result['total_wall_s']:.0f} s"

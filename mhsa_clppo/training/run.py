@@ -7,9 +7,12 @@ folder (<out>/seed<k>) that evaluate.py reads like any other.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import pathlib
+import socket
+import struct
 import time
 from typing import Any, Callable, Dict, List, Optional
 
@@ -18,7 +21,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from mhsa_clppo import plotting
+from mhsa_clppo import plotting, utils
 from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, slim,
                                  trainer_module)
 
@@ -41,7 +44,7 @@ def _keep_until(path: pathlib.Path, update: int) -> List[Dict[str, Any]]:
   if not path.exists():
     return []
   kept = [r for r in plotting.read_jsonl(path) if r["update"] <= update]
-  path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+  utils.write_text(path, "".join(json.dumps(r) + "\n" for r in kept))
   return kept
 
 
@@ -118,8 +121,19 @@ def check_resumable(saved: Dict[str, Any], cfg: Dict[str, Any],
                          (f" (and {len(diff) - 1} more differences)" if len(diff) > 1 else ""))
 
 
+def _tb_record(event) -> bytes:
+  """One Event proto as a TFRecord (length, masked CRCs), the framing TensorBoard reads."""
+  from tensorboardX.record_writer import masked_crc32c  # pylint: disable=import-outside-toplevel
+  data = event.SerializeToString()
+  head = struct.pack("Q", len(data))
+  return head + struct.pack("I", masked_crc32c(head)) + data + struct.pack("I", masked_crc32c(data))
+
+
 class _Logger:
-  """metrics.jsonl + TensorBoard for one seed's folder."""
+  """metrics.jsonl + TensorBoard events for one seed's folder, each row appended whole (or not
+  at all: utils.append). The events are written here, in order, rather than by tensorboardX's
+  SummaryWriter, whose background thread would lose a failed write (a full disk) into a
+  traceback on stderr and leave half a record."""
 
   def __init__(self, folder: pathlib.Path, resume: bool):
     folder.mkdir(parents=True, exist_ok=True)
@@ -127,19 +141,24 @@ class _Logger:
     if not resume and self.jsonl.exists():
       self.jsonl.unlink()
     try:
-      from tensorboardX import SummaryWriter
-      self.tb = SummaryWriter(str(folder / "tb"))
+      from tensorboardX.proto.event_pb2 import Event  # pylint: disable=import-outside-toplevel
+      from tensorboardX.summary import scalar  # pylint: disable=import-outside-toplevel
     except ImportError:  # TensorBoard logging is optional
       self.tb = None
+      return
+    self._event, self._scalar = Event, scalar
+    (folder / "tb").mkdir(exist_ok=True)
+    now = time.time()   # SummaryWriter's file name: TensorBoard finds "tfevents" files
+    self.tb = folder / "tb" / f"events.out.tfevents.{int(now):010d}.{socket.gethostname()}"
+    utils.append(self.tb, _tb_record(Event(wall_time=now, file_version="brain.Event:2")))
 
   def write(self, row: Dict[str, Any]) -> None:
-    with self.jsonl.open("a") as f:
-      f.write(json.dumps(row) + "\n")
+    utils.append(self.jsonl, json.dumps(row) + "\n")
     if self.tb is not None:
-      for k, v in row.items():
-        if isinstance(v, (int, float)) and k != "env_steps":
-          self.tb.add_scalar(k, v, row["env_steps"])
-      self.tb.flush()
+      now = time.time()
+      utils.append(self.tb, b"".join(
+          _tb_record(self._event(wall_time=now, step=row["env_steps"], summary=self._scalar(k, v)))
+          for k, v in row.items() if isinstance(v, (int, float)) and k != "env_steps"))
 
 
 def format_line(row: Dict[str, Any], total_updates: int, final_target: float) -> str:
@@ -217,6 +236,9 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   KeyboardInterrupt mid-call saves the last whole update where it still can."""
   mod = trainer_module(cfg.algo)
   out = pathlib.Path(out)
+  reason = utils.unwritable(out)
+  if reason is not None:   # before any work: a run that could save nothing does not start
+    raise ValueError(f"--out {out}: {reason}")
   dirs = seed_dirs(out, num_seeds)
   t_start = time.time()
   mesh = acting.make_mesh(int(cfg.get("num_devices", 1)))
@@ -290,7 +312,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   mgrs = [checkpoint.manager(d) for d in dirs]
   for d, c in zip(dirs, seed_cfgs):
     d.mkdir(parents=True, exist_ok=True)
-    (d / "config.json").write_text(json.dumps(c, indent=2))
+    utils.write_text(d / "config.json", json.dumps(c, indent=2))
   loggers = [_Logger(d, resume) for d in dirs]
 
   chunk = mod.train_chunk if num_seeds == 1 else mod.train_chunk_seeds
@@ -327,6 +349,16 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
                       seed_cfgs[k])
     return step
 
+  def write_failed(e: utils.WriteError) -> utils.WriteError:
+    """The run stops at a failed write (a full disk): one line that says what is kept."""
+    for mgr in mgrs:
+      with contextlib.suppress(Exception):
+        mgr.close()
+    kept = (f"the latest complete checkpoint is {dirs[0] / 'checkpoints' / str(last_ckpt)}: "
+            f"continue from it with --resume" if last_ckpt > update0 or resume else
+            "no checkpoint was completed")
+    return utils.WriteError(f"{e}; training stopped at update {u}; {kept}")
+
   try:
     while u < total_updates:
       t0 = time.time()
@@ -343,10 +375,10 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
                "wall_s": time.time() - t_start, **mod.summarize(m)}
         rows[k].append(row)
         loggers[k].write(row)
-        with open(dirs[k] / CURVE_FILE, "a") as f:
-          for j in range(per_call):
-            f.write(json.dumps(curve_row(u - per_call + j + 1, agent.steps_per_update,
-                                         jax.tree.map(lambda x: x[j], m), mod.summarize)) + "\n")
+        utils.append(dirs[k] / CURVE_FILE, "".join(
+            json.dumps(curve_row(u - per_call + j + 1, agent.steps_per_update,
+                                 jax.tree.map(lambda x: x[j], m), mod.summarize)) + "\n"
+            for j in range(per_call)))
       log(format_line(rows[0][-1], total_updates, agent.final_target))
       if rows[0][-1].get("overflow_steps", 0) > 0:
         log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
@@ -370,11 +402,16 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     except Exception as e:  # pylint: disable=broad-except  (donated buffers, a half-written step)
       log(f"interrupted during an update ({type(e).__name__}); the latest checkpoint is update "
           f"{last_ckpt}; continue with --resume")
+  except utils.WriteError as e:
+    raise write_failed(e) from None
   if plot:
     for k, d in enumerate(dirs):
       if rows[k]:
-        plotting.learning_curve(rows[k], d / "learning_curve.png",
-                                title=f"{cfg.algo} seed {seeds[k]}")
+        try:
+          with utils.atomic_write(d / "learning_curve.png") as tmp:
+            plotting.learning_curve(rows[k], tmp, title=f"{cfg.algo} seed {seeds[k]}")
+        except utils.WriteError as e:
+          raise write_failed(e) from None
   for mgr in mgrs:
     mgr.close()
   result = dict(rows[0][-1]) if rows[0] else {}
