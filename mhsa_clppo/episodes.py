@@ -80,7 +80,7 @@ class Progress:
     if (done - self.line_done >= self.EVERY_FRACTION * self.total and now - self.t_line >= self.EVERY_S
         and done < self.total):
       rate = done / max(now - self.t0, 1e-9)
-      print(f"evaluated {done:,}/{self.total:,} episodes ({100 * done / self.total:.0f}%), "
+      print(f"evaluated {done:,}/{self.total:,} episodes ({100 * done // self.total}%), "
             f"{rate:,.1f} episodes/s, about {(self.total - done) / rate:.0f} s left",
             file=self.stream, flush=True)
       self.t_line, self.line_done = now, done
@@ -346,6 +346,9 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
   won = per_ep["outcome"] == SUCCESS
   stays = stays_policy = np.zeros(0, bool)
   if stays_steps > 0 and won.any():
+    if log is not None:   # a phase of its own (and a compile), after the bar has ended
+      log(f"stays flipped: running the {int(won.sum()):,} successes on for {stays_steps} steps, "
+          f"hand held still and policy acting")
     snap = jax.tree.map(lambda *x: np.concatenate(x), *snaps)
     stays, stays_policy = _run_stays_mjx(loaded, snap, per_ep["idx"][won].astype(np.int32),
                                          per_ep["length"][won].astype(np.int32), root,

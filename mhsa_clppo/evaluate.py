@@ -208,7 +208,7 @@ def format_table(res: Dict[str, Any]) -> str:
       f"  mean final / max delta_align  {res['mean_final_align']:.3f} / {res['mean_max_align']:.3f}",
       "",
       f"  wall {res['wall_s']:.1f} s (compile {res['compile_s']:.1f} s, rollout {res['rollout_s']:.1f} s, "
-      f"{res['rounds']} {'device call(s)' if res['backend'] == 'mjx' else 'batch(es)'} of "
+      f"{res['rounds']} {'chunk(s)' if res['backend'] == 'mjx' else 'batch(es)'} of "
       f"{res['num_envs']:,} envs)",
   ]
   if res.get("attention"):
