@@ -33,7 +33,7 @@ from mhsa_clppo.training.loading import Loaded
 TIMEOUT, SUCCESS, DROPPED, UNSTABLE = 0, 1, 2, 3
 OUTCOME_NAMES = {TIMEOUT: "timeout", SUCCESS: "success", DROPPED: "dropped", UNSTABLE: "unstable"}
 RECORD_EPISODES = 4  # MJX: the first episodes of every chunk keep their qpos trajectory (--video)
-CHUNK_ROUNDS = 8     # MJX: one device call runs 8 x num_envs episodes (slots refill)
+CHUNK_ROUNDS = 8     # MJX: one chunk runs 8 x num_envs episodes (slots refill)
 # After a held success, the episode runs on this many control steps (1 s) twice from the state
 # it succeeded in: with the hand commanded to stay where it is (what a deployment does once the
 # task reports done) and with the policy acting on. Does the cube still lie E-up at rest?
