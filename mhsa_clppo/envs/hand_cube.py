@@ -408,7 +408,9 @@ class HandCubeFlip(Env):
     self.mj_model = mujoco.MjModel.from_xml_path(str(resources.xml_path(c.model_xml)))
     self.mj_model.opt.timestep = c.sim_dt
     self.impl = resolve_impl(c.impl)
-    self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl)
+    # This process's first device: MJX's default, jax.devices()[0], is process 0's in a
+    # multi-process run, out of reach of the others.
+    self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl, device=jax.local_devices()[0])
     if self.impl == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})

@@ -26,7 +26,7 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 from flax import struct
 
 from mhsa_clppo.envs import contract
-from mhsa_clppo.training import curriculum as cl
+from mhsa_clppo.training import curriculum as cl, distributed
 
 Policy = Callable[[jax.Array, jax.Array], Tuple[jax.Array, Dict[str, jax.Array]]]
 
@@ -110,7 +110,10 @@ def jit_entry_points(init_fn: Callable, update_fn: Callable) -> Tuple[Callable, 
 
 
 def make_mesh(num_devices: int):
-  """A 1-D mesh ("batch") over the first num_devices devices, or None for one device."""
+  """A 1-D mesh ("batch") over the first num_devices devices, or None for one device; with
+  several processes, over all of their devices (distributed.global_mesh)."""
+  if jax.process_count() > 1:
+    return distributed.global_mesh(num_devices)
   if num_devices <= 1:
     return None
   devices = jax.devices()

@@ -122,7 +122,9 @@ def _check_shapes(step_dir: pathlib.Path, want: Dict[str, Tuple[int, ...]]) -> N
 def _check_finite(step_dir: pathlib.Path, state: Any) -> None:
   """Damaged array files can restore without an error; non-finite or absurd weights catch that."""
   for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]:
-    a = np.asarray(leaf)
+    # Spread over several processes' devices: each checks the shards it holds.
+    a = (np.asarray(leaf) if getattr(leaf, "is_fully_addressable", True) else
+         np.concatenate([np.ravel(s.data) for s in leaf.addressable_shards]))
     if a.size == 0 or not np.issubdtype(a.dtype, np.floating):
       continue
     name = jax.tree_util.keystr(path, simple=True, separator="/")

@@ -8,6 +8,9 @@ Examples:
   python train.py --set lr_actor=1e-4 --env-set init.cube_yaw_noise=0.1
   python train.py --init-from checkpoints/benchmark-gpu-183m --env UnderactuatedHandCubeFlipDR
                                                     # fine-tune a policy on another env
+  python -m mhsa_clppo.launch -n 2 -- --out runs/two   # 2 local processes, one run (CPU)
+  python train.py ... --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 0   # host 0 of 2
+                                                    # (docs/distributed.md: clusters, SLURM)
 
 Writes to --out: config.json, metrics.jsonl, TensorBoard events (tb/), learning_curve.png and
 orbax checkpoints (checkpoints/<update>/) of the whole learner state.
@@ -92,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
                  help="override an env config key by dotted name, e.g. --env-set "
                       "init.cube_yaw_noise=0.1 (= --set env.init.cube_yaw_noise=0.1)")
   p.add_argument("--no-plot", action="store_true", help="skip the learning-curve PNG")
+  p.add_argument("--coordinator", metavar="HOST:PORT",
+                 help="one run over several processes (hosts): process 0's address; with "
+                      "--num-processes and --process-id, the same flags on every process "
+                      "(docs/distributed.md; JAX_COORDINATOR_ADDRESS and SLURM's srun also work)")
+  p.add_argument("--num-processes", type=int, help="processes of the run (with --coordinator)")
+  p.add_argument("--process-id", type=int, help="this process's index, 0..N-1 (with --coordinator)")
   return p
 
 
@@ -206,17 +215,6 @@ def closing_line(result) -> str:
   return "; ".join(parts)
 
 
-def init_distributed() -> None:
-  """Joins a multi-host run where one is configured; else nothing (a single process)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  if os.environ.get("JAX_COORDINATOR_ADDRESS"):
-    # Multi-host: JAX_COORDINATOR_ADDRESS plus JAX_NUM_PROCESSES / JAX_PROCESS_ID (or a cluster
-    # JAX auto-detects, e.g. SLURM). Each process then drives its local devices of one mesh.
-    jax.distributed.initialize(
-        num_processes=int(os.environ["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in os.environ else None,
-        process_id=int(os.environ["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in os.environ else None)
-
-
 def main(argv=None) -> int:
   """train.py: parse, build the config, train; 2 (one line on stderr) for bad input."""
   args = build_parser().parse_args(argv)
@@ -239,12 +237,18 @@ def main(argv=None) -> int:
 
   import jax  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import utils  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.training import checkpoint, loading, run  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import (  # pylint: disable=import-outside-toplevel
+      checkpoint, distributed, loading, run)
 
-  init_distributed()
-  utils.enable_compile_cache()
   try:
-    cfg, out = make_config(args, jax.default_backend(), jax.device_count())
+    # Several processes (flags, JAX_* variables or srun): one mesh over all their devices.
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    utils.enable_compile_cache()
+    # Every process builds the config; any failure or difference stops them all.
+    cfg, out = distributed.agreed(
+        lambda: make_config(args, jax.default_backend(), jax.device_count()),
+        lambda built: dict(vars(args), **dict.fromkeys(distributed.JOIN_FLAGS),
+                           config=built[0].to_dict(), out=built[1]))
     with stop_signals() as should_stop:
       result = run.train(cfg, out, resume=args.resume, num_seeds=args.num_seeds,
                          plot=not args.no_plot, should_stop=should_stop,
@@ -254,11 +258,18 @@ def main(argv=None) -> int:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     print(f"error: {msg}", file=sys.stderr)
     return 2
+  code = 130 if result["interrupted"] else 0   # 128 + SIGINT, as shells report Ctrl-C
+  if not distributed.is_lead():   # process 0 reports for all: they hold the same result
+    return code
   first = result["first_update_s"]
   print(f"{'stopped' if result['interrupted'] else 'done'}: {result.get('env_steps', 0):,} env steps "
         f"logged in {result['total_wall_s']:.0f} s"
         + ("" if first is None else f" (first update finished {first:.0f} s after start)")
         + f"; outputs in {out}")
   print(closing_line(result))
-  return 130 if result["interrupted"] else 0   # 128 + SIGINT, as shells report Ctrl-C
+  return code
+
+
+if __name__ == "__main__":   # python -m mhsa_clppo.training.cli: how mhsa_clppo.launch starts it
+  sys.exit(main())
 

@@ -19,8 +19,8 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting
-from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config, slim,
-                                 trainer_module)
+from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config,
+                                 distributed, slim, trainer_module)
 
 # One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
 # learning curves of the grid, fine enough to show the first 10% of a run.
@@ -75,7 +75,7 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
     raise ConfigMismatch(f"--init-from: {step_dir} is a {saved.get('algo')} checkpoint; this run "
                          f"trains {algo} (pass --algo {saved.get('algo')})")
   one = jax.tree.map(lambda x: x[0], state) if num_seeds > 1 else state
-  dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   template = {f: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
                               getattr(one, f))
               for f in one.__dataclass_fields__ if f not in WARM_START_FRESH}
@@ -87,7 +87,7 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
   if num_seeds > 1:
     got = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_seeds,) + x.shape), got)
   # Each leaf keeps the placement (device, sharding) of the fresh state it replaces.
-  got = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), got,
+  got = jax.tree.map(lambda new, old: distributed.to_global(new, old.sharding), got,
                      {f: getattr(state, f) for f in got})
   steps = raw.get("env_steps_trained")   # a slim export records it; a run's step folder is
   if steps is None and step_dir.name.isdigit() and "unroll_length" in saved:   # its update
@@ -194,7 +194,9 @@ def _intact_step(found, template, from_intact: bool, num_seeds: int, log):
   for step, sd in [found] + checkpoint.older_steps(found[1]):
     if step <= intact[0]:
       break
-    log(f"resume: {sd} is damaged: set aside as {checkpoint.set_aside(sd).name}")
+    if distributed.is_lead():
+      log(f"resume: {sd} is damaged: set aside as {checkpoint.set_aside(sd).name}")
+  distributed.barrier("set aside damaged checkpoints")
   log(f"resume: continuing from the newest intact checkpoint, update {intact[0]}")
   return intact
 
@@ -217,6 +219,9 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   KeyboardInterrupt mid-call saves the last whole update where it still can."""
   mod = trainer_module(cfg.algo)
   out = pathlib.Path(out)
+  lead = distributed.is_lead()   # several processes: process 0 logs and writes the run's files
+  if not lead:
+    log = lambda _: None
   dirs = seed_dirs(out, num_seeds)
   t_start = time.time()
   mesh = acting.make_mesh(int(cfg.get("num_devices", 1)))
@@ -290,8 +295,9 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   mgrs = [checkpoint.manager(d) for d in dirs]
   for d, c in zip(dirs, seed_cfgs):
     d.mkdir(parents=True, exist_ok=True)
-    (d / "config.json").write_text(json.dumps(c, indent=2))
-  loggers = [_Logger(d, resume) for d in dirs]
+    if lead:
+      (d / "config.json").write_text(json.dumps(c, indent=2))
+  loggers = [_Logger(d, resume) for d in dirs] if lead else []
 
   chunk = mod.train_chunk if num_seeds == 1 else mod.train_chunk_seeds
   per_call = int(cfg.updates_per_call)
@@ -304,15 +310,17 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
       f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
       f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
-      f"{jax.devices()[0].device_kind}")
+      f"{jax.devices()[0].device_kind}"
+      + ("" if jax.process_count() == 1 else
+         f", {jax.device_count()} devices in {jax.process_count()} processes"))
   for w in config_warnings(cfg):
     log(f"warning: {w}")
   rows: List[List[Dict[str, Any]]] = [[] for _ in dirs]
-  if resume:   # rows after the checkpoint's update are trained again: drop them
+  if resume and lead:   # rows after the checkpoint's update are trained again: drop them
     for k, d in enumerate(dirs):
       rows[k] = _keep_until(d / "metrics.jsonl", update0)
       _keep_until(d / CURVE_FILE, update0)
-  else:
+  elif lead:
     for d in dirs:
       (d / CURVE_FILE).unlink(missing_ok=True)
   first_update_s = None
@@ -342,6 +350,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
                "steps_per_second": num_seeds * per_call * agent.steps_per_update / dt,
                "wall_s": time.time() - t_start, **mod.summarize(m)}
         rows[k].append(row)
+        if not lead:
+          continue
         loggers[k].write(row)
         with open(dirs[k] / CURVE_FILE, "a") as f:
           for j in range(per_call):
@@ -352,7 +362,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
         log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
             f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
             f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
-      interrupted = should_stop() and u < total_updates
+      # All processes stop after the same update (a signal reaches each at its own time).
+      interrupted = distributed.any_process(should_stop()) and u < total_updates
       if interrupted or u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
         last_ckpt = save(u, state)
       if interrupted:
@@ -364,13 +375,13 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     interrupted = True
     try:
       done = int(np.max(jax.device_get(state.update)))
-      if done > last_ckpt:
+      if done > last_ckpt and jax.process_count() == 1:   # saving needs every process
         last_ckpt = save(done, state)
       log(f"interrupted: checkpoint at update {last_ckpt} in {out}; continue with --resume")
     except Exception as e:  # pylint: disable=broad-except  (donated buffers, a half-written step)
       log(f"interrupted during an update ({type(e).__name__}); the latest checkpoint is update "
           f"{last_ckpt}; continue with --resume")
-  if plot:
+  if plot and lead:
     for k, d in enumerate(dirs):
       if rows[k]:
         plotting.learning_curve(rows[k], d / "learning_curve.png",
