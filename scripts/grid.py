@@ -31,10 +31,14 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def cmd_run(args) -> int:
   os.environ.setdefault("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
-  done = grid.run(args.algos, seeds=args.seeds, seed=args.seed, total_steps=args.total_steps,
-                  num_envs=args.num_envs, episodes=args.episodes, out=args.out,
-                  results=args.results, sets=args.set, env_sets=args.env_set, env=args.env,
-                  resume=args.resume)
+  try:
+    done = grid.run(args.algos, seeds=args.seeds, seed=args.seed, total_steps=args.total_steps,
+                    num_envs=args.num_envs, episodes=args.episodes, out=args.out,
+                    results=args.results, sets=args.set, env_sets=args.env_set, env=args.env,
+                    resume=args.resume)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   return 0 if done else 130
 
 

@@ -20,6 +20,8 @@ PY_SCRIPTS = sorted(ROOT.glob("scripts/*.py")) + [ROOT / "train.py"]
 # scratch folder. Checked before anything is loaded or trained.
 BAD_INPUT = [
     ("train.py --num-envs 0", "--num-envs must be positive, got 0"),
+    ("scripts/grid.py run --algos ppo --set lr_actor=-1 --out {tmp}/runs --results {tmp}/res",
+     "lr_actor = -1.0 is out of range"),
     ("scripts/grid.py report --results {tmp}/none", "no results in {tmp}/none"),
     ("scripts/grid.py export --best ppo --results {tmp} --out {tmp}/x", "no ppo.json in {tmp}"),
     ("scripts/baselines.py --starts 0", "--starts must be positive"),

@@ -38,8 +38,13 @@ def config(algo: str, backend: str, total_steps: int, seed: int, num_envs: Optio
   """An algo's trainer config in the grid, built as train.py builds one (cli.device_config for
   `env`, default the benchmark on every backend, then the flags, `sets` and `env_sets`)."""
   from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo import envs, training  # pylint: disable=import-outside-toplevel
   over = dict(total_steps=total_steps, seed=seed, **({"num_envs": num_envs} if num_envs else {}))
-  return cli.with_overrides(cli.device_config(algo, env, backend), over, sets, env_sets)
+  cfg = cli.with_overrides(cli.device_config(algo, env, backend), over, sets, env_sets)
+  # What the trainer and the env would refuse, refused here (ValueError), before any run starts.
+  training.trainer_module(cfg.algo).validate(cfg)
+  envs.load(cfg.env_name, config=cfg.env)
+  return cfg
 
 
 def run(algos: Sequence[str], *, seeds: int, seed: int, total_steps: int, num_envs: Optional[int],
@@ -47,19 +52,22 @@ def run(algos: Sequence[str], *, seeds: int, seed: int, total_steps: int, num_en
         resume: bool = False, log: Callable[[str], None] = utils.print_now) -> bool:
   """Trains, evaluates and records each of `algos` in turn: `seeds` seeds from `seed`, each to
   `total_steps` env steps in <out>/<algo> (`config`), evaluated on `episodes` episodes,
-  recorded in <results>/<algo>.json. With `resume`, runs that have a checkpoint continue from
+  recorded in <results>/<algo>.json; a bad setting raises ValueError before anything is
+  trained or written. With `resume`, runs that have a checkpoint continue from
   it. False where SIGINT / SIGTERM stopped training (the runs are saved; nothing half-trained
   is evaluated)."""
   import jax  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
 
+  # Every algo's config first: a bad --set stops the grid (ValueError) before any training.
+  cfgs = [config(algo, jax.default_backend(), total_steps, seed, num_envs, sets, env_sets, env)
+          for algo in algos]
   utils.enable_compile_cache()
   results = pathlib.Path(results)
   results.mkdir(parents=True, exist_ok=True)
   with cli.stop_signals() as should_stop:
-    for algo in algos:
-      cfg = config(algo, jax.default_backend(), total_steps, seed, num_envs, sets, env_sets, env)
-      if not _run_algo(cfg, seeds, episodes, pathlib.Path(out) / algo, results, resume,
+    for cfg in cfgs:
+      if not _run_algo(cfg, seeds, episodes, pathlib.Path(out) / str(cfg.algo), results, resume,
                        should_stop, log):
         return False
   return True
