@@ -5,9 +5,9 @@
 
 Each process runs train.py's command line (`python -m mhsa_clppo.training.cli`, or --script)
 with <args> and `--coordinator localhost:PORT --num-processes N --process-id I` (PORT a free
-one unless --port names it) on this machine's CPU unless
-JAX_PLATFORMS says otherwise: on a host with GPUs, start one process per host and let it use
-all of them (docs/distributed.md). Process 0 prints the log; the others print errors only.
+one unless --port names it), on this machine's CPU unless JAX_PLATFORMS says otherwise: on a
+host with GPUs, start one process per host and let it use all of them (docs/distributed.md).
+Process 0 prints the log; the others print errors only.
 
 SIGINT/SIGTERM reach every process: they stop after the same update and save it. If a process
 dies, the others cannot go on (every update needs all of them): they are stopped, the run's last
