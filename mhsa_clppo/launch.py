@@ -80,8 +80,9 @@ def main(argv=None) -> int:
     print(f"error: {e} (the script's flags go after --)", file=sys.stderr)
     return 2
   rest = args.args[1:] if args.args[:1] == ["--"] else args.args
-  if problem(args, rest):
-    print(f"error: {problem(args, rest)}", file=sys.stderr)
+  msg = problem(args, rest)
+  if msg:
+    print(f"error: {msg}", file=sys.stderr)
     return 2
   port = args.port or free_port()
   env = dict(os.environ)

@@ -38,12 +38,9 @@ def config(algo: str, backend: str, total_steps: int, seed: int, num_envs: Optio
   """An algo's trainer config in the grid, built as train.py builds one (cli.device_config for
   `env`, default the benchmark on every backend, then the flags, `sets` and `env_sets`)."""
   from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo import envs, training  # pylint: disable=import-outside-toplevel
   over = dict(total_steps=total_steps, seed=seed, **({"num_envs": num_envs} if num_envs else {}))
   cfg = cli.with_overrides(cli.device_config(algo, env, backend), over, sets, env_sets)
-  # What the trainer and the env would refuse, refused here (ValueError), before any run starts.
-  training.trainer_module(cfg.algo).validate(cfg)
-  envs.load(cfg.env_name, config=cfg.env)
+  cli.check(cfg)   # a bad setting stops the grid before any run starts
   return cfg
 
 

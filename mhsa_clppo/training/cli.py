@@ -165,10 +165,16 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
   # Data parallel over all devices by default (one device: the plain single-device path).
   cfg.num_devices = args.devices if args.devices is not None else (
       1 if args.num_seeds > 1 else device_count)
-  # Build the env once here: a bad env setting (a negative range, ...) stops before any output.
-  from mhsa_clppo import envs  # pylint: disable=import-outside-toplevel
-  envs.load(cfg.env_name, config=cfg.env)
+  check(cfg)
   return cfg, out
+
+
+def check(cfg) -> None:
+  """What the trainer and the env would refuse (a value out of range, a negative range, ...),
+  refused now as a ValueError, before any output: the trainer's checks, then the env built once."""
+  from mhsa_clppo import envs, training  # pylint: disable=import-outside-toplevel
+  training.trainer_module(cfg.algo).validate(cfg)
+  envs.load(cfg.env_name, config=cfg.env)
 
 
 @contextlib.contextmanager
