@@ -13,6 +13,12 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
          --sgd-autodiff MHSA-CL-PPO's is timed twice, its MHSA layer's gradients from the
          hand-written VJP (mhsa_fused_grad true, the default) and from plain autodiff (false);
          every sgd row records mhsa_fused_grad, and the share uses the default's
+  ceiling  (Warp physics only) the physics ceiling: raw MuJoCo Warp on the env's own MjModel and
+         buffers, one env step (its substeps) captured once in a CUDA graph and replayed, constant
+         random commands, no JAX and no env logic; measured beside every Warp env-only row
+  mjx_step (Warp physics only) the env's physics call alone in JAX: vmapped mjx.step substeps on
+         the env's own batched Data in one jitted scan, no env logic; ceiling -> mjx_step prices
+         the JAX/FFI path, mjx_step -> env the env's JAX logic (queue, slew, reward, resets)
   startup  `python train.py` (default args, fresh --out) from launch to its first log line,
          cold (empty compile cache) and warm (the cache the cold run wrote)
 
@@ -25,9 +31,11 @@ trainer gets cfg.env.impl; Brax's PPO on Warp gets a wrap_env_fn whose auto-rese
 the leaves shared by all worlds (brax_batch_axis_wrap_fn). Warp env rows also record
 overflow_frac (env steps in episodes that overflowed Warp's contact/constraint buffers). The
 summary adds, with both backends, warp/jax ratios (env only, training) at each num_envs and
-the MuJoCo Warp targets: MHSA-CL-PPO training on Warp >= 0.7 x Warp env-only, and >= 2 x JAX
+the MuJoCo Warp targets: MHSA-CL-PPO training on Warp >= 0.8 x Warp env-only (0.85 at 32,768), and >= 2 x JAX
 MHSA-CL-PPO training at 4,096 envs (this run's, and beside it a fixed reference of 255,000 env
-steps/s measured earlier on an H200).
+steps/s measured earlier on an H200). On Warp the summary's "ceiling" block gives, per num_envs,
+env-only / ceiling (target >= 0.9) and the step loop's share; the targets live in
+mhsa_clppo/bench/targets.py.
 
 Per-update settings are train.py's GPU_DEFAULTS: unroll 32, 16 minibatches, 8 epochs; with fewer
 than 16 envs the minibatch count is gcd(16, num_envs) so that Brax's batch_size stays whole.
@@ -101,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--skip-ppo", action="store_true", help="leave out our plain PPO")
   p.add_argument("--no-env", action="store_true", help="no env-only sweep")
   p.add_argument("--no-train", action="store_true", help="no training measurements")
+  p.add_argument("--no-ceiling", action="store_true",
+                 help="on Warp, no physics-ceiling and MJX step-loop rows beside env-only")
   p.add_argument("--no-split", action="store_true", help="no SGD-only timing (rollout vs SGD share)")
   p.add_argument("--sgd-autodiff", action="store_true",
                  help="time MHSA-CL-PPO's SGD phase a second time with the MHSA layer under plain "

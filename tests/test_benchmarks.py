@@ -65,15 +65,15 @@ def test_summary_ratios_and_targets():
   md = report.markdown(res, [], s)
   assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | NOT met |" in md
   assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
-  # On MuJoCo Warp, MHSA-CL-PPO's bar is 0.7; PPO's stays 0.6.
+  # On MuJoCo Warp, MHSA-CL-PPO's bar is 0.8 (0.85 at 32,768 envs); PPO's stays 0.6.
   warp = [{"kind": "env", "impl": "ours", "num_envs": 64, "steps_per_s": 1000.0, "physics": "warp",
            "status": "ok"}] + [
       {"kind": "train", "impl": "ours", "algo": a, "num_envs": 64, "steps_per_s": 650.0,
        "physics": "warp", "status": "ok"} for a in ("mhsa-cl-ppo", "ppo")]
   s = report.summarize(warp, [], {"backend": "gpu", "device": "x"})
   got = {r["algo"]: (r["target_train_over_env"], r["train_over_env_met"]) for r in s["ratios"]}
-  assert got == {"mhsa-cl-ppo": (0.7, False), "ppo": (0.6, True)}
-  assert "| warp | mhsa-cl-ppo | 64 | 0.650 | >= 0.7: NOT met |" in report.markdown(warp, [], s)
+  assert got == {"mhsa-cl-ppo": (0.8, False), "ppo": (0.6, True)}
+  assert "| warp | mhsa-cl-ppo | 64 | 0.650 | >= 0.8: NOT met |" in report.markdown(warp, [], s)
 
 
 def test_sgd_autodiff_times_mhsa_cl_ppo_twice_side_by_side():
@@ -92,10 +92,18 @@ def test_impl_plan_measures_each_backend_side_by_side():
                                         "--train-num-envs", "4096", "16384", "--skip-ppo"])
   assert args.impl == ["jax", "warp"]
   plan = bench_plan.build_plan(args, gpu=True, impls=["jax", "warp"])
-  first = [(p["kind"], p.get("algo"), p["physics"]) for p in plan[:6]]
-  assert first == [("env", None, "jax"), ("train", "mhsa-cl-ppo", "jax"), ("env", None, "warp"),
+  first = [(p["kind"], p.get("algo"), p["physics"]) for p in plan[:8]]
+  # On Warp, the physics ceiling and the bare step loop come right before env-only.
+  assert first == [("env", None, "jax"), ("train", "mhsa-cl-ppo", "jax"), ("ceiling", None, "warp"),
+                   ("mjx_step", None, "warp"), ("env", None, "warp"),
                    ("train", "mhsa-cl-ppo", "warp"), ("train", "brax-ppo", "jax"),
                    ("train", "brax-ppo", "warp")]
+  for kind in ("ceiling", "mjx_step"):
+    assert sorted(p["num_envs"] for p in plan if p["kind"] == kind) == [4096, 16384]
+  no_ceiling = bench_plan.build_plan(cli.build_parser().parse_args(
+      ["--impl", "warp", "--num-envs", "4096", "--train-num-envs", "4096", "--no-ceiling"]),
+      gpu=True, impls=["warp"])
+  assert not [p for p in no_ceiling if p["kind"] in ("ceiling", "mjx_step")]
   sgd = [p for p in plan if p["kind"] == "sgd"]
   assert len(sgd) == 1 and sgd[0]["num_envs"] == 4096   # no physics in it: once
   for kind, algo in (("env", None), ("train", "mhsa-cl-ppo"), ("train", "brax-ppo")):
@@ -151,20 +159,20 @@ def test_cross_impl_summary_and_warp_targets():
   assert train == {("brax-ppo", 4096): pytest.approx(1e6 / 1.5e5), ("mhsa-cl-ppo", 4096): 12.0}
   t = {(r["target"], r["num_envs"]): r for r in x["targets"]}
   assert t[("warp_train_over_warp_env", 4096)]["value"] == pytest.approx(0.75)
-  assert t[("warp_train_over_warp_env", 4096)]["met"]
+  assert t[("warp_train_over_warp_env", 4096)]["met"] is False     # 0.75 < 0.8
   assert t[("warp_train_over_warp_env", 16384)]["value"] == pytest.approx(5e6 / 8e6)
   assert t[("warp_train_over_warp_env", 16384)]["met"] is False
   assert t[("warp_train_over_jax_train", 4096)]["value"] == pytest.approx(12.0)
   ref = t[("warp_train_over_reference_jax_train", 4096)]
   assert ref["value"] == pytest.approx(3e6 / 255_000) and ref["met"]
-  assert x["targets_met"] is False   # 16384: 0.625 < 0.7
+  assert x["targets_met"] is False   # 16384: 0.625 < 0.8
   md = report.markdown(rows, [], s)
   assert "| env | warp | 4096 | 4,000,000 |" in md
   assert "| train ours mhsa-cl-ppo | warp | 32768 | - |" in md and "skipped |" in md
-  assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.7: met | 3.00 | met |" in md
+  assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.8: NOT met | 3.00 | met |" in md
   assert "| env only | 4096 | 4,000,000 | 1,000,000 | 4.00 |" in md
   assert "| train mhsa-cl-ppo | 4096 | 3,000,000 | 250,000 | 12.00 |" in md
-  assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.7 | NOT met |" in md
+  assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.8 | NOT met |" in md
   assert "| warp training / jax training (this run) | mhsa-cl-ppo | 4096 | 12.00 | >= 2 | met |" in md
   assert "255,000" in md
   # One backend only (or old rows without "physics", read as jax): no cross-impl block.
@@ -204,6 +212,47 @@ def test_plot_tells_backends_apart_and_reads_old_files(tmp_path):
 
 
 @pytest.mark.slow
+def test_ceiling_block_ratios_and_bars():
+  ok = lambda kind, n, sps, **kw: {"kind": kind, "impl": "x", "num_envs": n, "physics": "warp",
+                                   "steps_per_s": sps, "status": "ok", **kw}
+  rows = [ok("ceiling", 4096, 1.0e6), ok("mjx_step", 4096, 0.95e6), ok("env", 4096, 0.8e6),
+          ok("ceiling", 32768, 2.0e6), ok("env", 32768, 1.9e6),
+          ok("env", 1024, 5e5),   # no ceiling at this size: no block row
+          {"kind": "env", "impl": "ours", "num_envs": 4096, "physics": "jax", "steps_per_s": 9e9,
+           "status": "ok"}]     # another backend's env-only is not compared with Warp's ceiling
+  s = report.summarize(rows, [], {"backend": "gpu", "device": "H100"})
+  c = {r["num_envs"]: r for r in s["ceiling"]}
+  assert sorted(c) == [4096, 32768]
+  assert c[4096]["env_over_ceiling"] == pytest.approx(0.8) and c[4096]["met"] is False
+  assert c[4096]["mjx_step_over_ceiling"] == pytest.approx(0.95)
+  assert c[4096]["env_over_mjx_step"] == pytest.approx(0.8 / 0.95)
+  assert c[32768]["env_over_ceiling"] == pytest.approx(0.95) and c[32768]["met"]
+  assert c[32768]["mjx_step_sps"] is None and c[32768]["env_over_mjx_step"] is None
+  assert s["throughput_targets_met"] is False
+  md = report.markdown(rows, [], s)
+  assert "| physics ceiling | 4096 | 1,000,000 | 950,000 | 800,000 | 0.95 | 0.84 | 0.80 | >= 0.9 | NOT met |" in md
+  assert "| physics ceiling | 32768 | 2,000,000 | - | 1,900,000 | - | - | 0.95 | >= 0.9 | met |" in md
+  assert "| ceiling | warp | 4096 |" in md
+  assert report.warp_train_bar(32768) == 0.85 and report.warp_train_bar(4096) == 0.8
+
+
+@pytest.mark.slow
+def test_ceiling_and_step_loop_on_warps_cpu_device():
+  """The raw MuJoCo Warp ceiling (a captured graph, replayed) and the bare MJX step loop, 2 worlds
+  on Warp's CPU device: real rows with the env's own buffers."""
+  pytest.importorskip("warp")
+  base = {"impl": "x", "env": measure.ENV_NAME, "num_envs": 2, "steps": 3, "repeats": 1,
+          "env_impl": "warp", "physics": "warp"}
+  c = bench_plan.run_in_process(dict(base, kind="ceiling"))
+  assert c["status"] == "ok", c.get("error")
+  env = measure._env(measure.ENV_NAME, "warp")
+  assert (c["naconmax"], c["njmax"]) == (env.config.naconmax, env.config.njmax)
+  assert c["n_substeps"] == env.n_substeps and c["steps_per_call"] == 6 and c["warp_bytes"] > 0
+  x = bench_plan.run_in_process(dict(base, kind="mjx_step"))
+  assert x["status"] == "ok", x.get("error")
+  assert x["physics"] == "warp" and x["steps_per_s"] > 0
+
+
 def test_warp_env_only_on_cpu_two_envs():
   """One real MuJoCo Warp env-only measurement (Warp's CPU device, 2 envs): about 25 s here with
   Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""

@@ -192,6 +192,111 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
+def _constant_ctrl(mj_model, num_envs: int) -> np.ndarray:
+  """[num_envs, nu] random commands inside the actuators' ranges, fixed for the whole call."""
+  lo, hi = mj_model.actuator_ctrlrange.T
+  return np.random.default_rng(0).uniform(lo, hi, (num_envs, mj_model.nu)).astype(np.float32)
+
+
+def measure_ceiling(num_envs: int, steps: int, repeats: int,
+                    env_name: str = ENV_NAME) -> Dict[str, Any]:
+  """(c) The physics ceiling: MuJoCo Warp alone, no JAX and no env logic, on the env's own
+  MjModel and buffers (naconmax * num_envs contacts, njmax rows per world), from the model's
+  qpos0 with constant random commands. One env step (n_substeps mjw.step calls) is captured once
+  in a CUDA graph and replayed `steps` times per call; steps_per_s counts env-step equivalents.
+  """
+  # Warp allocates its own buffers beside JAX's: JAX must not take 75% of the card first.
+  os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+  import warp as wp  # pylint: disable=import-outside-toplevel
+  from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
+  env = _env(env_name, "warp")
+  mjm, c = env.mj_model, env.config
+  t_start = time.perf_counter()
+  m = mjw.put_model(mjm)
+  d = mjw.make_data(mjm, nworld=num_envs, naconmax=int(c.naconmax) * num_envs, njmax=int(c.njmax))
+  wp.copy(d.ctrl, wp.array(_constant_ctrl(mjm, num_envs), dtype=wp.float32))
+
+  def env_step():
+    for _ in range(env.n_substeps):
+      mjw.step(m, d)
+
+  env_step()   # loads (or builds) the kernels, outside the capture
+  wp.synchronize_device()
+  with wp.ScopedCapture() as capture:
+    env_step()
+  graph = capture.graph
+
+  def call():
+    for _ in range(steps):
+      wp.capture_launch(graph)
+    wp.synchronize_device()
+
+  call()
+  t_first = time.perf_counter()
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    call()
+    times.append(time.perf_counter() - t0)
+  row = {"kind": "ceiling", "impl": "mujoco_warp", "algo": None, "num_envs": num_envs,
+         "steps": steps, "physics": "warp", "env_impl": "warp", "naconmax": int(c.naconmax),
+         "njmax": int(c.njmax), "n_substeps": env.n_substeps,
+         "warp_bytes": _warp_bytes(d)}
+  return _finish(row, t_start, t_first, times, num_envs * steps)
+
+
+def _warp_bytes(d) -> int:
+  """Device bytes of a mujoco_warp Data's arrays (what the batch's physics state holds)."""
+  import dataclasses  # pylint: disable=import-outside-toplevel
+  import warp as wp  # pylint: disable=import-outside-toplevel
+  total = 0
+  for f in dataclasses.fields(d):
+    v = getattr(d, f.name)
+    if isinstance(v, wp.array):
+      total += v.capacity
+    elif dataclasses.is_dataclass(v):
+      total += _warp_bytes(v)
+  return total
+
+
+def measure_mjx_step(num_envs: int, steps: int, repeats: int, env_name: str = ENV_NAME,
+                     impl: Optional[str] = None) -> Dict[str, Any]:
+  """(d) The env's physics call alone, in JAX: n_substeps vmapped mjx.step per env step on the
+  env's own batched Data (its reset, its buffers), constant random commands, one jitted scan; no
+  env logic (latency queue, slew, observation, reward, resets). Between the ceiling and env-only:
+  ceiling -> this row prices the JAX/FFI path, this row -> env-only the env's JAX logic."""
+  from mujoco import mjx  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import acting
+  env = _env(env_name, impl)
+  wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
+  model = env.mjx_model
+  t_start = time.perf_counter()
+  data = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), num_envs)).pipeline_state
+  data = data.replace(ctrl=jnp.asarray(_constant_ctrl(env.mj_model, num_envs)))
+  substep = jax.vmap(mjx.step, in_axes=(None, 0))
+
+  def run(d):
+    def body(d, _):
+      return jax.lax.fori_loop(0, env.n_substeps, lambda _, x: substep(model, x), d), None
+    return jax.lax.scan(body, d, None, length=steps)[0]
+
+  t0 = time.perf_counter()
+  compiled = jax.jit(run, donate_argnums=(0,)).lower(data).compile()
+  xla_compile_s = time.perf_counter() - t0
+  box = {"d": _block(compiled(data))}
+  t_first = time.perf_counter()
+
+  def call():
+    box["d"] = compiled(box["d"])
+    return box["d"].qpos
+
+  times = _timed_calls(call, repeats)
+  row = {"kind": "mjx_step", "impl": "mjx", "algo": None, "num_envs": num_envs, "steps": steps,
+         "physics": physics_of(env), "env_impl": impl, "xla_compile_s": xla_compile_s,
+         "xla_bytes": xla_bytes(compiled)}
+  return _finish(row, t_start, t_first, times, num_envs * steps)
+
+
 def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = None):
   from mhsa_clppo.training import ppo
   cfg = ppo.default_config(algo, env_name)
@@ -481,6 +586,10 @@ def run(spec: Dict[str, Any]) -> Dict[str, Any]:
   elif kind == "sgd":
     r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, impl=impl,
                     fused_grad=spec.get("mhsa_fused_grad", True))
+  elif kind == "ceiling":
+    r = measure_ceiling(spec["num_envs"], spec["steps"], spec["repeats"], name)
+  elif kind == "mjx_step":
+    r = measure_mjx_step(spec["num_envs"], spec["steps"], spec["repeats"], name, impl=impl)
   elif kind == "warp_kernels":
     r = warm_warp_kernels(name, spec.get("num_envs", 2))
   elif kind == "probe":

@@ -29,6 +29,7 @@ GPU_TRAIN_SWEEP = (4096, 16384)
 OURS_ALGOS = ("mhsa-cl-ppo", "ppo")
 GPU_TIME_BUDGET_S = 420.0
 RESULT_TAG = "@@RESULT@@ "
+ENV_KINDS = ("env", "ceiling", "mjx_step")   # rows of env steps without learning
 OOM_PATTERNS = ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory", "OOM when allocating")
 
 
@@ -216,6 +217,14 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
                 "steps": args.steps or env_steps_for(n, env_target), "repeats": rep,
                 "actions": args.env_actions}, impl)
 
+  def env_specs(n, impl):
+    """Env-only at n; on Warp first the physics ceiling and the env's physics call alone (the
+    same steps), so that every env-only row has its ceiling from the same run."""
+    e = env_spec(n, impl)
+    if impl != "warp" or getattr(args, "no_ceiling", False):
+      return [e]
+    return [dict(e, kind="ceiling", impl="mujoco_warp"), dict(e, kind="mjx_step", impl="mjx"), e]
+
   def train_spec(n, trainer, algo, impl):
     return tag({"kind": "train", "impl": trainer, "algo": algo, "num_envs": n,
                 "updates": args.updates or updates_for(n, train_target), "repeats": rep}, impl)
@@ -225,7 +234,7 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
     specs = []
     for impl in impls:
       if with_env:
-        specs.append(env_spec(n, impl))
+        specs += env_specs(n, impl)
       specs.append(train_spec(n, "ours", OURS_ALGOS[0], impl))
     if not args.skip_brax:
       specs += [train_spec(n, "brax", "brax-ppo", impl) for impl in impls]
@@ -244,7 +253,7 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
                          "repeats": rep}, impls[0]))
         if a == OURS_ALGOS[0] and args.sgd_autodiff:   # beside it, so a time budget keeps both
           plan.append(dict(plan[-1], mhsa_fused_grad=False))
-  plan += [env_spec(n, impl) for n in sorted(env_sweep) if n != primary for impl in impls]
+  plan += [s for n in sorted(env_sweep) if n != primary for impl in impls for s in env_specs(n, impl)]
   for n in train_sweep[1:]:
     with_env = n in env_sweep and all(p["num_envs"] != n or p["kind"] != "env" for p in plan)
     plan += train_specs(n, with_env)
@@ -260,11 +269,11 @@ def estimate_s(spec: Dict[str, Any], done: List[Dict[str, Any]], precompiled: bo
   if not same:
     if precompiled:
       return {"env": 25.0, "train": 35.0}.get(spec["kind"], 20.0)
-    return {"env": 45.0, "train": 90.0, "sgd": 15.0}.get(spec["kind"], 60.0)
+    return {"env": 45.0, "train": 90.0, "sgd": 15.0, "ceiling": 20.0}.get(spec["kind"], 60.0)
   last = same[-1]
   compile_s = max(r["compile_s"] for r in same)
   calls = 1 + spec.get("repeats", 3)
-  if spec["kind"] == "env":
+  if spec["kind"] in ENV_KINDS:
     steps = spec["num_envs"] * spec["steps"]
   elif spec["kind"] == "train":
     steps = spec["num_envs"] * measure.UNROLL * spec["updates"]

@@ -16,6 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from mhsa_clppo.bench.report import row_physics  # noqa: E402
 
 SERIES = (  # (label, predicate, line style, marker)
+    ("physics ceiling (raw MuJoCo Warp)", lambda r: r["kind"] == "ceiling", "-", "*"),
+    ("MJX step loop (no env logic)", lambda r: r["kind"] == "mjx_step", "-", "x"),
     ("env only", lambda r: r["kind"] == "env" and r.get("actions", "uniform") == "uniform", "-", "o"),
     ("env only, N(0, 0.6) actions", lambda r: r["kind"] == "env" and r.get("actions") == "gaussian",
      "-", "."),

@@ -38,6 +38,29 @@ def _met(value: Optional[float], target: float) -> Optional[bool]:
   return None if value is None else value >= target
 
 
+def warp_train_bar(num_envs: int) -> float:
+  """MHSA-CL-PPO training on Warp over Warp env-only: the bar at this num_envs."""
+  t = TARGETS["warp_train_over_warp_env"]
+  return float(t.get("min_at", {}).get(num_envs, t["min"]))
+
+
+def ceiling_block(ok: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
+  """Per num_envs with a Warp ceiling row: the ceiling, the MJX step loop and env-only steps/s
+  of the same run, their ratios, and env-only / ceiling against TARGETS["env_over_ceiling"]."""
+  rate = {(r["kind"], r["num_envs"]): r["steps_per_s"] for r in ok
+          if row_physics(r) == "warp" and r["kind"] in ("ceiling", "mjx_step", "env")}
+  bar = TARGETS["env_over_ceiling"]["min"]
+  out = []
+  for n in sorted(n for (k, n) in rate if k == "ceiling"):
+    c, x, e = rate[("ceiling", n)], rate.get(("mjx_step", n)), rate.get(("env", n))
+    v = None if e is None else e / c
+    out.append({"num_envs": n, "ceiling_sps": c, "mjx_step_sps": x, "env_sps": e,
+                "mjx_step_over_ceiling": None if x is None else x / c,
+                "env_over_mjx_step": None if x is None or e is None else e / x,
+                "env_over_ceiling": v, "target": bar, "met": _met(v, bar)})
+  return out
+
+
 def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
   """Warp against JAX physics from rows of the same run (None unless both were measured), and
   the MuJoCo Warp targets: TARGETS' warp_train_over_warp_env at each size, and
@@ -64,7 +87,7 @@ def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
     w, e = train[("warp", algo, n)], env.get(("warp", n))
     v = None if e is None else w / e
     targets.append({"target": "warp_train_over_warp_env", "algo": algo, "num_envs": n,
-                    "value": v, "threshold": t["min"], "met": _met(v, t["min"])})
+                    "value": v, "threshold": warp_train_bar(n), "met": _met(v, warp_train_bar(n))})
   t = TARGETS["warp_train_over_jax_train"]
   algo, n = t["algo"], t["num_envs"]
   w, j = train.get(("warp", algo, n)), train.get(("jax", algo, n))
@@ -106,7 +129,7 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
       row["ours_train_over_ours_env"] = r["steps_per_s"] / e
       # MHSA-CL-PPO's bar on Warp is higher than every other row's.
       warp_bar = TARGETS["warp_train_over_warp_env"]
-      target = (warp_bar["min"] if (phys, algo) == ("warp", warp_bar["algo"])
+      target = (warp_train_bar(n) if (phys, algo) == ("warp", warp_bar["algo"])
                 else TARGETS["train_over_env"]["min"])
       row["target_train_over_env"] = target
       row["train_over_env_met"] = row["ours_train_over_ours_env"] >= target
@@ -126,12 +149,14 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
       if e is not None:  # env alone would take this long for the update's env steps
         row["env_only_share"] = min(n * measure.UNROLL / e / update_s, 1.0)
     ratios.append(row)
+  ceiling = ceiling_block(ok)
   checks = [v for r in ratios for k, v in r.items() if k.endswith("_met")]
+  checks += [r["met"] for r in ceiling if r["met"] is not None]
   st = {r["label"]: r.get("first_log_s") for r in startup}
   startup_max = TARGETS["startup_first_update_s"]["max"]
   summary = {"summary": True, **info, "targets_are_for": "one GPU", "gpu_run": gpu,
              "physics": sorted({row_physics(r) for r in results}),
-             "ratios": ratios, "cross_impl": cross_impl(ok),
+             "ratios": ratios, "ceiling": ceiling, "cross_impl": cross_impl(ok),
              "startup_first_update_s": st or None,
              "startup_target_s": startup_max if startup else None,
              "startup_cold_met": (st.get("cold") or math.inf) <= startup_max if startup else None,
@@ -156,7 +181,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
              summary: Dict[str, Any]) -> str:
   """The tables printed after the JSON lines: every row, the ratios, Warp against JAX and the
   start-up."""
-  order = {"env": 0, "train": 1, "sgd": 2}
+  order = {"ceiling": 0, "mjx_step": 1, "env": 2, "train": 3, "sgd": 4}
   rows = sorted(results, key=lambda r: (order.get(r["kind"], 9), r.get("algo") or "", r["num_envs"],
                                         row_physics(r)))
   yn = lambda v: "-" if v is None else ("met" if v else "NOT met")
@@ -164,7 +189,8 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
            "| measurement | physics | num_envs | env steps/s | compile s | peak MiB | XLA MiB | status |",
            "|---|---|---:|---:|---:|---:|---:|---|"]
   for r in rows:
-    name = r["kind"] if r["kind"] == "env" else f"{r['kind']} {r['impl']} {r.get('algo')}"
+    name = (r["kind"] if r["kind"] in ("env", "ceiling", "mjx_step")
+            else f"{r['kind']} {r['impl']} {r.get('algo')}")
     if r.get("mhsa_fused_grad") is False:
       name += " (MHSA autodiff)"
     physics = row_physics(r) if r["kind"] != "sgd" else "-"
@@ -183,6 +209,15 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
                    f"{goal} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
                    f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
                    f"{fmt_num(r.get('env_only_share'), 2)} |")
+  if summary.get("ceiling"):
+    lines += ["", "| Warp, same run | num_envs | ceiling steps/s | MJX step loop | env-only | "
+              "loop/ceiling | env/loop | env/ceiling | target | status |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+    for r in summary["ceiling"]:
+      lines.append(f"| physics ceiling | {r['num_envs']} | {fmt_num(r['ceiling_sps'])} | "
+                   f"{fmt_num(r['mjx_step_sps'])} | {fmt_num(r['env_sps'])} | "
+                   f"{fmt_num(r['mjx_step_over_ceiling'], 2)} | {fmt_num(r['env_over_mjx_step'], 2)} | "
+                   f"{fmt_num(r['env_over_ceiling'], 2)} | >= {r['target']:g} | {yn(r['met'])} |")
   x = summary.get("cross_impl")
   if x:
     lines += ["", "| warp / jax, same run | num_envs | warp steps/s | jax steps/s | warp/jax |",

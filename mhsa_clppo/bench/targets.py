@@ -8,8 +8,11 @@ TARGETS = {
     # Our training env steps/s over env-only steps/s, same num_envs and physics.
     "train_over_env": {"min": 0.6},
     # `algo`'s training on MuJoCo Warp over Warp env-only steps/s at each num_envs (that row's
-    # bar in place of train_over_env).
-    "warp_train_over_warp_env": {"min": 0.7, "algo": "mhsa-cl-ppo"},
+    # bar in place of train_over_env; "min_at": a higher bar at those num_envs).
+    "warp_train_over_warp_env": {"min": 0.8, "algo": "mhsa-cl-ppo", "min_at": {32768: 0.85}},
+    # Warp env-only steps/s over the physics ceiling (raw MuJoCo Warp, CUDA graph, no JAX) at
+    # each num_envs of the same run.
+    "env_over_ceiling": {"min": 0.9},
     # Our training over Brax's PPO training, same env, batch and physics.
     "ours_over_brax": {"min": 1.5},
     # `algo`'s training on Warp over the same on JAX (MJX) at `num_envs`: this run's, and beside

@@ -31,6 +31,53 @@ CURVE_FILE = "curve.jsonl"
 CURVE_KEYS = ("episode_reward", "success_rate", "final_success_rate", "timeout_rate", "dropped_rate")
 
 
+class CompileClock:
+  """Seconds JAX spends tracing and lowering, and compiling (XLA backend), since `reset`: the
+  start-up's split between compiling and the rest (building the env and model, MuJoCo Warp's
+  kernels, which build on their first launch, and the first updates' run). Fed by
+  jax.monitoring's duration events (registered once per process); a jit traced inside another
+  reports its own event within the outer one's, so each kind counts the union of its intervals."""
+  TRACE = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration")
+  BACKEND = "/jax/core/compile/backend_compile_duration"
+  _registered = False
+  _spans: Dict[str, List[tuple]] = {}
+
+  @classmethod
+  def reset(cls) -> None:
+    if not cls._registered:
+      jax.monitoring.register_event_duration_secs_listener(cls._listen)
+      cls._registered = True
+    cls._spans = {"trace_s": [], "compile_s": []}
+
+  @classmethod
+  def _listen(cls, event: str, duration: float, **_) -> None:
+    kind = "trace_s" if event in cls.TRACE else "compile_s" if event == cls.BACKEND else None
+    if kind and cls._spans:
+      now = time.perf_counter()
+      cls._spans[kind].append((now - duration, now))
+
+  @classmethod
+  def totals(cls) -> Dict[str, float]:
+    """{"trace_s", "compile_s": seconds covered by each kind's events, "programs": compiles}."""
+    out: Dict[str, Any] = {"programs": len(cls._spans.get("compile_s", []))}
+    for kind, spans in cls._spans.items():
+      covered, end = 0.0, -math.inf
+      for a, b in sorted(spans):
+        covered += max(b - max(a, end), 0.0)
+        end = max(end, b)
+      out[kind] = covered
+    return out
+
+
+def startup_line(first_update_s: float, updates: int) -> str:
+  """Where the time to the first update went (CompileClock since run.train began)."""
+  t = CompileClock.totals()
+  other = max(first_update_s - t["trace_s"] - t["compile_s"], 0.0)
+  return (f"start-up: first update after {first_update_s:.1f} s = {t['trace_s']:.1f} s tracing "
+          f"+ {t['compile_s']:.1f} s XLA compiling ({t['programs']} programs) + {other:.1f} s the rest (env and model build, MuJoCo Warp "
+          f"kernels on their first launch, the first {updates} update(s) run)")
+
+
 def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],
               summarize: Callable) -> Dict[str, Any]:
   """One update's learning-curve point from its (unstacked) metrics."""
@@ -246,6 +293,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     log = lambda _: None
   dirs = seed_dirs(out, num_seeds)
   t_start = time.time()
+  CompileClock.reset()
   mesh = acting.make_mesh(int(cfg.get("num_devices", 1)))
   if mesh is not None and num_seeds > 1:
     raise ValueError("--num-seeds > 1 runs on one device; drop --devices or train seeds apart")
@@ -345,7 +393,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   elif lead:
     for d in dirs:
       (d / CURVE_FILE).unlink(missing_ok=True)
-  first_update_s = None
+  first_update_s, startup = None, None
   last_ckpt = update0
   u = update0
   interrupted = False
@@ -375,6 +423,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       dt = time.time() - t0
       if first_update_s is None:
         first_update_s = time.time() - t_start
+        startup = dict(CompileClock.totals(), first_update_s=first_update_s)
+        log(startup_line(first_update_s, per_call))
       u += per_call
       for k in range(num_seeds):
         m = metrics if num_seeds == 1 else jax.tree.map(lambda x: x[k], metrics)
@@ -426,7 +476,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   for mgr in mgrs:
     mgr.close()
   result = dict(rows[0][-1]) if rows[0] else {}
-  result.update(first_update_s=first_update_s, total_wall_s=time.time() - t_start,
+  result.update(first_update_s=first_update_s, startup=startup, total_wall_s=time.time() - t_start,
                 final_state=state, interrupted=interrupted, last_checkpoint=last_ckpt,
                 checkpoint_dir=str(dirs[0] / "checkpoints"), tb_dir=str(dirs[0] / "tb"),
                 resumed_at_env_steps=update0 * agent.steps_per_update,
