@@ -290,13 +290,19 @@ def test_every_measurement_runs_on_the_toy_env(tmp_path):
 
 
 def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
+  from mhsa_clppo.training import run
+  run.CompileClock.reset()
+  line = run.startup_line(12.5, 4)     # the trainer's own start-up line, as it prints it
   fake = tmp_path / "train.py"
   fake.write_text("import time\nprint('preamble', flush=True)\n"
+                  f"print({line!r}, flush=True)\n"
                   "print('update     5/295 | steps 10,240 |   195 sps | ep_reward 1', flush=True)\n"
                   "time.sleep(60)\n")
   monkeypatch.setattr(measure, "REPO", tmp_path)
   r = startup.train_py_first_update("t", tmp_path, {}, timeout_s=30)
   assert r["status"] == "ok" and r["first_log_s"] < 20 and r["target_met"]
+  assert r["in_process"] == {"first_update_s": 12.5, "trace_s": 0.0, "compile_s": 0.0,
+                             "programs": 0, "rest_s": 12.5}
 
 
 def test_isolated_worker_measures_in_its_own_process_and_records_failures():

@@ -20,6 +20,9 @@ from mhsa_clppo.bench.targets import TARGETS
 
 FIRST_LOG = re.compile(r"^\s*update\s+\d+/\d+\s*\|")
 FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after start")
+# run.train's start-up line: where the time to the first update went.
+STARTUP_LINE = re.compile(r"^start-up: first update after ([\d.]+) s = ([\d.]+) s tracing \+ "
+                          r"([\d.]+) s XLA compiling \((\d+) programs\) \+ ([\d.]+) s the rest")
 
 
 def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str, str],
@@ -45,6 +48,11 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
         break
       if m:
         row["reported_first_update_s"] = float(m.group(1))
+      su = STARTUP_LINE.match(line)
+      if su:
+        row["in_process"] = dict(zip(("first_update_s", "trace_s", "compile_s", "programs", "rest_s"),
+                                     (float(su.group(1)), float(su.group(2)), float(su.group(3)),
+                                      int(su.group(4)), float(su.group(5)))))
       if time.perf_counter() > deadline:
         row["error"] = f"no update line within {timeout_s:.0f} s"
         break
