@@ -263,6 +263,10 @@ def test_warp_env_only_on_cpu_two_envs():
   assert r["physics"] == "warp" and r["env_impl"] == "warp"
   assert r["steps_per_s"] > 0 and r["steps_per_call"] == 10
   assert r["overflow_frac"] == 0.0
+  # The buffers as used, against their sizes (the benchmark env: up to ~10 contacts per env).
+  env = measure._env(measure.ENV_NAME, "warp")
+  assert r["contact_capacity"] == 2 * env.config.naconmax and r["njmax"] == env.config.njmax
+  assert 0 < r["peak_contacts"] <= r["contact_capacity"] and 0 < r["peak_efc_rows"] <= r["njmax"]
 
 
 @pytest.mark.slow

@@ -157,10 +157,14 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
       else:
         a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
       nxt = wrapped.step(s, a)
-      out = (nxt.done.sum(), nxt.metrics["overflow"].sum()) if count_overflow else nxt.done.sum()
+      out = {"dones": nxt.done.sum()}
+      if count_overflow:   # the batch's contacts (one shared buffer) and each world's rows
+        impl = nxt.pipeline_state._impl  # pylint: disable=protected-access
+        out.update(overflow=nxt.metrics["overflow"].sum(), contacts=impl.nacon.max(),
+                   efc_rows=impl.nefc.max())
       return acting.swap_in_resets(nxt, reset_state, nxt.done), out
     s, out = jax.lax.scan(body, state, jax.random.split(key, steps))
-    return s, jax.tree.map(jnp.sum, out)
+    return s, {k: (v.max() if k in ("contacts", "efc_rows") else v.sum()) for k, v in out.items()}
 
   row = {"kind": "env", "impl": "ours", "algo": None, "num_envs": num_envs, "steps": steps,
          "actions": actions, "physics": physics, "env_impl": impl}
@@ -188,7 +192,14 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   times = _timed_calls(call, repeats)
   row.update(xla_compile_s=xla_compile_s, xla_bytes=xla_bytes(compiled))
   if count_overflow:  # env steps of the last call in episodes whose Warp buffers overflowed
-    row["overflow_frac"] = float(box["out"][1]) / (num_envs * steps)
+    out = box["out"]
+    row["overflow_frac"] = float(out["overflow"]) / (num_envs * steps)
+    # The buffers as used in the last call against their sizes: contacts are one buffer of
+    # naconmax x num_envs shared by the batch, constraint rows njmax per world.
+    c = env.config
+    row.update(peak_contacts=int(out["contacts"]), contact_capacity=int(c.naconmax) * num_envs,
+               peak_contacts_per_env=float(out["contacts"]) / num_envs, naconmax=int(c.naconmax),
+               peak_efc_rows=int(out["efc_rows"]), njmax=int(c.njmax))
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 

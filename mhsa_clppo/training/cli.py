@@ -17,7 +17,9 @@ orbax checkpoints (checkpoints/<update>/) of the whole learner state.
 
 Exit codes: 0 done; 130 stopped by Ctrl-C / SIGTERM (checkpoint saved); 2 bad input, e.g. an
 --out that cannot be written (one line, nothing written); 74 a write failed during the run, e.g.
-a full disk (one line; no file is left half-written, the latest complete checkpoint is kept).
+a full disk (one line; no file is left half-written, the latest complete checkpoint is kept); 3
+MuJoCo Warp's contact/constraint buffers overflowed (one line naming the setting to raise; the
+checkpoints before it are kept).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import threading
 from mhsa_clppo import config as config_lib
 
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo", "ddpg")
+EX_OVERFLOW = 3   # exit code: MuJoCo Warp dropped contacts (run.BufferOverflow)
 
 # Defaults by device: a CPU laptop run that learns visibly in minutes, or thousands of envs.
 CPU_DEFAULTS = dict(num_envs=64, total_steps=200_000, unroll_length=32, num_minibatches=64,
@@ -271,6 +274,9 @@ def main(argv=None) -> int:
   except (utils.WriteError, OSError) as e:
     print(f"error: {e}", file=sys.stderr)
     return utils.EX_IOERR
+  except run.BufferOverflow as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EX_OVERFLOW
   code = 130 if result["interrupted"] else 0   # 128 + SIGINT, as shells report Ctrl-C
   if not distributed.is_lead():   # process 0 reports for all: they hold the same result
     return code

@@ -74,8 +74,9 @@ def startup_line(first_update_s: float, updates: int) -> str:
   t = CompileClock.totals()
   other = max(first_update_s - t["trace_s"] - t["compile_s"], 0.0)
   return (f"start-up: first update after {first_update_s:.1f} s = {t['trace_s']:.1f} s tracing "
-          f"+ {t['compile_s']:.1f} s XLA compiling ({t['programs']} programs) + {other:.1f} s the rest (env and model build, MuJoCo Warp "
-          f"kernels on their first launch, the first {updates} update(s) run)")
+          f"+ {t['compile_s']:.1f} s XLA compiling ({t['programs']} programs) + {other:.1f} s the "
+          f"rest (env and model build, MuJoCo Warp kernels on their first launch, the first "
+          f"{updates} update(s) run)")
 
 
 def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],
@@ -103,6 +104,11 @@ RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_de
 
 class ConfigMismatch(Exception):
   pass
+
+
+class BufferOverflow(Exception):
+  """MuJoCo Warp dropped contacts or constraint rows: the physics of that update is wrong, so
+  training stops (one line; the checkpoints before it are kept)."""
 
 
 # A warm start (`init_from`) takes what another run learned: its networks, optimiser moments,
@@ -441,9 +447,15 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
             for j in range(per_call)))
       log(format_line(rows[0][-1], total_updates, agent.final_target))
       if rows[0][-1].get("overflow_steps", 0) > 0:
-        log(f"warning: MuJoCo Warp ran out of contact/constraint buffers in "
-            f"{rows[0][-1]['overflow_steps']:.0f} env steps (contacts were dropped): raise "
-            f"env.naconmax (now {cfg.env.naconmax}) or env.njmax (now {cfg.env.njmax})")
+        for mgr in mgrs:
+          mgr.close()
+        kept = (f"the latest checkpoint, update {last_ckpt}, is from before it; go on from it in a "
+                f"new --out with --init-from {dirs[0]}" if last_ckpt > 0 else "no checkpoint was saved")
+        raise BufferOverflow(
+            f"MuJoCo Warp ran out of contact/constraint buffers in "
+            f"{rows[0][-1]['overflow_steps']:.0f} env steps by update {u} (contacts were dropped): "
+            f"training stopped; {kept}; raise env.naconmax (now {cfg.env.naconmax}) or env.njmax "
+            f"(now {cfg.env.njmax}), e.g. --env-set naconmax={2 * int(cfg.env.naconmax)}")
       # All processes stop after the same update (a signal reaches each at its own time).
       interrupted = distributed.any_process(should_stop()) and u < total_updates
       if interrupted or u - last_ckpt >= cfg.checkpoint_every or u >= total_updates:
