@@ -29,7 +29,9 @@ control step (the servo's speed cap).
 Domain randomisation (config.randomize, drawn per episode at reset and kept in info["dr"]):
 contact friction, cube mass and edge, position-servo gain, joint damping and the latency; and
 Gaussian observation noise (config.obs_noise, drawn every step). Success and termination always
-use the true state.
+use the true state. info["privileged"] [20] holds what the simulator knows beyond the observation
+(PRIVILEGED_NAMES: those parameters, the true cube pose and velocity, the hold counter), for an
+asymmetric critic (ppo's asymmetric_critic); nothing in the env or the policy reads it.
 
 An episode ends on success, on a drop, on a blown-up simulation (metrics["unstable"]), or at the
 time limit `episode_length` control steps, which Brax's EpisodeWrapper applies and marks as
@@ -89,9 +91,11 @@ FACE_E_LOCAL = (1.0, 0.0, 0.0)
 FINGER_GROOVES = (-0.0165, 0.003, 0.0225)
 # Where a start on the fingers may lie however wide its ranges are set (init.cube_xy_clip, palm
 # frame, m): in front of the palm block (its edge at x 0.020, plus the cube's half-diagonal, so a
-# start never sinks into the palm), behind the extended fingertips (0.106, less a cube) and
-# between the outer fingers' pads (index centre -0.026, little 0.032).
-ON_FINGERS = (0.035, 0.09, -0.035, 0.037)
+# start never sinks into the palm), on the proximal links (to 0.055: beyond, the distal links,
+# coupled 1.08-1.15 x and farther from the knuckles, rise up to 2.6 mm into a start cube under
+# finger_noise, where the benchmark's own starts reach 1.4 mm) and between the outer fingers'
+# pads (index centre -0.026, little 0.032).
+ON_FINGERS = (0.035, 0.055, -0.035, 0.037)
 WIDE_START = {"cube_pos": (0.043, 0.0, 0.0033), "cube_xy_noise": (0.007, 0.003),
               "cube_y_slots": FINGER_GROOVES, "cube_yaw": float(np.pi),
               "cube_yaw_noise": float(np.pi) - 0.8, "cube_yaw_gap": 0.0, "finger_noise": 0.05,
@@ -130,6 +134,10 @@ NOMINAL_EDGE = 0.02        # m, the XML's cube
 # Observation noise groups and their slices of the observation (delta_align follows the quat).
 NOISE_SLICES = {"joint_pos": slice(2, 8), "joint_vel": slice(8, 14), "torque": slice(14, 20),
                 "cube_pos": slice(20, 23), "cube_quat": slice(23, 27)}
+# What the simulator knows beyond the observation (info["privileged"], `privileged`): the
+# episode's physics parameters, the true cube pose and velocity, the held-success counter.
+PRIVILEGED_NAMES = (DR_NAMES + ("cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz")
+                    + ("cube_vx", "cube_vy", "cube_vz", "cube_wx", "cube_wy", "cube_wz", "hold"))
 
 
 def real_dtype(xp=jnp):
@@ -532,6 +540,10 @@ class HandCubeFlip(Env):
     return self._n_substeps
 
   @property
+  def privileged_size(self) -> int:
+    return len(PRIVILEGED_NAMES)
+
+  @property
   def queue_length(self) -> int:
     """Commands held in the latency queue (the newest one included): the longest latency + 1."""
     c = self._config
@@ -586,6 +598,17 @@ class HandCubeFlip(Env):
         "actuator_biasprm": n["actuator_biasprm"] * one(self._position_servo, dr["actuator_gain"])[:, None],
         "dof_damping": n["dof_damping"] * dr["damping"],
     }
+
+  def physics_model(self, dr: Dict[str, Any]) -> mjx.Model:
+    """The MJX model an episode with physics parameters `dr` steps: the env's own, or with
+    randomisation on, its fields from `model_fields`."""
+    model = self.mjx_model
+    if not self._config.randomize.enabled:   # static: the nominal env keeps the constant model
+      return model
+    fields = self.model_fields(dr)
+    # MJX's Warp model keeps geom_aabb as [ngeom, 2, 3] (centre, half-sizes), MuJoCo [ngeom, 6].
+    fields["geom_aabb"] = fields["geom_aabb"].reshape(model.geom_aabb.shape)
+    return model.replace(**fields)
 
   def start_state(self, u, xp=jnp, cube_edge=NOMINAL_EDGE) -> Tuple[Any, Any]:
     """(qpos [nq], ctrl [12]) of a start from NUM_START_UNIFORMS uniforms u in [0, 1).
@@ -756,6 +779,18 @@ class HandCubeFlip(Env):
     align = delta_align_quat(obs[23:27])
     return xp.concatenate([align[None], obs[1:]])
 
+  def privileged(self, qpos, qvel, dr, hold, xp=jnp):
+    """[len(PRIVILEGED_NAMES)] the state an asymmetric critic may read and the policy may not:
+    the physics parameters dr (DR_NAMES), the cube's palm-frame centre and sign-fixed quaternion
+    (true, without noise), its linear (palm frame) and angular (cube frame) velocity, and the
+    held-success counter hold[0] against the current target."""
+    f = real_dtype(xp)
+    d = self.cube_dadr
+    return xp.concatenate([xp.stack([xp.asarray(dr[k]).astype(f) for k in DR_NAMES]),
+                           self.cube_pos_palm(qpos), self.observed_quat(self.cube_quat(qpos), xp),
+                           qvel[d:d + 3] @ self.palm_rot, qvel[d + 3:d + 6],
+                           hold[:1]]).astype(f)
+
   @property
   def has_obs_noise(self) -> bool:
     return any(self._config.obs_noise[k] > 0 for k in NOISE_SLICES)
@@ -780,6 +815,7 @@ class HandCubeFlip(Env):
     info = {"rng": rng, contract.TARGET: jnp.asarray(self.final_target, real_dtype()),
             "ctrl_queue": jnp.broadcast_to(ctrl, (self.queue_length, ACTION_SIZE)), "dr": dr,
             "hold": jnp.zeros(2, jnp.int32)}
+    info["privileged"] = self.privileged(qpos, data.qvel, dr, info["hold"])
     metrics = {f"reward/{k}": z for k in self._config.reward_config.scales}
     metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS, "aligned")
                     + self.failure_modes},
@@ -794,12 +830,7 @@ class HandCubeFlip(Env):
     dr = state.info["dr"]
     queue, ctrl = self.actuate(state.info["ctrl_queue"], data0.ctrl, action, dr["latency"])
     data0 = data0.replace(ctrl=ctrl)
-    model = self.mjx_model
-    if self._config.randomize.enabled:   # static: the nominal env keeps the constant model
-      fields = self.model_fields(dr)
-      # MJX's Warp model keeps geom_aabb as [ngeom, 2, 3] (centre, half-sizes), MuJoCo [ngeom, 6].
-      fields["geom_aabb"] = fields["geom_aabb"].reshape(model.geom_aabb.shape)
-      model = model.replace(**fields)
+    model = self.physics_model(dr)
     data = jax.lax.fori_loop(0, self._n_substeps, lambda _, d: mjx.step(model, d), data0)
 
     # A blown-up env keeps its previous (finite) state and ends its episode; the batch is safe.
@@ -828,6 +859,7 @@ class HandCubeFlip(Env):
     flags = {k: v.astype(real_dtype()) for k, v in flags.items()}
     metrics = dict(state.metrics, delta_align=out["align"], overflow=self._overflow(data), **flags)
     metrics.update({f"reward/{k}": v for k, v in scaled.items()})
-    info = dict(state.info, ctrl_queue=queue, rng=rng, hold=out["hold"])
+    info = dict(state.info, ctrl_queue=queue, rng=rng, hold=out["hold"],
+                privileged=self.privileged(data.qpos, data.qvel, dr, out["hold"]))
     return state.replace(pipeline_state=data, obs=obs, reward=reward, done=done,
                          metrics=metrics, info=info)

@@ -24,14 +24,27 @@ CELL_KEYS = ("success_rate", "success_ci95", "paper_success_rate", "stays_flippe
              "drop_rate", "timeout_rate", "avg_steps", "device")
 
 
+# Start rows: the position ranges' half-widths times K about their centres (each y slot's
+# too), headings unchanged; the env cuts them to init.cube_xy_clip.
+SPREAD_ROWS = {"start positions x2": 2, "start positions x4": 4}
+
+
+def starts_bounded_to_hand(env_cfg) -> bool:
+  """Whether init.cube_xy_clip keeps every start, however wide, on the hand: inside the region
+  the env counts as the hand (config.rest's x and y)."""
+  x_lo, x_hi, y_lo, y_hi = env_cfg.init.cube_xy_clip
+  r = env_cfg.rest
+  return r.x[0] <= x_lo and x_hi <= r.x[1] and r.y[0] <= y_lo and y_hi <= r.y[1]
+
+
 def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
   """{row name: env-config overrides (dotted keys)} for an env config of the hand-cube env.
 
   Rows: nominal; contact friction x0.5 / x0.7 / x1.5; cube mass x0.5 / x2; cube edge 1.8 / 2.2
-  cm; start positions spread x2 / x4 (positions only: the x and y ranges widened about their
-  centres, cut to the hand by init.cube_xy_clip; headings unchanged); headings over the full
-  circle (yaw gap 0, range +-pi); command latency +1 / +2 control steps; servo kp x0.7 / x1.3;
-  joint damping x2; observation noise at the DR variant's levels.
+  cm; start positions spread x2 / x4 (SPREAD_ROWS: positions only, cut to the hand by
+  init.cube_xy_clip; only where that bounds them, `starts_bounded_to_hand`); headings over the
+  full circle (yaw gap 0, range +-pi); command latency +1 / +2 control steps; servo kp x0.7 /
+  x1.3; joint damping x2; observation noise at the DR variant's levels.
   """
   lat = int(env_cfg.latency_steps)
   edge = hand_cube.NOMINAL_EDGE
@@ -41,6 +54,8 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
           "randomize.damping": pin(1.0), "randomize.latency": pin(lat),
           **{f"obs_noise.{k}": 0.0 for k in hand_cube.NOISE_SLICES}}
   dx, dy = env_cfg.init.cube_xy_noise
+  spread = ({name: {"init.cube_xy_noise": (k * dx, k * dy)} for name, k in SPREAD_ROWS.items()}
+            if starts_bounded_to_hand(env_cfg) else {})
   noise = hand_cube.dr_config().obs_noise
   rows = {
       "nominal": {},
@@ -51,8 +66,7 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
       "cube mass x2": {"randomize.cube_mass": pin(2.0)},
       "cube edge 1.8 cm": {"randomize.cube_edge": pin(0.018)},
       "cube edge 2.2 cm": {"randomize.cube_edge": pin(0.022)},
-      "start positions x2": {"init.cube_xy_noise": (2 * dx, 2 * dy)},
-      "start positions x4": {"init.cube_xy_noise": (4 * dx, 4 * dy)},
+      **spread,
       "headings full circle": {"init.cube_yaw_gap": 0.0, "init.cube_yaw_noise": float(np.pi)},
       "latency +1 step": {"randomize.latency": pin(lat + 1)},
       "latency +2 steps": {"randomize.latency": pin(lat + 2)},
@@ -62,6 +76,17 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
       "observation noise": {f"obs_noise.{k}": float(noise[k]) for k in hand_cube.NOISE_SLICES},
   }
   return {name: {**base, **over} for name, over in rows.items()}
+
+
+def check_rows(env_cfg, names: Sequence[str]) -> None:
+  """Raises ValueError (one line) for a name that is not a row of `one_factor(env_cfg)`."""
+  table = one_factor(env_cfg)
+  for name in names:
+    if name in SPREAD_ROWS and name not in table:
+      raise ValueError(f"row {name!r} needs init.cube_xy_clip to keep the starts on the hand "
+                       f"(inside rest.x and rest.y); this env's is {tuple(env_cfg.init.cube_xy_clip)}")
+    if name not in table:
+      raise ValueError(f"unknown row {name!r}; rows: {', '.join(table)}")
 
 
 def mismatch(old: Dict[str, Any], new: Dict[str, Any]) -> str:
@@ -98,10 +123,8 @@ def run_table(loaded, names: Sequence[str], backends: Sequence[str], episodes: i
   unknown row, or one of evaluate.ERRORS / EvaluationError."""
   from mhsa_clppo import evaluate as ev  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import loading  # pylint: disable=import-outside-toplevel
+  check_rows(loaded.env.config, names)
   table = one_factor(loaded.env.config)
-  unknown = [r for r in names if r not in table]
-  if unknown:
-    raise ValueError(f"unknown row {unknown[0]!r}; rows: {', '.join(table)}")
   result = {"checkpoint": str(loaded.step_dir), "algo": loaded.algo, "env": str(loaded.config.env_name),
             "env_set": list(env_set), "env_steps_trained": loaded.env_steps, "episodes": episodes,
             "seed": seed, "backends": list(backends), "success_rule": loaded.env.success_rule,
