@@ -12,16 +12,17 @@ import numpy as np
 import pytest
 
 from mhsa_clppo import envs
-from mhsa_clppo.training import (checkpoint, curriculum as cl, losses, networks, pallas_attention,
-                                 ppo, run)
-from tests.toy_env import ToyReach, default_config as toy_config
+from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, losses, networks,
+                                 pallas_attention, ppo, run)
+from tests.toy_env import ToyReach, ToyReachPrivileged, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
+envs.register("ToyReachPrivileged", ToyReachPrivileged, toy_config)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def toy_cfg(**kw):
-  c = ppo.default_config("mhsa-cl-ppo", "ToyReach")
+def toy_cfg(algo="mhsa-cl-ppo", **kw):
+  c = ppo.default_config(algo, "ToyReach")
   c.num_envs = 32
   c.unroll_length = 8
   c.num_minibatches = 4
@@ -724,3 +725,87 @@ def test_resume_with_a_damaged_latest_checkpoint_names_and_takes_the_intact_one(
   assert (ckpts / "3.damaged").is_dir()
   assert any("set aside as 3.damaged" in line for line in logs), logs
   assert checkpoint.latest(tmp_path)[0] == 5
+
+
+# --- the asymmetric critic -----------------------------------------------------------------------
+def test_asymmetric_critic_reads_privileged_state_and_the_actor_never_does():
+  """Two envs alike but for an offset on info["privileged"]: the same policy acts identically
+  in both over a whole rollout while the critic's values differ; an SGD pass on data that differs
+  only in the critic's input leaves the actor's parameters exactly the same. Off (the default),
+  the critic is the paper's, on the observation, and the learner holds no privileged arrays."""
+  cfg = toy_cfg("ppo", asymmetric_critic=True)
+  plain, shifted = (ppo.make_agent(cfg, env=ToyReachPrivileged(offset=o)) for o in (0.0, 3.0))
+  assert plain.privileged_size == 3 and ppo.make_agent(toy_cfg()).privileged_size == 0
+  assert ppo.default_config().asymmetric_critic is False
+  state = ppo.init_state(plain, jax.random.PRNGKey(0))
+  assert state.critic_params["params"]["Dense_0"]["kernel"].shape[0] == 4 + 3
+  state, _ = ppo.train_chunk(plain, state, 3)   # normalisers with statistics, a trained critic
+  assert float(state.privileged_normalizer.count) == 3 * 32 * 8
+
+  def roll(agent):
+    s0 = agent.env.reset(jax.random.split(jax.random.PRNGKey(5), cfg.num_envs))
+    out = acting.rollout(agent.env, ppo.make_policy(agent, state), s0, s0, state.curriculum,
+                         state.episode, jax.random.PRNGKey(6), cfg.unroll_length,
+                         agent.curriculum_kwargs, privileged=True)
+    traj = out[3]
+    critic_in = ppo.critic_input(networks.normalize(state.normalizer, traj.obs),
+                                 state.privileged_normalizer, traj.privileged)
+    return traj, plain.critic.apply(state.critic_params, critic_in)
+
+  (ta, va), (tb, vb) = roll(plain), roll(shifted)
+  np.testing.assert_allclose(tb.privileged - ta.privileged, 3.0, rtol=1e-5)
+  np.testing.assert_array_equal(ta.action, tb.action)
+  np.testing.assert_array_equal(ta.extras["log_prob"], tb.extras["log_prob"])
+  assert float(jnp.max(jnp.abs(va - vb))) > 1e-3
+
+  carry, data, key = _sgd_inputs(plain)
+  carry = (carry[0], state.critic_params, carry[2], plain.critic_tx.init(state.critic_params))
+  critic_obs = jax.random.normal(jax.random.PRNGKey(8), (256, 4 + 3))
+  out = [ppo.sgd(plain, carry, dict(data, critic_obs=critic_obs + d), key)[0] for d in (0.0, 1.0)]
+  for x, y in zip(jax.tree.leaves(out[0][0]), jax.tree.leaves(out[1][0])):   # actor params
+    np.testing.assert_array_equal(x, y)
+  assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(out[0][1]), jax.tree.leaves(out[1][1])))
+  with pytest.raises(ValueError, match="asymmetric_critic needs an env that reports privileged state"):
+    ppo.make_agent(toy_cfg(asymmetric_critic=True))
+
+
+def test_asymmetric_critic_is_saved_and_a_warm_start_from_the_paper_critic_starts_it_fresh(tmp_path):
+  """Its normaliser is in the checkpoint (restored as saved); a warm start from a run without
+  it keeps the actor and the observation normaliser and starts the critic afresh."""
+  cfg = lambda **kw: toy_cfg("ppo", env_name="ToyReachPrivileged", env=toy_config(), **kw)
+  asym = run.train(cfg(asymmetric_critic=True), tmp_path / "asym", log=lambda _: None,
+                   plot=False)["final_state"]
+  got = checkpoint.restore_learner(tmp_path / "asym" / "checkpoints" / "10", asym)
+  for x, y in zip(jax.tree.leaves(got["privileged_normalizer"]), jax.tree.leaves(asym.privileged_normalizer)):
+    np.testing.assert_array_equal(x, y)
+  assert float(asym.privileged_normalizer.count) == 10 * 32 * 8
+  src = run.train(cfg(), tmp_path / "paper", log=lambda _: None, plot=False)["final_state"]
+  agent = ppo.make_agent(cfg(asymmetric_critic=True, seed=3))
+  fresh = ppo.init_state(agent, jax.random.PRNGKey(3))
+  got, record = run.warm_start(fresh, ppo, agent, tmp_path / "paper", num_seeds=1)
+  assert record["fresh_critic"] is True
+  for f, like in (("actor_params", src), ("normalizer", src), ("critic_params", fresh),
+                  ("privileged_normalizer", fresh)):
+    for x, y in zip(jax.tree.leaves(getattr(got, f)), jax.tree.leaves(getattr(like, f))):
+      np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.slow
+def test_asymmetric_critic_trains_on_the_randomised_hand_without_nan():
+  """Two updates of MHSA-CL-PPO on the DR hand with the asymmetric critic: finite losses and
+  learner, the critic reading 27 + 20 inputs, the privileged normaliser's friction spread over
+  the DR range."""
+  cfg = ppo.default_config("mhsa-cl-ppo", "UnderactuatedHandCubeFlipDR")
+  cfg.num_envs, cfg.unroll_length, cfg.num_minibatches, cfg.num_epochs = 8, 8, 2, 1
+  cfg.hidden, cfg.head_dim, cfg.asymmetric_critic = 32, 4, True
+  agent = ppo.make_agent(cfg)
+  state = ppo.init_state(agent, jax.random.PRNGKey(0))
+  state, m = ppo.train_chunk(agent, state, 2)
+  m = jax.device_get(m)
+  assert all(np.isfinite(np.asarray(v)).all() for v in m.values()), m
+  for f in ("actor_params", "critic_params", "normalizer", "privileged_normalizer"):
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(getattr(state, f))), f
+  assert state.critic_params["params"]["Dense_0"]["kernel"].shape[0] == 27 + 20
+  pn = state.privileged_normalizer
+  friction = float(pn.mean[0])
+  assert 0.5 < friction < 1.5 and float(pn.m2[0]) > 0 and float(pn.count) == 2 * 8 * 8

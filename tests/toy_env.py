@@ -49,3 +49,22 @@ class ToyReach(Env):
     metrics = dict(state.metrics, **{contract.SUCCESS: success, contract.FINAL_SUCCESS: success,
                                      "reward/dist": -err, "reward/success": success})
     return state.replace(reward=reward, done=success, metrics=metrics)
+
+
+class ToyReachPrivileged(ToyReach):
+  """ToyReach that also reports privileged state, info["privileged"] [3]: the target and the
+  last step's squared error, plus `offset` (a change the policy must not notice)."""
+  privileged_size = 3
+
+  def __init__(self, config=None, offset=0.0):
+    super().__init__(config)
+    self.offset = offset
+
+  def reset(self, rng):
+    s = super().reset(rng)
+    return s.replace(info={**s.info, "privileged": jnp.append(s.pipeline_state, 0.0) + self.offset})
+
+  def step(self, state, action):
+    s = super().step(state, action)
+    err = -s.metrics["reward/dist"]
+    return s.replace(info={**s.info, "privileged": jnp.append(s.pipeline_state, err) + self.offset})

@@ -52,6 +52,9 @@ class Transition:
   done: jax.Array         # termination or time limit: ends the GAE recursion
   termination: jax.Array  # success, drop or blow-up: no bootstrap
   next_obs: jax.Array     # the obs step t really reached (pre-reset), for bootstrapping
+  # With rollout(privileged=True): the env's info["privileged"] [T, B, P] at obs and at next_obs.
+  privileged: Any = None
+  next_privileged: Any = None
 
 
 @struct.dataclass
@@ -169,12 +172,13 @@ def episode_end_stats(env: Env, nxt: State, done: jax.Array, ep: EpisodeAcc) -> 
 
 def rollout(env: Env, policy: Policy,
             env_state: State, reset_state: State, curric: cl.CurriculumState, ep: EpisodeAcc,
-            key: jax.Array, unroll_length: int, curriculum_kwargs: Dict,
+            key: jax.Array, unroll_length: int, curriculum_kwargs: Dict, privileged: bool = False,
             ) -> Tuple[State, cl.CurriculumState, EpisodeAcc, Transition, Dict[str, jax.Array]]:
   """Runs `unroll_length` steps of `policy(obs [B, 27], key) -> (action [B, 12], extras)`.
 
   Returns the env state to continue from, the curriculum and episode accumulators after the
-  rollout, the Transition batch [T, B, ...] and metric sums over the rollout.
+  rollout, the Transition batch [T, B, ...] and metric sums over the rollout. privileged: the
+  Transition also keeps info["privileged"] (an asymmetric critic's input; the policy never sees it).
   """
   def step(carry, key_t):
     env_state, curric, ep = carry
@@ -191,8 +195,10 @@ def rollout(env: Env, policy: Policy,
     if "overflow" in nxt.metrics:   # MuJoCo Warp ran out of contact / constraint buffers
       stats["overflow"] = nxt.metrics["overflow"].sum()
     curric = cl.update(curric, stats["episodes"], stats["success"], **curriculum_kwargs)
+    priv = (env_state.info["privileged"], nxt.info["privileged"]) if privileged else (None, None)
     tr = Transition(obs=env_state.obs, action=action, extras=extras, reward=nxt.reward, done=done,
-                    termination=done * (1.0 - trunc), next_obs=nxt.obs)
+                    termination=done * (1.0 - trunc), next_obs=nxt.obs, privileged=priv[0],
+                    next_privileged=priv[1])
     ep = EpisodeAcc(ep.ret * (1.0 - done), ep.length * (1.0 - done))
     return (swap_in_resets(nxt, reset_state, done), curric, ep), (tr, stats)
 

@@ -77,6 +77,11 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # update at 4,096 envs; benchmarks/results/gpu_h100_warp_{xla_s40,pallas}.json).
   c.mhsa_pallas = True
   c.init_std = 0.6
+  # True: the critic reads the env's privileged state too (info["privileged"]: physics
+  # parameters, the true cube pose and velocity, the hold counter; normalised on its own), the
+  # actor still the observation alone: an asymmetric actor-critic (OpenAI's Dactyl, DeXtreme).
+  # False: the paper's critic, on the observation.
+  c.asymmetric_critic = False
   c.curriculum = ml_collections.ConfigDict()
   c.curriculum.advance_threshold = 0.8  # not given by the paper: our choice
   # Both at least num_envs in training (curriculum.batch_kwargs: a fair rate over the batch).
@@ -139,6 +144,8 @@ class LearnerState:
   episode: acting.EpisodeAcc   # running return/length per env, [B]
   rng: jax.Array               # [2] uint32
   update: jax.Array            # [] int32, updates done
+  # Running statistics of info["privileged"] [P] under asymmetric_critic, else None (no arrays).
+  privileged_normalizer: Any = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +177,11 @@ class Agent:
   def final_target(self) -> float:
     return float(self.env.final_target)
 
+  @property
+  def privileged_size(self) -> int:
+    """P, the privileged inputs the critic reads besides the observation (0: the paper's critic)."""
+    return int(self.env.privileged_size) if self.cfg.get("asymmetric_critic", False) else 0
+
 
 def uses_pallas(cfg: ml_collections.ConfigDict, mesh: Any = None) -> bool:
   """Whether the actor's MHSA core runs as Pallas kernels: asked for (`mhsa_pallas`) and on one
@@ -189,6 +201,9 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
                          mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)),
                          mhsa_pallas=uses_pallas(cfg, mesh))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+  if cfg.get("asymmetric_critic", False) and not hasattr(base, "privileged_size"):
+    raise ValueError(f"asymmetric_critic needs an env that reports privileged state "
+                     f"(info['privileged']); {type(base).__name__} does not")
   if mesh is not None and cfg.num_envs % mesh.size:
     raise ValueError(f"num_envs ({cfg.num_envs}) must be divisible by the {mesh.size} devices")
   return Agent(ml_collections.FrozenConfigDict(cfg), acting.wrap_env(base, episode_length, cfg.num_envs),
@@ -200,9 +215,9 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
   cfg = agent.cfg
   k_a, k_c, k_env, key = jax.random.split(key, 4)
   obs_size = agent.env.observation_size
-  dummy = jnp.zeros((1, obs_size))
-  actor_params = agent.actor.init(k_a, dummy)
-  critic_params = agent.critic.init(k_c, dummy)
+  priv_size = agent.privileged_size
+  actor_params = agent.actor.init(k_a, jnp.zeros((1, obs_size)))
+  critic_params = agent.critic.init(k_c, jnp.zeros((1, obs_size + priv_size)))
   env_state = acting.placeholder_env_batch(agent.env, k_env, cfg.num_envs, agent.mesh)
   return acting.place(LearnerState(
       actor_params=actor_params, critic_params=critic_params,
@@ -210,7 +225,9 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
       normalizer=networks.normalizer_init(obs_size),
       curriculum=cl.init(bool(cfg.use_cl), agent.final_target),
       env_state=env_state, episode=acting.episode_acc_init(cfg.num_envs), rng=key,
-      update=jnp.zeros((), jnp.int32)), agent.mesh, cfg.num_envs)
+      update=jnp.zeros((), jnp.int32),
+      privileged_normalizer=networks.normalizer_init(priv_size) if priv_size else None),
+      agent.mesh, cfg.num_envs)
 
 
 def make_policy(agent: Agent, params, deterministic: bool = False) -> acting.Policy:
@@ -227,6 +244,14 @@ def make_policy(agent: Agent, params, deterministic: bool = False) -> acting.Pol
     action = mean + std * jax.random.normal(key, mean.shape)
     return action, {"log_prob": networks.gaussian_log_prob(action, mean, std)}
   return policy
+
+
+def critic_input(obs_n: jax.Array, privileged_normalizer, privileged) -> jax.Array:
+  """What the critic reads: the normalised observation obs_n [..., 27], and under
+  asymmetric_critic (a privileged_normalizer) the normalised privileged state [..., P] after it."""
+  if privileged_normalizer is None:
+    return obs_n
+  return jnp.concatenate([obs_n, networks.normalize(privileged_normalizer, privileged)], axis=-1)
 
 
 def _minibatch_step(agent: Agent, carry, mb):
@@ -248,7 +273,7 @@ def _minibatch_step(agent: Agent, carry, mb):
                                             approx_kl=kl, std=std.mean())
 
   def critic_loss(p):
-    return losses.smooth_l1(agent.critic.apply(p, obs), mb["ret"])
+    return losses.smooth_l1(agent.critic.apply(p, mb.get("critic_obs", obs)), mb["ret"])
 
   (_, a_m), a_g = jax.value_and_grad(actor_loss, has_aux=True)(actor_params)
   v_loss, c_g = jax.value_and_grad(critic_loss)(critic_params)
@@ -303,20 +328,27 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   policy = make_policy(agent, state)
   first = jnp.broadcast_to(state.update == 0, (cfg.num_envs,))
   env_state = acting.swap_in_resets(state.env_state, reset_state, first)
+  priv_norm = state.privileged_normalizer
   env_state, curric, ep, traj, stats = acting.rollout(
       agent.env, policy, env_state, reset_state, state.curriculum, state.episode, k_roll,
-      cfg.unroll_length, agent.curriculum_kwargs)
+      cfg.unroll_length, agent.curriculum_kwargs, privileged=priv_norm is not None)
 
   normalizer = networks.normalizer_update(state.normalizer, traj.obs)
   obs = networks.normalize(normalizer, traj.obs)         # once for all K epochs
+  if priv_norm is not None:
+    priv_norm = networks.normalizer_update(priv_norm, traj.privileged)
+  critic_obs = critic_input(obs, priv_norm, traj.privileged)
   value = lambda o: agent.critic.apply(state.critic_params, o)
-  adv, ret = losses.compute_gae(traj.reward, value(obs),
-                                value(networks.normalize(normalizer, traj.next_obs)),
+  adv, ret = losses.compute_gae(traj.reward, value(critic_obs),
+                                value(critic_input(networks.normalize(normalizer, traj.next_obs),
+                                                   priv_norm, traj.next_privileged)),
                                 traj.termination, traj.done, cfg.gamma, cfg.gae_lambda)
 
   n = agent.steps_per_update
   data = {"obs": obs, "action": traj.action, "logp": traj.extras["log_prob"], "adv": adv,
           "ret": ret}
+  if priv_norm is not None:
+    data["critic_obs"] = critic_obs
   data = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), data)
 
   carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)
@@ -324,7 +356,7 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   actor_params, critic_params, actor_opt, critic_opt = carry
 
   new_state = LearnerState(actor_params, critic_params, actor_opt, critic_opt, normalizer, curric,
-                           env_state, ep, key, state.update + 1)
+                           env_state, ep, key, state.update + 1, priv_norm)
   stats["steps"] = jnp.asarray(n, jnp.float32)
   epochs = jnp.sum(sgd_metrics.pop("epochs"))
   metrics = {**{f"sum/{k}": v for k, v in stats.items()}, **jax.tree.map(jnp.nanmean, sgd_metrics),

@@ -116,6 +116,9 @@ class BufferOverflow(Exception):
 # was: the update counter, the RNG (this run's seed), the env batch, and DDPG's replay (another
 # env's transitions).
 WARM_START_FRESH = ("rng", "update", "replay") + checkpoint.ENV_BATCH_FIELDS
+# A source whose critic reads another input (asymmetric_critic on in one run, off in the other):
+# the critic starts afresh too, the actor and its normaliser carry over.
+CRITIC_FIELDS = ("critic_params", "critic_opt", "privileged_normalizer")
 
 
 def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
@@ -132,9 +135,11 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
                          f"trains {algo} (pass --algo {saved.get('algo')})")
   one = jax.tree.map(lambda x: x[0], state) if num_seeds > 1 else state
   dev = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  other_critic = bool(saved.get("asymmetric_critic", False)) != bool(agent.cfg.get("asymmetric_critic", False))
+  fresh = WARM_START_FRESH + (CRITIC_FIELDS if other_critic else ())
   template = {f: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
                               getattr(one, f))
-              for f in one.__dataclass_fields__ if f not in WARM_START_FRESH}
+              for f in one.__dataclass_fields__ if f not in fresh}
   try:
     got = checkpoint.restore(step_dir, template, partial=True)
   except checkpoint.CheckpointError as e:
@@ -150,6 +155,8 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
     steps = int(step_dir.name) * int(saved["num_envs"]) * int(saved["unroll_length"])
   record = {"checkpoint": str(step_dir), "env_name": saved.get("env_name"),
             "env_steps_trained": steps}
+  if other_critic:
+    record["fresh_critic"] = True
   if saved.get("init_from"):   # a warm start of a warm start keeps the whole chain
     record["init_from"] = saved["init_from"]
   return state.replace(**got), record
