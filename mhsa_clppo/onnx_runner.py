@@ -8,7 +8,8 @@ distribution, actuation with latency, termination, success) are the env's own, c
 through its plain-MuJoCo twin (mhsa_clppo/envs/hand_cube_mujoco.py): no JAX computation. The env
 and its config come from the ONNX file's metadata (written by the export), so the episodes are
 those the policy was trained on. Prints the success rate with its 95% Wilson interval, the drop /
-time-out rates and the steps of successful episodes.
+time-out rates, the steps of successful episodes and the policy's single-observation latency
+(`latency`: onnxruntime on this CPU, one observation per call, median and p99 in microseconds).
 """
 
 from __future__ import annotations
@@ -53,12 +54,33 @@ def make_env(meta: Dict[str, str]):
   return envs.load(name, config_overrides=config_lib.flatten(saved))
 
 
-def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None) -> Dict[str, Any]:
-  """Success statistics of the ONNX policy at `path` on `episodes` plain-MuJoCo episodes."""
+def latency(sess, obs: np.ndarray, calls: int = 1000, warmup: int = 100) -> Dict[str, Any]:
+  """Wall time of `calls` single-observation calls of `sess` on obs [27] (after `warmup`
+  untimed ones): {"median_us", "p99_us", "calls", "threads"}, threads being onnxruntime's
+  intra-op setting (0: its default, one per core)."""
+  inp, out = sess.get_inputs()[0].name, sess.get_outputs()[0].name
+  feed = {inp: np.asarray(obs, np.float32)[None]}
+  for _ in range(warmup):
+    sess.run([out], feed)
+  t = np.empty(calls)
+  for i in range(calls):
+    t0 = time.perf_counter()
+    sess.run([out], feed)
+    t[i] = time.perf_counter() - t0
+  return {"median_us": float(np.median(t) * 1e6), "p99_us": float(np.percentile(t, 99) * 1e6),
+          "calls": calls, "threads": sess.get_session_options().intra_op_num_threads}
+
+
+def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None,
+        latency_calls: int = 1000) -> Dict[str, Any]:
+  """Success statistics of the ONNX policy at `path` on `episodes` plain-MuJoCo episodes, and
+  its single-observation latency over `latency_calls` calls on the first start (0: not timed)."""
   from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
   if episodes <= 0:
     raise RunnerError(f"--episodes must be positive, got {episodes}")
+  if latency_calls < 0:
+    raise RunnerError(f"--latency-calls must be >= 0, got {latency_calls}")
   t0 = time.time()
   sess, meta = load_session(path)
   env = make_env(meta)
@@ -68,6 +90,7 @@ def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None) -> Di
   started = [sim.reset(rng) for _ in range(episodes)]
   eps = [e for e, _ in started]
   obs = np.stack([o for _, o in started]).astype(np.float32)
+  timed = latency(sess, obs[0], latency_calls) if latency_calls else None
   active = np.ones(episodes, bool)
   outcome = np.array(["timeout"] * episodes, dtype=object)
   length = np.zeros(episodes, int)
@@ -97,7 +120,7 @@ def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None) -> Di
           "avg_steps": float(length[succ].mean()) if k else None,
           "min_steps": int(length[succ].min()) if k else None,
           "algo": meta.get("algo"), "backend": "mujoco (C) + onnxruntime",
-          "wall_s": time.time() - t0}
+          "latency": timed, "wall_s": time.time() - t0}
 
 
 def format_result(r: Dict[str, Any]) -> str:
@@ -110,6 +133,8 @@ def format_result(r: Dict[str, Any]) -> str:
       f"  timeout rate   {100 * r['timeout_rate']:6.2f} %",
       f"  unstable rate  {100 * r['unstable_rate']:6.2f} %",
       f"  steps to success  {steps}",
+      *([f"  policy latency  median {r['latency']['median_us']:.0f} us   p99 {r['latency']['p99_us']:.0f} us "
+         f"(one observation per call, {r['latency']['calls']:,} calls, this CPU)"] if r.get("latency") else []),
       f"  wall {r['wall_s']:.1f} s"])
 
 
@@ -119,10 +144,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   p.add_argument("--onnx", required=True, help="policy file from python -m mhsa_clppo.export")
   p.add_argument("--episodes", type=int, default=200, help="episodes to run (default 200)")
   p.add_argument("--seed", type=int, default=0, help="seed of the start states (numpy)")
+  p.add_argument("--latency-calls", type=int, default=1000,
+                 help="single-observation calls timed after 100 untimed ones (default 1000; 0: none)")
   p.add_argument("--json", action="store_true", help="also print the result as one JSON line")
   args = p.parse_args(argv)
   try:
-    res = run(args.onnx, args.episodes, args.seed, log=lambda s: print(s, file=sys.stderr, flush=True))
+    res = run(args.onnx, args.episodes, args.seed, log=lambda s: print(s, file=sys.stderr, flush=True),
+              latency_calls=args.latency_calls)
   except (RunnerError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -150,8 +150,14 @@ def test_cli_module_entry_point(tmp_path):
 @pytest.mark.slow
 def test_onnx_runner_flips_on_plain_mujoco(exported, capsys):
   from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
-  res = onnx_runner.run(str(exported), episodes=6, seed=1)
+  res = onnx_runner.run(str(exported), episodes=6, seed=1, latency_calls=200)
   assert res["env"] == "UnderactuatedHandCubeFlipLegacy" and res["episodes"] == 6
   assert res["success_rate"] >= 0.8, res          # this policy flips ~99.5% there
+  lat = res["latency"]
+  assert lat["calls"] == 200 and 0 < lat["median_us"] <= lat["p99_us"] < 1e6, lat
+  assert "policy latency  median" in onnx_runner.format_result(res)
   assert onnx_runner.main(["--onnx", str(exported), "--episodes", "0"]) == 2
   assert "must be positive" in capsys.readouterr().err
+  assert onnx_runner.main(["--onnx", str(exported), "--latency-calls", "-1"]) == 2
+  assert "--latency-calls must be >= 0" in capsys.readouterr().err
+  assert onnx_runner.run(str(exported), episodes=1, latency_calls=0)["latency"] is None
