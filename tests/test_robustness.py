@@ -54,6 +54,9 @@ def test_the_rows_are_the_full_list():
     assert not any(key.startswith("init.cube_yaw") for key in ROWS[name])
   assert ROWS["headings full circle"]["init.cube_yaw_gap"] == 0.0
   assert ROWS["headings full circle"]["init.cube_yaw_noise"] == pytest.approx(np.pi)
+  # A run saved with 0.2's wider clip (x to 0.09) meets today's finger bound in these rows.
+  old = config_lib.apply_overrides(CFG, {"init.cube_xy_clip": (0.035, 0.09, -0.035, 0.037)})
+  assert rob.one_factor(old)["start positions x4"]["init.cube_xy_clip"] == hand_cube.ON_FINGERS
 
 
 @pytest.mark.parametrize("name", [ENV, "UnderactuatedHandCubeFlipDR"])

@@ -25,7 +25,7 @@ CELL_KEYS = ("success_rate", "success_ci95", "paper_success_rate", "stays_flippe
 
 
 # Start rows: the position ranges' half-widths times K about their centres (each y slot's
-# too), headings unchanged; the env cuts them to init.cube_xy_clip.
+# too), headings unchanged, cut to init.cube_xy_clip within hand_cube.ON_FINGERS (`spread`).
 SPREAD_ROWS = {"start positions x2": 2, "start positions x4": 4}
 
 
@@ -37,12 +37,21 @@ def starts_bounded_to_hand(env_cfg) -> bool:
   return r.x[0] <= x_lo and x_hi <= r.x[1] and r.y[0] <= y_lo and y_hi <= r.y[1]
 
 
+def spread(env_cfg, k: float) -> Dict[str, Any]:
+  """The overrides of a start row: position ranges k times as wide, cut to the env's clip and
+  the fingers (a run saved with a wider clip, as 0.2's x <= 0.09, meets today's finger bound)."""
+  dx, dy = env_cfg.init.cube_xy_noise
+  clip, fingers = tuple(env_cfg.init.cube_xy_clip), hand_cube.ON_FINGERS
+  cut = tuple(max(c, f) if i % 2 == 0 else min(c, f) for i, (c, f) in enumerate(zip(clip, fingers)))
+  return {"init.cube_xy_noise": (k * dx, k * dy), "init.cube_xy_clip": cut}
+
+
 def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
   """{row name: env-config overrides (dotted keys)} for an env config of the hand-cube env.
 
   Rows: nominal; contact friction x0.5 / x0.7 / x1.5; cube mass x0.5 / x2; cube edge 1.8 / 2.2
-  cm; start positions spread x2 / x4 (SPREAD_ROWS: positions only, cut to the hand by
-  init.cube_xy_clip; only where that bounds them, `starts_bounded_to_hand`); headings over the
+  cm; start positions spread x2 / x4 (SPREAD_ROWS, `spread`: positions only, cut to the fingers;
+  only where init.cube_xy_clip bounds the starts, `starts_bounded_to_hand`); headings over the
   full circle (yaw gap 0, range +-pi); command latency +1 / +2 control steps; servo kp x0.7 /
   x1.3; joint damping x2; observation noise at the DR variant's levels.
   """
@@ -53,8 +62,7 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
           "randomize.cube_edge": pin(edge), "randomize.actuator_gain": pin(1.0),
           "randomize.damping": pin(1.0), "randomize.latency": pin(lat),
           **{f"obs_noise.{k}": 0.0 for k in hand_cube.NOISE_SLICES}}
-  dx, dy = env_cfg.init.cube_xy_noise
-  spread = ({name: {"init.cube_xy_noise": (k * dx, k * dy)} for name, k in SPREAD_ROWS.items()}
+  starts = ({name: spread(env_cfg, k) for name, k in SPREAD_ROWS.items()}
             if starts_bounded_to_hand(env_cfg) else {})
   noise = hand_cube.dr_config().obs_noise
   rows = {
@@ -66,7 +74,7 @@ def one_factor(env_cfg) -> Dict[str, Dict[str, Any]]:
       "cube mass x2": {"randomize.cube_mass": pin(2.0)},
       "cube edge 1.8 cm": {"randomize.cube_edge": pin(0.018)},
       "cube edge 2.2 cm": {"randomize.cube_edge": pin(0.022)},
-      **spread,
+      **starts,
       "headings full circle": {"init.cube_yaw_gap": 0.0, "init.cube_yaw_noise": float(np.pi)},
       "latency +1 step": {"randomize.latency": pin(lat + 1)},
       "latency +2 steps": {"randomize.latency": pin(lat + 2)},
