@@ -5,9 +5,8 @@ One colour per result file (device), one line style per measurement: env only, o
 (MHSA-CL-PPO, PPO) and Brax's PPO training. Measurements that did not finish (OOM, skipped) are
 left out; an OOM is marked with an x at its num_envs on the env-only line's level.
 When the rows carry more than one physics backend ("physics": jax / warp, steps_per_second.py
---impl), the line style tells the backend (jax solid, warp dashed; hollow markers for warp), the
-marker the measurement, and the legend names both. Rows without "physics" (files from before
---impl) are JAX (MJX).
+--physics), the line style tells the backend (jax solid, warp dashed; hollow markers for warp),
+the marker the measurement, and the legend names both.
 
   python benchmarks/plot_scaling.py benchmarks/results/cpu_quick.json results_gpu.json -o docs/scaling.png
 """

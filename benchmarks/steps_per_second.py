@@ -22,12 +22,12 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
   startup  `python train.py` (default args, fresh --out) from launch to its first log line,
          cold (empty compile cache) and warm (the cache the cold run wrote)
 
-Physics (--impl jax warp auto, default auto): the env config's `impl`; every env and training
-row is measured once per backend, one after the other at each size, in the same run on the same
-card, and records "physics" (the resolved env.impl; "n/a" for an env without that setting).
-The env is built with envs.load(name, config_overrides={"impl": ...}) and batched for its
-num_envs (MuJoCo Warp allocates the contacts of all worlds at once: naconmax * num_envs); our
-trainer gets cfg.env.impl; Brax's PPO on Warp gets a wrap_env_fn whose auto-reset leaves alone
+Physics (--physics jax warp auto, default auto): the env config's `physics`; every env and
+training row is measured once per backend, one after the other at each size, in the same run on
+the same card, and records "physics" (the env's resolved backend; "n/a" for an env without that
+setting). The env is built with envs.load(name, config_overrides={"physics": ...}) and batched
+for its num_envs (MuJoCo Warp allocates the contacts of all worlds at once: naconmax *
+num_envs); our trainer gets cfg.env.physics; Brax's PPO on Warp gets a wrap_env_fn whose auto-reset leaves alone
 the leaves shared by all worlds (brax_batch_axis_wrap_fn). Warp env rows also record
 overflow_frac (env steps in episodes that overflowed Warp's contact/constraint buffers). The
 summary adds, with both backends, warp/jax ratios (env only, training) at each num_envs and
@@ -67,8 +67,8 @@ Examples:
   python benchmarks/steps_per_second.py --skip-brax --no-env --train-num-envs 4096 16384
   python benchmarks/steps_per_second.py --skip-brax --num-envs 4096 --train-num-envs 4096 \
       --sgd-autodiff --out benchmarks/results/gpu_mhsa_vjp.json    # MHSA VJP vs autodiff, GPU
-  python benchmarks/steps_per_second.py --impl jax warp --num-envs 4096 16384 32768 \
-      --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_impl.json  # Warp targets, GPU
+  python benchmarks/steps_per_second.py --physics jax warp --num-envs 4096 16384 32768 \
+      --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_physics.json  # Warp targets
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ import sys
 
 from mhsa_clppo.bench import measure, plan
 
-IMPLS = ("jax", "warp", "auto")   # the env config's physics backend (--impl)
+PHYSICS = ("jax", "warp", "auto")   # the env config's physics backend (--physics)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -101,10 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--repeats", type=int, help="timed calls after the warm-up (default 3; 2 --quick)")
   p.add_argument("--env", default=measure.ENV_NAME,
                  help=f"registered env name (default {measure.ENV_NAME})")
-  p.add_argument("--impl", nargs="+", choices=IMPLS, default=["auto"],
+  p.add_argument("--physics", nargs="+", choices=PHYSICS, default=["auto"],
                  help="physics backend(s) of the env config: every env and training row is measured "
                       "once per backend in this run (default: auto = MuJoCo Warp on a CUDA GPU when "
-                      "warp-lang imports, else JAX); impls that resolve to the same backend run once")
+                      "warp-lang imports, else JAX); choices that resolve to the same backend run "
+                      "once")
   p.add_argument("--skip-brax", action="store_true", help="leave out Brax's PPO trainer")
   p.add_argument("--skip-ppo", action="store_true", help="leave out our plain PPO")
   p.add_argument("--no-env", action="store_true", help="no env-only sweep")

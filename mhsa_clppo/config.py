@@ -41,6 +41,9 @@ def parse_sets(items: Optional[Iterable[str]], flag: str = "--set") -> dict:
   return out
 
 
+# Keys renamed in a release: an override by the old name is refused with the new one.
+RENAMED = {"impl": "physics"}   # 0.3.0: the env's physics backend
+
 # Tuple fields whose length is free (a list of values, not a vector): any count of numbers.
 VARIABLE_LENGTH = ("cube_y_slots",)
 
@@ -88,6 +91,8 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Optional[Mappi
         near = difflib.get_close_matches(part, known, n=1)
         where = ".".join(parts[:depth]) or what
         hint = f" (did you mean {'.'.join(parts[:depth] + near)!r}?)" if near else ""
+        if RENAMED.get(part) in known:
+          hint = f": the key is now {RENAMED[part]!r}"
         raise ConfigError(f"unknown {what} key {key!r}: {where} has no {part!r}{hint}")
       if depth < len(parts) - 1:
         node = node[part]

@@ -326,7 +326,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
              device=device, matmul_precision=matmul_precision, num_envs=B, rounds=out["rounds"], compile_s=out["compile_s"],
              rollout_s=out["run_s"])
   # The physics the episodes ran on (a checkpoint's own training backend may differ).
-  res["physics"] = "mujoco" if backend == "mujoco" else getattr(loaded.env, "impl", "jax")
+  res["physics"] = "mujoco" if backend == "mujoco" else loaded.env.physics
   if gpu:   # CPU runs are bitwise reproducible either way
     res["deterministic_gpu_ops"] = DETERMINISTIC_GPU_OPS
   if loaded.init_from:   # trained in two stages (train.py --init-from): where the first one ran

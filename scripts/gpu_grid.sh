@@ -12,7 +12,7 @@
 #        device time: the other rows' spreads need 3),
 #        LIMIT_S (default none: at this many seconds every process gets SIGTERM, saves its runs
 #        and exits; run the same command again on the warm machine to resume), ENV_SETS (extra
-#        --env-set KEY=VALUE words for every row, e.g. "impl=jax"), ENV_NAME (a registered env
+#        --env-set KEY=VALUE words for every row, e.g. "physics=jax"), ENV_NAME (a registered env
 #        for every row instead of the benchmark, e.g. UnderactuatedHandCubeFlipDR; give it its own
 #        RUNS and a RESULTS outside results/grid_bench/, whose folders the report reads as
 #        budgets of the benchmark task).

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Which start region can MHSA-CL-PPO learn? Trains it on several start regions of the RH56DFX
 # benchmark at once, as processes sharing one GPU (paper hyperparameters, 2,048 envs each, the
-# physics backend of --env-set impl, default auto = MuJoCo Warp on a CUDA GPU), for a fixed wall
+# physics backend of --env-set physics, default auto = MuJoCo Warp on a CUDA GPU), for a fixed wall
 # time, then evaluates each latest checkpoint on 10,000 episodes (MJX-JAX, deterministic) and
 # writes results/task/probe_<run>.json + metrics_probe-<run>.jsonl (read by scripts/task_report.py).
 #
 # Usage: bash scripts/gpu_task_probe.sh [TRAIN_SECONDS] [RUN ...]
-#   env: IMPL (physics, default auto), NUM_ENVS (default 2048), EPISODES (default 10000; 0 skips
+#   env: PHYSICS (default auto), NUM_ENVS (default 2048), EPISODES (default 10000; 0 skips
 #   the evaluations, e.g. to train in several short calls and evaluate in the last), TRAIN_ARGS
 #   (more train.py arguments for new runs, e.g. "--set mhsa_pallas=true"); a CPU
 #   smoke test: NUM_ENVS=16 EPISODES=20 bash scripts/gpu_task_probe.sh 120 fingers-easy-s0
@@ -40,7 +40,7 @@ runs=("$@")
 [ ${#runs[@]} -gt 0 ] || runs=(sideways-cl-s0 sideways-cl-s1 fingers-easy-s0)
 export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false   # several processes share the GPU
-impl=${IMPL:-auto}
+physics=${PHYSICS:-auto}
 num_envs=${NUM_ENVS:-2048}
 episodes=${EPISODES:-10000}
 minibatches=16
@@ -116,13 +116,13 @@ for r in "${runs[@]}"; do
   out=runs/probe/$r
   if ls "$out"/checkpoints/[0-9]* > /dev/null 2>&1; then
     cmd=(python3 train.py --resume --out "$out" --no-plot)
-    # IMPL named: continue on that backend (a slim export starts a fresh env batch anyway).
-    [ -n "${IMPL:-}" ] && cmd+=(--env-set impl="$IMPL")
+    # PHYSICS named: continue on that backend (a slim export starts a fresh env batch anyway).
+    [ -n "${PHYSICS:-}" ] && cmd+=(--env-set physics="$PHYSICS")
   else
     # shellcheck disable=SC2046
     cmd=(python3 train.py --algo mhsa-cl-ppo --num-envs "$num_envs" --num-minibatches "$minibatches"
          --total-steps 200000000 --updates-per-call 5
-         --checkpoint-every 20 --no-plot --env-set impl="$impl" --out "$out"
+         --checkpoint-every 20 --no-plot --env-set physics="$physics" --out "$out"
          --env UnderactuatedHandCubeFlip $(args_of "$r") ${TRAIN_ARGS:-})   # named: on a CPU train.py's default differs
   fi
   # SIGTERM at the deadline: train.py saves the last whole update and exits (-k: kill if stuck).

@@ -1,7 +1,7 @@
 """mhsa_clppo.bench and the benchmarks/ CLIs on the toy env: every measurement path (env only,
 our trainer, Brax's PPO with the device_put_replicated shim, SGD alone), the plan, an isolated
 worker, the summary's ratios and targets, the markdown and the plot, without compiling MJX; the
---impl (jax / warp) plan and cross-impl summary on fabricated rows, and one tiny MuJoCo Warp
+--physics (jax / warp) plan and cross-physics summary on fabricated rows, and one tiny MuJoCo Warp
 env-only measurement on the CPU."""
 
 import argparse
@@ -56,6 +56,7 @@ def test_summary_ratios_and_targets():
        "sgd_s_per_update": 64 * 32 / 700.0 / 2, "mhsa_fused_grad": False, "status": "ok"},
       {"kind": "env", "impl": "ours", "num_envs": 256, "status": "oom"},
   ]
+  res = [dict(r, physics="jax") for r in res]
   s = report.summarize(res, [], {"backend": "gpu", "device": "x"})
   (r,) = s["ratios"]
   assert r["ours_train_over_ours_env"] == pytest.approx(0.7) and r["train_over_env_met"]
@@ -78,20 +79,20 @@ def test_summary_ratios_and_targets():
 
 def test_sgd_autodiff_times_mhsa_cl_ppo_twice_side_by_side():
   args = cli.build_parser().parse_args(["--train-num-envs", "4096", "--sgd-autodiff"])
-  plan = bench_plan.build_plan(args, gpu=True, impls=["jax"])
+  plan = bench_plan.build_plan(args, gpu=True, backends=["jax"])
   sgd = [(p["algo"], p.get("mhsa_fused_grad", True)) for p in plan if p["kind"] == "sgd"]
   assert sgd == [("mhsa-cl-ppo", True), ("mhsa-cl-ppo", False), ("ppo", True)]
   assert len({bench_plan.spec_key(p) for p in plan}) == len(plan)
   plan = bench_plan.build_plan(cli.build_parser().parse_args(["--train-num-envs", "4096"]), gpu=True,
-                        impls=["jax"])
+                        backends=["jax"])
   assert all("mhsa_fused_grad" not in p for p in plan)
 
 
-def test_impl_plan_measures_each_backend_side_by_side():
-  args = cli.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+def test_physics_plan_measures_each_backend_side_by_side():
+  args = cli.build_parser().parse_args(["--physics", "jax", "warp", "--num-envs", "4096", "16384",
                                         "--train-num-envs", "4096", "16384", "--skip-ppo"])
-  assert args.impl == ["jax", "warp"]
-  plan = bench_plan.build_plan(args, gpu=True, impls=["jax", "warp"])
+  assert args.physics == ["jax", "warp"]
+  plan = bench_plan.build_plan(args, gpu=True, backends=["jax", "warp"])
   first = [(p["kind"], p.get("algo"), p["physics"]) for p in plan[:8]]
   # On Warp, the physics ceiling and the bare step loop come right before env-only.
   assert first == [("env", None, "jax"), ("train", "mhsa-cl-ppo", "jax"), ("ceiling", None, "warp"),
@@ -101,32 +102,32 @@ def test_impl_plan_measures_each_backend_side_by_side():
   for kind in ("ceiling", "mjx_step"):
     assert sorted(p["num_envs"] for p in plan if p["kind"] == kind) == [4096, 16384]
   no_ceiling = bench_plan.build_plan(cli.build_parser().parse_args(
-      ["--impl", "warp", "--num-envs", "4096", "--train-num-envs", "4096", "--no-ceiling"]),
-      gpu=True, impls=["warp"])
+      ["--physics", "warp", "--num-envs", "4096", "--train-num-envs", "4096", "--no-ceiling"]),
+      gpu=True, backends=["warp"])
   assert not [p for p in no_ceiling if p["kind"] in ("ceiling", "mjx_step")]
   sgd = [p for p in plan if p["kind"] == "sgd"]
   assert len(sgd) == 1 and sgd[0]["num_envs"] == 4096   # no physics in it: once
   for kind, algo in (("env", None), ("train", "mhsa-cl-ppo"), ("train", "brax-ppo")):
     for n in (4096, 16384):
-      got = sorted(p["env_impl"] for p in plan if (p["kind"], p.get("algo"), p["num_envs"]) == (kind, algo, n))
+      got = sorted(p["physics"] for p in plan if (p["kind"], p.get("algo"), p["num_envs"]) == (kind, algo, n))
       assert got == ["jax", "warp"], (kind, algo, n)
   assert len({bench_plan.spec_key(p) for p in plan}) == len(plan)   # precompile keys tell them apart
-  assert cli.build_parser().parse_args([]).impl == ["auto"]
+  assert cli.build_parser().parse_args([]).physics == ["auto"]
 
 
-def test_impl_degrades_for_an_env_without_impl_setting():
-  assert not measure.env_has_impl("ToyReach") and measure.env_has_impl(measure.ENV_NAME)
-  assert measure.resolve_impls(["jax", "warp"], "ToyReach") == [None]
-  assert measure.resolve_impls(["jax", "warp", "jax"], measure.ENV_NAME) == ["jax", "warp"]
-  args = cli.build_parser().parse_args(["--env", "ToyReach", "--impl", "jax", "warp", "--quick"])
+def test_physics_degrades_for_an_env_without_physics_setting():
+  assert not measure.env_has_physics("ToyReach") and measure.env_has_physics(measure.ENV_NAME)
+  assert measure.resolve_physics(["jax", "warp"], "ToyReach") == [None]
+  assert measure.resolve_physics(["jax", "warp", "jax"], measure.ENV_NAME) == ["jax", "warp"]
+  args = cli.build_parser().parse_args(["--env", "ToyReach", "--physics", "jax", "warp", "--quick"])
   plan = bench_plan.build_plan(args, gpu=False)
-  assert {p["physics"] for p in plan} == {"n/a"} and {p["env_impl"] for p in plan} == {None}
+  assert {p["physics"] for p in plan} == {"n/a"}
   r = bench_plan.run_in_process({"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4,
-                          "steps": 5, "repeats": 1, "env_impl": "warp"})
-  assert r["status"] == "ok" and r["physics"] == "n/a"
+                          "steps": 5, "repeats": 1, "physics": "warp"})
+  assert r["status"] == "ok" and r["physics"] == "n/a" and "env_impl" not in r
 
 
-def _cross_impl_rows():
+def _cross_physics_rows():
   rows = []
   for phys, env_sps, train_sps, brax_sps in (("jax", 1e6, 2.5e5, 1.5e5), ("warp", 4e6, 3e6, 1e6)):
     rows += [{"kind": "env", "impl": "ours", "num_envs": 4096, "physics": phys,
@@ -140,12 +141,12 @@ def _cross_impl_rows():
   rows.append({"kind": "train", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 16384,
                "physics": "warp", "steps_per_s": 5e6, "status": "ok"})
   rows.append({"kind": "train", "impl": "ours", "algo": "mhsa-cl-ppo", "num_envs": 32768,
-               "physics": "warp", "env_impl": "warp", "status": "skipped"})
+               "physics": "warp", "status": "skipped"})
   return rows
 
 
-def test_cross_impl_summary_and_warp_targets():
-  rows = _cross_impl_rows()
+def test_cross_physics_summary_and_warp_targets():
+  rows = _cross_physics_rows()
   s = report.summarize(rows, [], {"backend": "gpu", "device": "H100"})
   assert s["physics"] == ["jax", "warp"]
   by = {(r["physics"], r["algo"], r["num_envs"]): r for r in s["ratios"]}
@@ -153,7 +154,7 @@ def test_cross_impl_summary_and_warp_targets():
   assert by[("warp", "mhsa-cl-ppo", 4096)]["ours_train_over_ours_env"] == pytest.approx(0.75)
   assert by[("warp", "mhsa-cl-ppo", 4096)]["ours_train_over_brax_train"] == pytest.approx(3.0)
   assert by[("jax", "mhsa-cl-ppo", 4096)]["ours_train_over_brax_train"] == pytest.approx(2.5 / 1.5)
-  x = s["cross_impl"]
+  x = s["cross_physics"]
   assert [(r["num_envs"], r["warp_over_jax"]) for r in x["env"]] == [(4096, 4.0), (16384, 4.0)]
   train = {(r["algo"], r["num_envs"]): r["warp_over_jax"] for r in x["train"]}
   assert train == {("brax-ppo", 4096): pytest.approx(1e6 / 1.5e5), ("mhsa-cl-ppo", 4096): 12.0}
@@ -175,18 +176,15 @@ def test_cross_impl_summary_and_warp_targets():
   assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.8 | NOT met |" in md
   assert "| warp training / jax training (this run) | mhsa-cl-ppo | 4096 | 12.00 | >= 2 | met |" in md
   assert "255,000" in md
-  # One backend only (or old rows without "physics", read as jax): no cross-impl block.
+  # One backend only: no cross-physics block.
   jax_only = [r for r in rows if r["physics"] == "jax"]
-  assert report.summarize(jax_only, [], {"backend": "gpu"})["cross_impl"] is None
-  old = [{k: v for k, v in r.items() if k != "physics"} for r in jax_only]
-  assert report.summarize(old, [], {"backend": "gpu"})["ratios"][0]["physics"] == "jax"
+  assert report.summarize(jax_only, [], {"backend": "gpu"})["cross_physics"] is None
 
 
-def test_plot_tells_backends_apart_and_reads_old_files(tmp_path):
-  new = tmp_path / "gpu_impl.json"
-  new.write_text(json.dumps({"meta": {"device": "H100", "backend": "gpu"}, "results": _cross_impl_rows()}))
-  old_rows = [{k: v for k, v in r.items() if k != "physics"} for r in _cross_impl_rows()
-              if r.get("physics") == "jax"]
+def test_plot_tells_backends_apart(tmp_path):
+  new = tmp_path / "gpu_physics.json"
+  new.write_text(json.dumps({"meta": {"device": "H100", "backend": "gpu"}, "results": _cross_physics_rows()}))
+  old_rows = [r for r in _cross_physics_rows() if r["physics"] == "jax"]
   old = tmp_path / "gpu_old.json"
   old.write_text(json.dumps({"meta": {"device": "H200", "backend": "gpu"}, "results": old_rows}))
   seen = {}
@@ -205,7 +203,7 @@ def test_plot_tells_backends_apart_and_reads_old_files(tmp_path):
   assert png.stat().st_size > 1000
   assert seen["H100: env only [warp]"] == ("--", "none")
   assert seen["H100: env only [jax]"] == ("-", "full")
-  assert seen["H200: train: ours MHSA-CL-PPO [jax]"] == ("-", "full")   # no physics: jax
+  assert seen["H200: train: ours MHSA-CL-PPO [jax]"] == ("-", "full")
   assert not any("[warp]" in k for k in seen if k.startswith("H200"))
   only_old = plot_scaling.plot([str(old)], str(tmp_path / "o.png"))   # one backend: as before
   assert only_old.stat().st_size > 1000
@@ -242,7 +240,7 @@ def test_ceiling_and_step_loop_on_warps_cpu_device():
   on Warp's CPU device: real rows with the env's own buffers."""
   pytest.importorskip("warp")
   base = {"impl": "x", "env": measure.ENV_NAME, "num_envs": 2, "steps": 3, "repeats": 1,
-          "env_impl": "warp", "physics": "warp"}
+          "physics": "warp"}
   c = bench_plan.run_in_process(dict(base, kind="ceiling"))
   assert c["status"] == "ok", c.get("error")
   env = measure._env(measure.ENV_NAME, "warp")
@@ -258,9 +256,9 @@ def test_warp_env_only_on_cpu_two_envs():
   Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""
   pytest.importorskip("warp")
   r = bench_plan.run_in_process({"kind": "env", "impl": "ours", "env": measure.ENV_NAME, "num_envs": 2,
-                          "steps": 5, "repeats": 1, "env_impl": "warp", "physics": "warp"})
+                          "steps": 5, "repeats": 1, "physics": "warp"})
   assert r["status"] == "ok", r.get("error")
-  assert r["physics"] == "warp" and r["env_impl"] == "warp"
+  assert r["physics"] == "warp"
   assert r["steps_per_s"] > 0 and r["steps_per_call"] == 10
   assert r["overflow_frac"] == 0.0
   # The buffers as used, against their sizes (the benchmark env: up to ~10 contacts per env).
@@ -339,15 +337,15 @@ def test_run_plan_stops_a_series_after_oom_and_keeps_the_budget():
 
 
 def test_precompile_share_keeps_the_leading_measurements_a_budget_can_reach():
-  args = cli.build_parser().parse_args(["--impl", "jax", "warp", "--num-envs", "4096", "16384",
+  args = cli.build_parser().parse_args(["--physics", "jax", "warp", "--num-envs", "4096", "16384",
                                         "--train-num-envs", "4096", "16384"])
-  plan = bench_plan.build_plan(args, gpu=True, impls=["jax", "warp"])
+  plan = bench_plan.build_plan(args, gpu=True, backends=["jax", "warp"])
   compiled = [s for s in plan if s["kind"] in ("env", "train")]
   assert bench_plan.precompile_share(plan, 0) == compiled          # no budget: the whole sweep
   share = bench_plan.precompile_share(plan, 270)
   assert share == compiled[:len(share)] and 1 <= len(share) < len(compiled)
   # the 270 s budget that once skipped Warp training now compiles it first
-  assert ("train", "mhsa-cl-ppo", "warp") in [(s["kind"], s.get("algo"), s["env_impl"]) for s in share]
+  assert ("train", "mhsa-cl-ppo", "warp") in [(s["kind"], s.get("algo"), s["physics"]) for s in share]
   assert sum(bench_plan.estimate_s(s, [], precompiled=True) for s in share) <= 0.5 * 270
   assert len(bench_plan.precompile_share(plan, 1)) == 1            # always the first one
 

@@ -69,21 +69,6 @@ def test_overrides_are_copies_and_type_checked():
     config_lib.apply_overrides(base, {"env.init.cube_pos": (0.01, 0.0)})
 
 
-def test_configs_saved_before_the_yaw_centre_and_slots_keep_their_start_region():
-  from mhsa_clppo.training import loading
-  saved = training.default_config("ppo").to_dict()
-  init = saved["env"]["init"]
-  init.update(cube_pos=[0.015, 0.0, 0.01], cube_xy_noise=[0.0025, 0.015], cube_yaw_noise=0.5)
-  del init["cube_yaw"], init["cube_y_slots"], init["cube_yaw_gap"]
-  cfg = loading.config_from_saved(dict(saved, algo="ppo", env_name="UnderactuatedHandCubeFlip"))
-  assert cfg.env.init.cube_yaw == 0.0 and cfg.env.init.cube_y_slots == ()
-  assert cfg.env.init.cube_yaw_gap == 0.0       # saved before the yaw gap: no gap near yaw pi
-  new = loading.config_from_saved(dict(training.default_config("ppo").to_dict(), algo="ppo",
-                                       env_name="UnderactuatedHandCubeFlip"))
-  assert new.env.init.cube_yaw > 3.1 and len(new.env.init.cube_y_slots) == 3
-  assert new.env.init.cube_yaw_gap == 0.8
-
-
 BAD = [
     (["--set", "lr_actor=notanumber"], "lr_actor must be float"),
     (["--set", "nope=1"], "unknown trainer config key 'nope'"),
@@ -101,6 +86,7 @@ BAD = [
     (["--num-envs", "0"], "--num-envs must be positive"),
     (["--algo", "a2c"], "unknown --algo"),
     (["--env", "Nope"], "unknown env 'Nope'"),
+    (["--env-set", "impl=jax"], "env has no 'impl': the key is now 'physics'"),
 ]
 
 

@@ -291,7 +291,7 @@ def test_same_rotation_either_quaternion_sign_gives_the_same_observation_and_act
   """q and -q are one orientation: the policy reads the same observation, hence acts the same."""
   from mhsa_clppo.training import networks  # pylint: disable=import-outside-toplevel
   for name in (ENV_NAME, "UnderactuatedHandCubeFlip", "UnderactuatedHandCubeFlipWide"):
-    env = envs.load(name, config_overrides={"impl": "jax"})
+    env = envs.load(name, config_overrides={"physics": "jax"})
     u = np.random.default_rng(0).random((8, hand_cube.NUM_START_UNIFORMS))
     obs = {}
     for sign in (1.0, -1.0):

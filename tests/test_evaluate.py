@@ -24,7 +24,7 @@ import pytest
 
 from mhsa_clppo import envs, evaluate as ev, utils
 from mhsa_clppo.envs import hand_cube, hand_cube_mujoco
-from mhsa_clppo.training import checkpoint, loading, ppo, run
+from mhsa_clppo.training import checkpoint, loading, manifest, ppo, run
 from tests.toy_env import ToyReach, default_config as toy_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -86,8 +86,9 @@ def ppo_dir(tmp_path_factory):
   cfg = tiny_cfg("ppo")
   state = ppo.init_state(ppo.make_agent(cfg), jax.random.PRNGKey(0))
   mgr = checkpoint.manager(out)
-  checkpoint.save(mgr, 0, state, cfg.to_dict())
+  checkpoint.save(mgr, 0, state)
   mgr.close()
+  manifest.write(out, cfg.to_dict(), manifest.provenance("jax", 0, cfg.num_envs, cfg.num_minibatches))
   return out
 
 

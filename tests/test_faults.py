@@ -32,7 +32,7 @@ import pytest
 
 import train
 from mhsa_clppo import envs, evaluate, export, utils
-from mhsa_clppo.training import checkpoint, ppo
+from mhsa_clppo.training import checkpoint, manifest, ppo
 from tests.toy_env import ToyReach, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
@@ -212,8 +212,8 @@ def no_table(p: P, out: str, _):
   assert not out, out
 
 
-def config_json_absent(p: P, *_):
-  assert not (p["run"] / "config.json").exists()
+def run_json_absent(p: P, *_):
+  assert not (p["run"] / "run.json").exists()
   no_temporary_files(p["run"])
 
 
@@ -271,9 +271,9 @@ ROWS = [
         2, "cannot write in", no_run_started),
     Row("--out under a file", "train", lambda p, r: train_into(a_file(p["tmp"] / "f") / "run"),
         nothing, 2, "is a file, not a folder", no_run_started),
-    Row("ENOSPC writing config.json", "train", lambda p, r: train_into(p["run"]),
-        lambda p, mp: fail_os_write(mp, "config.json"),
-        74, f"config.json: {NO_SPACE}", config_json_absent),
+    Row("ENOSPC writing run.json", "train", lambda p, r: train_into(p["run"]),
+        lambda p, mp: fail_os_write(mp, "run.json"),
+        74, f"run.json: {NO_SPACE}", run_json_absent),
     Row("ENOSPC in a checkpoint (the third)", "train", lambda p, r: train_into(p["run"]),
         lambda p, mp: fail_checkpoint(mp, after=2),
         74, f"checkpoints/3: {NO_SPACE}; training stopped at update 3; the latest complete "
@@ -334,8 +334,9 @@ def eval_checkpoint(tmp_path_factory):
   cfg = ppo.default_config("ppo", "UnderactuatedHandCubeFlipLegacy")
   cfg.num_envs, cfg.unroll_length, cfg.num_minibatches, cfg.hidden = 8, 8, 2, 32
   mgr = checkpoint.manager(out)
-  checkpoint.save(mgr, 0, ppo.init_state(ppo.make_agent(cfg), jax.random.PRNGKey(0)), cfg.to_dict())
+  checkpoint.save(mgr, 0, ppo.init_state(ppo.make_agent(cfg), jax.random.PRNGKey(0)))
   mgr.close()
+  manifest.write(out, cfg.to_dict(), manifest.provenance("jax", 0, 8, 2))
   return out
 
 

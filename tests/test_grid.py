@@ -8,7 +8,7 @@ import re
 import pytest
 
 from mhsa_clppo.experiments import grid, report, task_report
-from mhsa_clppo.training import slim
+from mhsa_clppo.training import manifest, slim
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -23,7 +23,7 @@ def _record(algo, successes, avg_steps):
                            "drop_rate": 0.0, "timeout_rate": 1.0 - s}})
   return {"algo": algo, "seeds": seeds, "env_steps": 4000, "num_envs": 8,
           "num_seeds": len(seeds), "train_wall_s": 12.0, "train_steps_per_second": 1000.0,
-          "device": "cpu", "episodes": 100}
+          "device": "cpu", "physics": "jax", "episodes": 100}
 
 
 def test_report_tables_come_from_the_json(tmp_path):
@@ -76,7 +76,7 @@ def test_report_puts_budgets_side_by_side(tmp_path):
           algo, (0, 2 * steps)) if steps == 8000 else (0, 2 * steps)
       rec.update(env_steps=steps, resumed_at_env_steps=resumed, train_steps_per_second=trained / 12.0)
       if algo == "mhsa-ppo":
-        rec["config"] = {"env": {"impl": "warp"}}
+        rec["physics"] = "warp"
       (folder / f"{algo}.json").write_text(json.dumps(rec))
   doc = tmp_path / "r.md"
   # Given largest first: the report still goes smallest budget first.
@@ -162,15 +162,18 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   state = run.train(cfg, d, log=lambda _: None, plot=False)["final_state"]
   foreign = state.replace(env_state={"pipeline_state": {"_impl": {"M": jnp.ones((cfg.num_envs, 28))}}})
   mgr = checkpoint.manager(d)
-  checkpoint.save(mgr, 7, foreign, dict(json.loads((d / "config.json").read_text()), physics="warp"))
+  checkpoint.save(mgr, 7, foreign)
   mgr.close()
+  settings, prov = manifest.read(d)
+  manifest.write(d, settings, dict(prov, physics="warp"))
   with pytest.raises(checkpoint.CheckpointError, match="env_state"):
     checkpoint.restore(d / "checkpoints" / "7", state)       # the whole state cannot be read back
   assert slim.write(d, tmp_path / "slim", ROOT) == d / "checkpoints" / "7"
   exported = loading.load(tmp_path / "slim")
   assert exported.step == 7 and exported.config.num_envs == 1
-  saved = json.loads((tmp_path / "slim" / "config.json").read_text())
-  assert saved["trained_physics"] == "warp" and saved["trained_num_envs"] == cfg.num_envs
+  _, prov = manifest.read(tmp_path / "slim")
+  assert prov["physics"] == "warp" and prov["num_envs"] == cfg.num_envs
+  assert prov["env_steps_trained"] == 7 * cfg.num_envs * cfg.unroll_length
   for x, y in zip(jax.tree.leaves(exported.params.actor_params), jax.tree.leaves(state.actor_params)):
     np.testing.assert_array_equal(x, y)
   # Exporting again into the same folder replaces the earlier export (gpu_grid.sh reruns do);
@@ -197,7 +200,7 @@ def test_grid_run_trains_warp_seeds_one_by_one_and_resumes(tmp_path, monkeypatch
   assert [s["seed"] for s in rec["seeds"]] == [0, 1] and rec["num_seeds"] == 2
   for k in (0, 1):   # the vmapped group's folders, each a single-seed run with its own seed
     d = runs / "ppo" / f"seed{k}"
-    assert json.loads((d / "config.json").read_text())["seed"] == k
+    assert manifest.read(d)[0]["seed"] == k
     assert (d / "checkpoints" / "1").is_dir()
   assert grid.run(["ppo"], total_steps=128, resume=True, **tiny)
   for k in (0, 1):

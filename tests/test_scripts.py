@@ -192,7 +192,7 @@ def test_gpu_grid_passes_each_row_its_recipe(tmp_path, env_name):
   batch, ENV_SETS and (only when set) ENV_NAME; DDPG alone gets its replay settings; a row
   already done for this budget is skipped only if it was trained on ENV_NAME's env."""
   shim, log = _recording_python3(tmp_path)
-  env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ddpg ppo cl-ppo", "ENV_SETS": "impl=warp",
+  env = {"PATH": f"{shim}:/usr/bin:/bin", "ALGOS": "ddpg ppo cl-ppo", "ENV_SETS": "physics=warp",
          "RESULTS": str(tmp_path / "res"), "RUNS": str(tmp_path / "runs")}
   # A finished CL-PPO row of this budget on the benchmark: skipped, unless ENV_NAME asks for
   # another env (a DR row must not count a nominal one as done).
@@ -210,7 +210,7 @@ def test_gpu_grid_passes_each_row_its_recipe(tmp_path, env_name):
   assert ("cl-ppo.json done, skipped" in r.stdout) == (not env_name)
   for algo, line in rows.items():
     assert line.startswith("scripts/grid.py run ") and "--total-steps 1000 --num-envs 8" in line
-    assert "--env-set impl=warp" in line
+    assert "--env-set physics=warp" in line
     assert ("--env " + env_name in line) if env_name else ("--env " not in line)
     assert ("buffer_size=1048576" in line) == (algo == "ddpg")
     assert "--seeds 3 " in line

@@ -326,13 +326,17 @@ def test_contact_check_compares_the_two_engines_per_geom_pair():
 
 
 def test_physics_backend_choice(monkeypatch):
-  """impl "auto" keeps MJX-JAX on a CPU; "warp" named without warp-lang stops with the install
-  line (not MJX's traceback from deep inside the first step); a typo is refused."""
-  assert hand_cube.resolve_impl("jax") == "jax"
+  """physics "auto" keeps MJX-JAX on a CPU; "warp" named without warp-lang stops with the install
+  line (not MJX's traceback from deep inside the first step); a typo is refused; the env
+  declares the backend it runs on; the key's name before 0.3.0 says the new one."""
+  assert hand_cube.resolve_physics("jax") == "jax"
   if jax.default_backend() == "cpu":
-    assert hand_cube.resolve_impl("auto") == "jax"
+    assert hand_cube.resolve_physics("auto") == "jax"
+    assert envs.load("UnderactuatedHandCubeFlip").physics == "jax"
   monkeypatch.setitem(sys.modules, "warp", None)   # import warp -> ImportError
   with pytest.raises(ImportError, match=r"pip install -e \"\.\[warp\]\""):
-    hand_cube.resolve_impl("warp")
-  with pytest.raises(ValueError, match="impl must be one of"):
-    hand_cube.resolve_impl("wrap")
+    hand_cube.resolve_physics("warp")
+  with pytest.raises(ValueError, match="physics must be one of"):
+    hand_cube.resolve_physics("wrap")
+  with pytest.raises(ValueError, match="the key is now 'physics'"):
+    envs.load("UnderactuatedHandCubeFlip", config_overrides={"impl": "jax"})

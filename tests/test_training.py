@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from mhsa_clppo import envs
-from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, losses, networks,
-                                 pallas_attention, ppo, run)
+from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, losses, manifest,
+                                 networks, pallas_attention, ppo, run)
 from tests.toy_env import ToyReach, ToyReachPrivileged, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
@@ -310,8 +310,8 @@ def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
   lines = []
   state = run.train(cfg, tmp_path, log=lines.append, plot=False)["final_state"]
   assert cfg.mhsa_pallas and "MHSA core: XLA" in lines[0]   # asked for, but this is a CPU
-  meta = next((tmp_path / "checkpoints").glob("[0-9]*")) / "config" / "metadata"
-  meta.write_text(json.dumps(dict(json.loads(meta.read_text()), mhsa_pallas=True)))
+  settings, prov = manifest.read(tmp_path)
+  manifest.write(tmp_path, dict(settings, mhsa_pallas=True), prov)
   loaded = loading.load(tmp_path)
   assert not loaded.config.mhsa_pallas and not loaded.agent.actor.mhsa_pallas
   for x, y in zip(jax.tree.leaves(loaded.params.actor_params), jax.tree.leaves(state.actor_params)):
@@ -484,14 +484,14 @@ def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
   state = ppo.init_state(toy_agent, jax.random.PRNGKey(3))
   state, _ = ppo.train_chunk(toy_agent, state, 10)
   mgr = checkpoint.manager(tmp_path)
-  checkpoint.save(mgr, 10, state, toy_agent.cfg.to_dict())
+  checkpoint.save(mgr, 10, state)
   mgr.close()
   # A save killed midway leaves only orbax's temporary folder: never picked as the latest.
   partial = tmp_path / "checkpoints" / "20.orbax-checkpoint-tmp-1234" / "state"
   partial.mkdir(parents=True)
   (partial / "manifest.ocdbt").write_bytes(b"\x00garbage")
   step_dir = checkpoint.find_step_dir(tmp_path)
-  assert step_dir.name == "10" and checkpoint.read_config(step_dir)["env_name"] == "ToyReach"
+  assert step_dir.name == "10" and checkpoint.run_dir(step_dir) == tmp_path
   restored = checkpoint.restore(step_dir, ppo.init_state(toy_agent, jax.random.PRNGKey(0)))
   obs = jax.random.normal(jax.random.PRNGKey(5), (16, 4))
   a1, e1 = ppo.make_policy(toy_agent, state)(obs, jax.random.PRNGKey(7))
@@ -530,8 +530,9 @@ def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
   from mhsa_clppo.training import slim  # pylint: disable=import-outside-toplevel
   half = run.train(toy_cfg(), tmp_path / "part", log=lambda _: None, plot=False)
   slim.write(tmp_path / "part", tmp_path / "slim", ROOT)
-  saved = json.loads((tmp_path / "slim" / "config.json").read_text())
-  assert (saved["num_envs"], saved["trained_num_envs"], saved["trained_num_minibatches"]) == (1, 32, 4)
+  settings, prov = manifest.read(tmp_path / "slim")
+  assert (settings["num_envs"], settings["num_minibatches"]) == (1, 1)
+  assert (prov["num_envs"], prov["num_minibatches"], prov["env_steps_trained"]) == (32, 4, 10 * 32 * 8)
   lines = []
   resumed = run.train(toy_cfg(total_steps=32 * 8 * 20), tmp_path / "slim", resume=True,
                       log=lines.append, plot=False)
@@ -573,10 +574,12 @@ def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
   out = run.train(toy_cfg(seed=3, total_steps=32 * 8 * 2, updates_per_call=1), tmp_path / "ft",
                   init_from=tmp_path / "src", log=lines.append, plot=False)
   assert out["update"] == 2 and any(l.startswith("warm start from") for l in lines)
-  assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_from"] == record
+  assert manifest.read(tmp_path / "ft")[1]["init_from"] == record
+  created = manifest.read(tmp_path / "ft")[1]["created"]
   run.train(toy_cfg(seed=3, total_steps=32 * 8 * 3, updates_per_call=1), tmp_path / "ft",
             resume=True, log=lambda _: None, plot=False)
-  assert json.loads((tmp_path / "ft" / "config.json").read_text())["init_from"] == record
+  assert manifest.read(tmp_path / "ft")[1]["init_from"] == record
+  assert manifest.read(tmp_path / "ft")[1]["created"] == created
   # A warm start of that warm start keeps the whole chain: its source's own source nested.
   _, record2 = run.warm_start(fresh, ppo, agent, tmp_path / "ft", num_seeds=1)
   assert record2["env_steps_trained"] == 3 * 32 * 8 and record2["init_from"] == record
@@ -648,7 +651,7 @@ def test_vmapped_seeds_equal_single_runs(tmp_path):
   s1 = jax.tree.map(lambda x: x[1], multi["final_state"])
   for x, y in zip(jax.tree.leaves(s1.actor_params), jax.tree.leaves(single["final_state"].actor_params)):
     np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4)
-  assert json.loads((tmp_path / "multi" / "seed1" / "config.json").read_text())["seed"] == 5
+  assert manifest.read(tmp_path / "multi" / "seed1")[0]["seed"] == 5
   assert (tmp_path / "multi" / "seed1" / "checkpoints").is_dir()
 
 
@@ -691,7 +694,8 @@ def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
                               "--epochs", "1", "--updates-per-call", "2", "--checkpoint-every", "2",
                               "--total-steps", str(32 * 8 * 4)]) == 0
   assert cli.main(["--out", str(out), "--resume", "--no-plot", "--total-steps", str(32 * 8 * 8)]) == 0
-  saved = json.loads((out / "config.json").read_text())
+  saved, prov = manifest.read(out)
+  assert prov["env_steps_trained"] == 8 * 32 * 8 and prov["physics"] == "n/a"
   assert saved["checkpoint_every"] == 2 and saved["updates_per_call"] == 2 and saved["num_envs"] == 32
   steps = sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
   assert steps[-3:] == [4, 6, 8]            # every 2 updates after the resume too (3 kept)

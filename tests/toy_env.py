@@ -29,6 +29,7 @@ class ToyReach(Env):
   observation_size = 4
   action_size = 2
   backend = "toy"
+  physics = "n/a"        # no physics engine (mhsa_clppo.envs.contract)
   final_target = 0.9      # unused by its rules; the curriculum's scale only
   failure_modes = ()
 

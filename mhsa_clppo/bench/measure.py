@@ -45,41 +45,37 @@ def num_minibatches(num_envs: int) -> int:
 _ENVS: Dict[tuple, Any] = {}
 
 
-def env_has_impl(name: str = ENV_NAME) -> bool:
-  """Whether the env's config has a physics backend setting (`impl`); test envs have none."""
+def env_has_physics(name: str = ENV_NAME) -> bool:
+  """Whether the env's config chooses a physics backend (`physics`); test envs have none."""
   from mhsa_clppo import envs
-  return "impl" in envs.get_default_config(name)
+  return "physics" in envs.get_default_config(name)
 
 
-def resolve_impls(requested, name: str = ENV_NAME) -> List[Optional[str]]:
-  """The distinct backends ("jax" / "warp") that the requested impls give here, in order;
-  [None] for an env without an `impl` setting (every --impl is then the same env)."""
-  if not env_has_impl(name):
+def resolve_physics(requested, name: str = ENV_NAME) -> List[Optional[str]]:
+  """The distinct backends ("jax" / "warp") that the requested ones give here, in order;
+  [None] for an env without a `physics` setting (every --physics is then the same env)."""
+  if not env_has_physics(name):
     return [None]
   from mhsa_clppo.envs import hand_cube
   out: List[Optional[str]] = []
-  for impl in requested or ("auto",):
-    r = hand_cube.resolve_impl(impl)
+  for physics in requested or ("auto",):
+    r = hand_cube.resolve_physics(physics)
     if r not in out:
       out.append(r)
   return out
 
 
-def _env(name: str = ENV_NAME, impl: Optional[str] = None):
-  """The env `name` with physics `impl` (None: its default config), built once per pair."""
-  key = (name, impl)
+def _env(name: str = ENV_NAME, physics: Optional[str] = None):
+  """The env `name` on `physics` (None, or an env without the setting: its default config),
+  built once per pair."""
+  key = (name, physics)
   if key not in _ENVS:
     from mhsa_clppo import envs
-    if impl is None or not env_has_impl(name):
+    if physics is None or not env_has_physics(name):
       _ENVS[key] = envs.load(name)
     else:
-      _ENVS[key] = envs.load(name, config_overrides={"impl": impl})
+      _ENVS[key] = envs.load(name, config_overrides={"physics": physics})
   return _ENVS[key]
-
-
-def physics_of(env) -> str:
-  """The env's resolved physics backend (env.impl), "n/a" for an env without one."""
-  return getattr(env, "impl", None) or "n/a"
 
 
 def device_info() -> Dict[str, Any]:
@@ -133,22 +129,21 @@ def _finish(row: Dict[str, Any], t_start: float, t_first: float, times: List[flo
 
 def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform",
                 env_name: str = ENV_NAME, compile_only: bool = False,
-                impl: Optional[str] = None) -> Dict[str, Any]:
+                physics: Optional[str] = None) -> Dict[str, Any]:
   """(a) Env-only: `steps` env steps of `num_envs` envs per call, random actions, auto-reset.
 
   actions: "uniform" in [-1, 1] (the default), or "gaussian": N(0, 0.6) like our untrained
   policy (MJX's Newton solver stops early when it converges, so the step cost depends on the
   state that the actions lead to).
-  impl: the env's physics backend ("jax" / "warp"; None: the env config's default). With Warp
+  physics: the env's backend ("jax" / "warp"; None: the env config's default). With Warp
   the call also counts env steps that overflowed its contact / constraint buffers
   (overflow_frac: a rate measured with dropped contacts is not the real one).
   """
   from mhsa_clppo.training import acting
-  env = _env(env_name, impl)
-  physics = physics_of(env)
+  env = _env(env_name, physics)
   # The batch size matters to Warp: its contact buffers are shared by the batch's worlds.
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
-  count_overflow = physics == "warp"   # the JAX program stays as it was
+  count_overflow = env.physics == "warp"   # the JAX program stays as it was
 
   def run(state, reset_state, key):
     def body(s, k):
@@ -167,7 +162,7 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
     return s, {k: (v.max() if k in ("contacts", "efc_rows") else v.sum()) for k, v in out.items()}
 
   row = {"kind": "env", "impl": "ours", "algo": None, "num_envs": num_envs, "steps": steps,
-         "actions": actions, "physics": physics, "env_impl": impl}
+         "actions": actions, "physics": env.physics}
   keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
   if compile_only:
     t0 = time.perf_counter()
@@ -250,7 +245,7 @@ def measure_ceiling(num_envs: int, steps: int, repeats: int,
     call()
     times.append(time.perf_counter() - t0)
   row = {"kind": "ceiling", "impl": "mujoco_warp", "algo": None, "num_envs": num_envs,
-         "steps": steps, "physics": "warp", "env_impl": "warp", "naconmax": int(c.naconmax),
+         "steps": steps, "physics": env.physics, "naconmax": int(c.naconmax),
          "njmax": int(c.njmax), "n_substeps": env.n_substeps,
          "warp_bytes": _warp_bytes(d)}
   return _finish(row, t_start, t_first, times, num_envs * steps)
@@ -271,14 +266,14 @@ def _warp_bytes(d) -> int:
 
 
 def measure_mjx_step(num_envs: int, steps: int, repeats: int, env_name: str = ENV_NAME,
-                     impl: Optional[str] = None) -> Dict[str, Any]:
+                     physics: Optional[str] = None) -> Dict[str, Any]:
   """(d) The env's physics call alone, in JAX: n_substeps vmapped mjx.step per env step on the
   env's own batched Data (its reset, its buffers), constant random commands, one jitted scan; no
   env logic (latency queue, slew, observation, reward, resets). Between the ceiling and env-only:
   ceiling -> this row prices the JAX/FFI path, this row -> env-only the env's JAX logic."""
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import acting
-  env = _env(env_name, impl)
+  env = _env(env_name, physics)
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
   model = env.mjx_model
   t_start = time.perf_counter()
@@ -303,16 +298,16 @@ def measure_mjx_step(num_envs: int, steps: int, repeats: int, env_name: str = EN
 
   times = _timed_calls(call, repeats)
   row = {"kind": "mjx_step", "impl": "mjx", "algo": None, "num_envs": num_envs, "steps": steps,
-         "physics": physics_of(env), "env_impl": impl, "xla_compile_s": xla_compile_s,
+         "physics": env.physics, "xla_compile_s": xla_compile_s,
          "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
-def _ours_cfg(algo: str, num_envs: int, env_name: str, impl: Optional[str] = None):
+def _ours_cfg(algo: str, num_envs: int, env_name: str, physics: Optional[str] = None):
   from mhsa_clppo.training import ppo
   cfg = ppo.default_config(algo, env_name)
-  if impl is not None and "impl" in cfg.env:  # the trainer config holds the env's whole config
-    cfg.env.impl = impl
+  if physics is not None and "physics" in cfg.env:  # the trainer config holds the env's config
+    cfg.env.physics = physics
   cfg.num_envs = num_envs
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)
@@ -336,20 +331,18 @@ def _pallas_fields(cfg) -> Dict[str, Any]:
 
 def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
                        env_name: str = ENV_NAME, compile_only: bool = False,
-                       impl: Optional[str] = None) -> Dict[str, Any]:
+                       physics: Optional[str] = None) -> Dict[str, Any]:
   """(b) Our trainer: `updates` whole updates per ppo.train_chunk call."""
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name, impl)
-  env = _env(env_name, impl)
+  cfg = _ours_cfg(algo, num_envs, env_name, physics)
+  env = _env(env_name, physics)
   agent = ppo.make_agent(cfg, env=env)   # wraps the env for cfg.num_envs (Warp's batch size)
-  physics = physics_of(env)
   if compile_only:
     t0 = time.perf_counter()
     state = jax.eval_shape(lambda k: ppo.init_state(agent, k), jax.random.PRNGKey(0))
     ppo.train_chunk.lower(agent, state, updates).compile()
     return {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
-            "physics": physics, "env_impl": impl,
-            "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
+            "physics": env.physics, "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
   t_start = time.perf_counter()
   state = _block(ppo.init_state(agent, jax.random.PRNGKey(0)))
   t0 = time.perf_counter()
@@ -365,24 +358,24 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
   times = _timed_calls(call, repeats)
   row = {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
-         "physics": physics, "env_impl": impl, **_pallas_fields(cfg),
+         "physics": env.physics, **_pallas_fields(cfg),
          "unroll_length": UNROLL, "num_minibatches": cfg.num_minibatches, "num_epochs": EPOCHS,
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
 
 
-def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, impl: Optional[str] = None,
+def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, physics: Optional[str] = None,
               fused_grad: bool = True, pallas: Optional[bool] = None) -> Dict[str, Any]:
   """ppo.update's SGD phase (K epochs x M minibatches) compiled ahead of time on a random batch of
   one update's size [num_envs * 32, ...], warmed up once. Returns {"call": a no-argument function
   running it once more (carry donated and kept), "cfg", "steps" (env steps of one update),
   "physics", "xla_compile_s", "xla_bytes", "t_start", "t_first"}. No physics runs here."""
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name, impl)
+  cfg = _ours_cfg(algo, num_envs, env_name, physics)
   cfg.mhsa_fused_grad = fused_grad
   if pallas is not None:
     cfg.mhsa_pallas = pallas
-  env = _env(env_name, impl)
+  env = _env(env_name, physics)
   agent = ppo.make_agent(cfg, env=env)
   n = agent.steps_per_update
   obs_size, act_size = agent.env.observation_size, agent.env.action_size
@@ -411,25 +404,26 @@ def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, impl: Optional
     box["k"] += 1
     return mt
 
-  return {"call": call, "cfg": cfg, "steps": n, "physics": physics_of(env),
+  return {"call": call, "cfg": cfg, "steps": n, "physics": env.physics,
           "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled), "t_start": t_start,
           "t_first": t_first}
 
 
 def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
-                impl: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
+                physics: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
   """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
 
-  No physics runs here: one measurement serves every impl of the same (algo, num_envs).
+  No physics runs here: one measurement serves every backend of the same (algo, num_envs).
   fused_grad: the config's mhsa_fused_grad (False: the MHSA layer under plain autodiff).
   """
   # Plain autodiff is an XLA layer: the Pallas core (which takes precedence) is off for it.
-  ph = sgd_phase(algo, num_envs, env_name, impl, fused_grad, pallas=None if fused_grad else False)
+  ph = sgd_phase(algo, num_envs, env_name, physics, fused_grad,
+                 pallas=None if fused_grad else False)
   cfg, n = ph["cfg"], ph["steps"]
   m = cfg.num_minibatches
   times = _timed_calls(ph["call"], repeats)
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
-         "physics": ph["physics"], "env_impl": impl, "num_minibatches": m,
+         "physics": ph["physics"], "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
          **_pallas_fields(cfg), "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
@@ -498,7 +492,7 @@ def brax_batch_axis_wrap_fn(batch_size: int):
 
 def measure_train_brax(num_envs: int, updates: int, repeats: int,
                        env_name: str = ENV_NAME, compile_only: bool = False,
-                       impl: Optional[str] = None) -> Dict[str, Any]:
+                       physics: Optional[str] = None) -> Dict[str, Any]:
   """(c) Brax's PPO trainer on our env; one epoch = `updates` training steps = our updates.
 
   On MuJoCo Warp physics Brax gets brax_batch_axis_wrap_fn as its wrap_env_fn; on JAX physics
@@ -507,9 +501,8 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
   shims = install_brax_shims()
   from brax.training.agents.ppo import networks as brax_networks
   from brax.training.agents.ppo import train as brax_ppo_train
-  env = _env(env_name, impl)
-  physics = physics_of(env)
-  extra = {"wrap_env_fn": brax_batch_axis_wrap_fn(num_envs)} if physics == "warp" else {}
+  env = _env(env_name, physics)
+  extra = {"wrap_env_fn": brax_batch_axis_wrap_fn(num_envs)} if env.physics == "warp" else {}
   m = num_minibatches(num_envs)
   per_step = num_envs * UNROLL
   # 1 warm-up (compile) + timed epochs. The epoch program depends on updates per epoch only, so
@@ -541,12 +534,12 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
     raise RuntimeError(f"Brax PPO called progress_fn {len(marks)} times; expected {epochs}")
   if compile_only:
     return {"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": num_envs,
-            "updates": updates, "physics": physics, "env_impl": impl, "status": "compiled",
+            "updates": updates, "physics": env.physics, "status": "compiled",
             "cold_compile_s": marks[0]["t"] - t_start}
   epoch_s = [marks[0]["walltime"]] + [b["walltime"] - a["walltime"] for a, b in zip(marks, marks[1:])]
   times = epoch_s[1:]
   row = {"kind": "train", "impl": "brax", "algo": "brax-ppo", "num_envs": num_envs,
-         "updates": updates, "physics": physics, "env_impl": impl,
+         "updates": updates, "physics": env.physics,
          "brax_wrap_env_fn": "brax_batch_axis_wrap_fn" if extra else None,
          "unroll_length": UNROLL, "num_minibatches": m,
          "batch_size": num_envs // m, "num_updates_per_batch": EPOCHS,
@@ -567,8 +560,8 @@ def warm_warp_kernels(env_name: str = ENV_NAME, num_envs: int = 2) -> Dict[str, 
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
   state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), num_envs))
   _block(jax.jit(wrapped.step)(state, jnp.zeros((num_envs, env.action_size))))
-  return {"kind": "warp_kernels", "num_envs": num_envs, "physics": physics_of(env),
-          "env_impl": "warp", "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
+  return {"kind": "warp_kernels", "num_envs": num_envs, "physics": env.physics,
+          "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
 
 
 def set_compile_cache(path: str) -> None:
@@ -584,28 +577,28 @@ def run(spec: Dict[str, Any]) -> Dict[str, Any]:
   if spec.get("cache_dir"):
     set_compile_cache(spec["cache_dir"])
   only = bool(spec.get("compile_only"))
-  impl = spec.get("env_impl")
+  physics = spec.get("physics")   # the backend asked for; "n/a": an env without the setting
   if kind == "env":
     r = measure_env(spec["num_envs"], spec["steps"], spec["repeats"], spec.get("actions", "uniform"),
-                    name, compile_only=only, impl=impl)
+                    name, compile_only=only, physics=physics)
   elif kind == "train" and spec["impl"] == "ours":
     r = measure_train_ours(spec["algo"], spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only, impl=impl)
+                           compile_only=only, physics=physics)
   elif kind == "train" and spec["impl"] == "brax":
     r = measure_train_brax(spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only, impl=impl)
+                           compile_only=only, physics=physics)
   elif kind == "sgd":
-    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, impl=impl,
+    r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, physics=physics,
                     fused_grad=spec.get("mhsa_fused_grad", True))
   elif kind == "ceiling":
     r = measure_ceiling(spec["num_envs"], spec["steps"], spec["repeats"], name)
   elif kind == "mjx_step":
-    r = measure_mjx_step(spec["num_envs"], spec["steps"], spec["repeats"], name, impl=impl)
+    r = measure_mjx_step(spec["num_envs"], spec["steps"], spec["repeats"], name, physics=physics)
   elif kind == "warp_kernels":
     r = warm_warp_kernels(name, spec.get("num_envs", 2))
   elif kind == "probe":
     r = {"kind": "probe", "status": "ok"}
   else:
     raise ValueError(f"unknown measurement {spec}")
-  r.update(device_info(), env=name, env_impl=impl)
+  r.update(device_info(), env=name)
   return r

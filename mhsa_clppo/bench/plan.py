@@ -81,7 +81,7 @@ def run_isolated(spec: Dict[str, Any], timeout_s: float, env: Dict[str, str]) ->
 
 def spec_key(spec: Dict[str, Any]) -> tuple:
   return (spec["kind"], spec.get("impl"), spec.get("algo"), spec["num_envs"], spec.get("steps"),
-          spec.get("updates"), spec.get("env_impl"), spec.get("mhsa_fused_grad"))
+          spec.get("updates"), spec.get("physics"), spec.get("mhsa_fused_grad"))
 
 
 def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: Dict[str, str],
@@ -98,10 +98,10 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
   # compile in line is what the time budget would skip first anyway.
   todo = [dict(s, compile_only=True, cache_dir=cache_dir) for s in plan
           if s["kind"] in ("env", "train")]
-  warp = [s for s in todo if s.get("env_impl") == "warp"]
+  warp = [s for s in todo if s.get("physics") == "warp"]
   if warp:  # Warp's own kernels, first: beside the XLA compiles, not in the first measurement
     todo.insert(0, {"kind": "warp_kernels", "impl": "ours", "num_envs": 2, "env": warp[0]["env"],
-                    "env_impl": "warp", "physics": "warp", "cache_dir": cache_dir})
+                    "physics": "warp", "cache_dir": cache_dir})
   running: List[Worker] = []
   out: Dict[tuple, Dict[str, Any]] = {}
   while todo or running:
@@ -143,7 +143,7 @@ def run_plan(plan: List[Dict[str, Any]], runner, budget: float, t0: float,
   results: List[Dict[str, Any]] = []
   stopped: Dict[tuple, tuple] = {}   # (kind, impl, algo) -> (num_envs, why)
   for spec in plan:
-    series = (spec["kind"], spec["impl"], spec.get("algo"), spec.get("env_impl"))
+    series = (spec["kind"], spec["impl"], spec.get("algo"), spec.get("physics"))
     p = pre.get(spec_key(spec))
     if p is not None and p.get("status") != "compiled":
       p = None  # the precompile failed (perhaps only beside the others): compile alone
@@ -189,15 +189,15 @@ def updates_for(num_envs: int, target: int) -> int:
   return max(1, round(target / (num_envs * measure.UNROLL)))
 
 
-def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> List[Dict[str, Any]]:
+def build_plan(args, gpu: bool, backends: Optional[List[Optional[str]]] = None) -> List[Dict[str, Any]]:
   """Ordered by what the targets need first, then the env sweep, then more train sizes.
 
-  impls: the physics backends to measure (default: resolve_impls(args.impl, args.env)); each
-  env and training row is measured once per backend, one after the other at each size, so that
-  a time budget leaves whole comparisons. The SGD phase runs no physics: measured once.
+  backends: the physics backends to measure (default: resolve_physics(args.physics, args.env));
+  each env and training row is measured once per backend, one after the other at each size, so
+  that a time budget leaves whole comparisons. The SGD phase runs no physics: measured once.
   """
-  if impls is None:
-    impls = measure.resolve_impls(getattr(args, "impl", None), args.env)
+  if backends is None:
+    backends = measure.resolve_physics(args.physics, args.env)
   env_sweep = list(args.num_envs or (GPU_ENV_SWEEP if gpu else
                                      (QUICK_ENV_SWEEP if args.quick else CPU_ENV_SWEEP)))
   train_sweep = list(args.train_num_envs or (GPU_TRAIN_SWEEP if gpu else CPU_TRAIN_SWEEP))
@@ -209,37 +209,37 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
   train_target = 250_000 if gpu else 2_048
   rep = args.repeats
 
-  def tag(spec, impl):
-    return dict(spec, env_impl=impl, physics=impl or "n/a")
+  def tag(spec, physics):   # "n/a": an env without a physics setting
+    return dict(spec, physics=physics or "n/a")
 
-  def env_spec(n, impl):
+  def env_spec(n, physics):
     return tag({"kind": "env", "impl": "ours", "num_envs": n,
                 "steps": args.steps or env_steps_for(n, env_target), "repeats": rep,
-                "actions": args.env_actions}, impl)
+                "actions": args.env_actions}, physics)
 
-  def env_specs(n, impl):
+  def env_specs(n, physics):
     """Env-only at n; on Warp first the physics ceiling and the env's physics call alone (the
     same steps), so that every env-only row has its ceiling from the same run."""
-    e = env_spec(n, impl)
-    if impl != "warp" or getattr(args, "no_ceiling", False):
+    e = env_spec(n, physics)
+    if physics != "warp" or getattr(args, "no_ceiling", False):
       return [e]
     return [dict(e, kind="ceiling", impl="mujoco_warp"), dict(e, kind="mjx_step", impl="mjx"), e]
 
-  def train_spec(n, trainer, algo, impl):
+  def train_spec(n, trainer, algo, physics):
     return tag({"kind": "train", "impl": trainer, "algo": algo, "num_envs": n,
-                "updates": args.updates or updates_for(n, train_target), "repeats": rep}, impl)
+                "updates": args.updates or updates_for(n, train_target), "repeats": rep}, physics)
 
   def train_specs(n, with_env):
     """At size n: per backend env-only (with_env) and MHSA-CL-PPO, then Brax's, then our PPO."""
     specs = []
-    for impl in impls:
+    for physics in backends:
       if with_env:
-        specs += env_specs(n, impl)
-      specs.append(train_spec(n, "ours", OURS_ALGOS[0], impl))
+        specs += env_specs(n, physics)
+      specs.append(train_spec(n, "ours", OURS_ALGOS[0], physics))
     if not args.skip_brax:
-      specs += [train_spec(n, "brax", "brax-ppo", impl) for impl in impls]
+      specs += [train_spec(n, "brax", "brax-ppo", physics) for physics in backends]
     if not args.skip_ppo:
-      specs += [train_spec(n, "ours", OURS_ALGOS[1], impl) for impl in impls]
+      specs += [train_spec(n, "ours", OURS_ALGOS[1], physics) for physics in backends]
     return specs
 
   plan: List[Dict[str, Any]] = []
@@ -250,10 +250,11 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
       algos = OURS_ALGOS if not args.skip_ppo else OURS_ALGOS[:1]
       for a in algos:
         plan.append(tag({"kind": "sgd", "impl": "ours", "algo": a, "num_envs": primary,
-                         "repeats": rep}, impls[0]))
+                         "repeats": rep}, backends[0]))
         if a == OURS_ALGOS[0] and args.sgd_autodiff:   # beside it, so a time budget keeps both
           plan.append(dict(plan[-1], mhsa_fused_grad=False))
-  plan += [s for n in sorted(env_sweep) if n != primary for impl in impls for s in env_specs(n, impl)]
+  plan += [s for n in sorted(env_sweep) if n != primary for physics in backends
+           for s in env_specs(n, physics)]
   for n in train_sweep[1:]:
     with_env = n in env_sweep and all(p["num_envs"] != n or p["kind"] != "env" for p in plan)
     plan += train_specs(n, with_env)
@@ -265,7 +266,7 @@ def build_plan(args, gpu: bool, impls: Optional[List[Optional[str]]] = None) -> 
 def estimate_s(spec: Dict[str, Any], done: List[Dict[str, Any]], precompiled: bool = False) -> float:
   """Rough seconds for a measurement from what similar ones took."""
   same = [r for r in done if r.get("status") == "ok" and r["kind"] == spec["kind"]
-          and r.get("impl") == spec.get("impl") and r.get("env_impl") == spec.get("env_impl")]
+          and r.get("impl") == spec.get("impl") and r.get("physics") == spec.get("physics")]
   if not same:
     if precompiled:
       return {"env": 25.0, "train": 35.0}.get(spec["kind"], 20.0)
@@ -308,14 +309,14 @@ def run(args) -> int:
   info = measure.device_info()
   gpu = info["backend"] != "cpu"
   budget = args.time_budget if args.time_budget is not None else (GPU_TIME_BUDGET_S if gpu else 0.0)
-  impls = measure.resolve_impls(args.impl, args.env)
-  resolved = {req: (impls[0] if impls == [None] else measure.resolve_impls([req], args.env)[0]) or "n/a"
-              for req in args.impl}
+  backends = measure.resolve_physics(args.physics, args.env)
+  resolved = {req: (backends[0] if backends == [None] else
+                    measure.resolve_physics([req], args.env)[0]) or "n/a" for req in args.physics}
   print(f"physics: {', '.join(f'{k} -> {v}' for k, v in resolved.items())} on {info['device']} "
-        f"({info['backend']})" + ("" if measure.env_has_impl(args.env)
-                                  else f"; {args.env} has no impl setting"),
+        f"({info['backend']})" + ("" if measure.env_has_physics(args.env)
+                                  else f"; {args.env} has no physics setting"),
         file=sys.stderr, flush=True)
-  plan = build_plan(args, gpu, impls)
+  plan = build_plan(args, gpu, backends)
   print(json.dumps({"physics": resolved,
                     "plan": [{k: v for k, v in s.items() if k != "repeats"} for s in plan],
                     "isolate": args.isolate, "time_budget_s": budget or None, **info}), flush=True)
@@ -352,7 +353,7 @@ def run(args) -> int:
   if args.out:
     meta = {**info, "argv": [report.portable(a) for a in sys.argv[1:]], "isolate": args.isolate,
             "compile_cache": args.compile_cache,
-            "physics": [i or "n/a" for i in impls], "physics_requested": resolved}
+            "physics": [b or "n/a" for b in backends], "physics_requested": resolved}
     # The ahead-of-time compiles too: their cold times (Warp's kernels among them) are a cost a
     # fresh machine pays once, which the measurements, loading them from the cache, do not show.
     precompiled = [{k: v for k, v in r.items() if k != "cache_dir"} for r in pre.values()]

@@ -13,8 +13,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from mhsa_clppo.bench.report import row_physics  # noqa: E402
-
 SERIES = (  # (label, predicate, line style, marker)
     ("physics ceiling (raw MuJoCo Warp)", lambda r: r["kind"] == "ceiling", "-", "*"),
     ("MJX step loop (no env logic)", lambda r: r["kind"] == "mjx_step", "-", "x"),
@@ -45,7 +43,7 @@ def plot(paths, out: str, title: str = "") -> pathlib.Path:
   drawn = 0
   loaded = [load(p) for p in paths]
   labels = [lab for lab, _ in loaded]
-  backends = sorted({row_physics(r) for _, results in loaded for r in results})
+  backends = sorted({r["physics"] for _, results in loaded for r in results})
   by_physics = len(backends) > 1   # else today's styles, one per measurement
   for i, (path, (label, results)) in enumerate(zip(paths, loaded)):
     if labels.count(label) > 1:  # two files from the same kind of device: name the files
@@ -53,7 +51,7 @@ def plot(paths, out: str, title: str = "") -> pathlib.Path:
     color = colors[i % len(colors)]
     for phys in backends:
       for name, pred, ls, marker in SERIES:
-        sel = [r for r in results if pred(r) and row_physics(r) == phys]
+        sel = [r for r in results if pred(r) and r["physics"] == phys]
         fill = "full"
         if by_physics:
           ls, fill = PHYSICS_STYLE.get(phys, OTHER_PHYSICS_STYLE)

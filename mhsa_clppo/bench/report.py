@@ -29,11 +29,6 @@ def portable(text: str) -> str:
   return re.sub(r"(^|\s)/\S*/([^/\s]+\.json)", r"\1\2", text)
 
 
-def row_physics(r: Dict[str, Any]) -> str:
-  """A result row's physics backend; rows from before --impl existed were JAX (MJX)."""
-  return r.get("physics") or r.get("env_impl") or "jax"
-
-
 def _met(value: Optional[float], target: float) -> Optional[bool]:
   return None if value is None else value >= target
 
@@ -48,7 +43,7 @@ def ceiling_block(ok: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
   """Per num_envs with a Warp ceiling row: the ceiling, the MJX step loop and env-only steps/s
   of the same run, their ratios, and env-only / ceiling against TARGETS["env_over_ceiling"]."""
   rate = {(r["kind"], r["num_envs"]): r["steps_per_s"] for r in ok
-          if row_physics(r) == "warp" and r["kind"] in ("ceiling", "mjx_step", "env")}
+          if r["physics"] == "warp" and r["kind"] in ("ceiling", "mjx_step", "env")}
   bar = TARGETS["env_over_ceiling"]["min"]
   out = []
   for n in sorted(n for (k, n) in rate if k == "ceiling"):
@@ -61,15 +56,15 @@ def ceiling_block(ok: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
   return out
 
 
-def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+def cross_physics(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
   """Warp against JAX physics from rows of the same run (None unless both were measured), and
   the MuJoCo Warp targets: TARGETS' warp_train_over_warp_env at each size, and
   warp_train_over_jax_train at its num_envs (this run's, and its fixed reference)."""
-  phys = {row_physics(r) for r in ok}
+  phys = {r["physics"] for r in ok}
   if not {"jax", "warp"} <= phys:
     return None
-  env = {(row_physics(r), r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
-  train = {(row_physics(r), r["algo"], r["num_envs"]): r["steps_per_s"]
+  env = {(r["physics"], r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
+  train = {(r["physics"], r["algo"], r["num_envs"]): r["steps_per_s"]
            for r in ok if r["kind"] == "train"}
   env_rows = [{"num_envs": n, "warp_env_sps": env[("warp", n)], "jax_env_sps": env[("jax", n)],
                "warp_over_jax": env[("warp", n)] / env[("jax", n)]}
@@ -109,11 +104,11 @@ def cross_impl(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
 def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
               info: Dict[str, Any]) -> Dict[str, Any]:
   """The summary row: for each of our training rows its ratios to the env alone and to Brax's
-  PPO against TARGETS, and the SGD share of its update; Warp against JAX (cross_impl); the
+  PPO against TARGETS, and the SGD share of its update; Warp against JAX (cross_physics); the
   train.py start-up against its target; the rows counted by status."""
   ok = [r for r in results if r.get("status") == "ok"]
-  env = {(row_physics(r), r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
-  train = {(row_physics(r), r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "train"}
+  env = {(r["physics"], r["num_envs"]): r["steps_per_s"] for r in ok if r["kind"] == "env"}
+  train = {(r["physics"], r["algo"], r["num_envs"]): r for r in ok if r["kind"] == "train"}
   sgd = {(r["algo"], r["num_envs"]): r for r in ok   # no physics in it; the default gradients
          if r["kind"] == "sgd" and r.get("mhsa_fused_grad", True)}
   gpu = info.get("backend") not in (None, "cpu")
@@ -155,8 +150,8 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
   st = {r["label"]: r.get("first_log_s") for r in startup}
   startup_max = TARGETS["startup_first_update_s"]["max"]
   summary = {"summary": True, **info, "targets_are_for": "one GPU", "gpu_run": gpu,
-             "physics": sorted({row_physics(r) for r in results}),
-             "ratios": ratios, "ceiling": ceiling, "cross_impl": cross_impl(ok),
+             "physics": sorted({r["physics"] for r in results}),
+             "ratios": ratios, "ceiling": ceiling, "cross_physics": cross_physics(ok),
              "startup_first_update_s": st or None,
              "startup_target_s": startup_max if startup else None,
              "startup_cold_met": (st.get("cold") or math.inf) <= startup_max if startup else None,
@@ -183,7 +178,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
   start-up."""
   order = {"ceiling": 0, "mjx_step": 1, "env": 2, "train": 3, "sgd": 4}
   rows = sorted(results, key=lambda r: (order.get(r["kind"], 9), r.get("algo") or "", r["num_envs"],
-                                        row_physics(r)))
+                                        r["physics"]))
   yn = lambda v: "-" if v is None else ("met" if v else "NOT met")
   lines = [f"Device: {summary.get('device')} ({summary.get('backend')}), jax {summary.get('jax')}", "",
            "| measurement | physics | num_envs | env steps/s | compile s | peak MiB | XLA MiB | status |",
@@ -193,7 +188,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
             else f"{r['kind']} {r['impl']} {r.get('algo')}")
     if r.get("mhsa_fused_grad") is False:
       name += " (MHSA autodiff)"
-    physics = row_physics(r) if r["kind"] != "sgd" else "-"
+    physics = r["physics"] if r["kind"] != "sgd" else "-"
     lines.append(f"| {name} | {physics} | {r['num_envs']} | {fmt_num(r.get('steps_per_s'))} | "
                  f"{fmt_num(r.get('cold_compile_s', r.get('compile_s')), 1)} | {mib(r.get('peak_bytes'))} | "
                  f"{mib(r.get('xla_bytes'))} | {r.get('status')} |")
@@ -204,7 +199,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
     for r in summary["ratios"]:
       goal = (f">= {r['target_train_over_env']}: {yn(r.get('train_over_env_met'))}"
               if "target_train_over_env" in r else yn(None))
-      lines.append(f"| {r.get('physics', 'jax')} | {r['algo']} | {r['num_envs']} | "
+      lines.append(f"| {r['physics']} | {r['algo']} | {r['num_envs']} | "
                    f"{fmt_num(r.get('ours_train_over_ours_env'), 3)} | "
                    f"{goal} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
                    f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
@@ -218,7 +213,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
                    f"{fmt_num(r['mjx_step_sps'])} | {fmt_num(r['env_sps'])} | "
                    f"{fmt_num(r['mjx_step_over_ceiling'], 2)} | {fmt_num(r['env_over_mjx_step'], 2)} | "
                    f"{fmt_num(r['env_over_ceiling'], 2)} | >= {r['target']:g} | {yn(r['met'])} |")
-  x = summary.get("cross_impl")
+  x = summary.get("cross_physics")
   if x:
     lines += ["", "| warp / jax, same run | num_envs | warp steps/s | jax steps/s | warp/jax |",
               "|---|---:|---:|---:|---:|"]

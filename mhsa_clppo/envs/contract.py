@@ -6,6 +6,11 @@ action_size) plus:
   config.episode_length   time limit in control steps (applied by Brax's EpisodeWrapper)
   final_target            the task's own success threshold (the paper's final criterion)
   failure_modes           names of the ways an episode can fail early, e.g. ("dropped",)
+  physics                 the backend that steps it, resolved: "jax" (MJX), "warp" (MuJoCo Warp);
+                          "mujoco" for the hand's plain-MuJoCo twin; "n/a" for an env without
+                          one (the tests' toy problem). Logs, checkpoints and JSON records name
+                          the backend by this word; a config that chooses one has the key
+                          `physics` ("auto" | "jax" | "warp")
 
 and these keys in every State it returns (scalars per env, float32):
 
@@ -39,6 +44,7 @@ class TaskEnv(Protocol):
   action_size: int
   final_target: float
   failure_modes: Tuple[str, ...]
+  physics: str
 
   def reset(self, rng: jax.Array): ...
 
@@ -47,7 +53,8 @@ class TaskEnv(Protocol):
 
 def check(env) -> None:
   """Raises TypeError naming what an env lacks (shapes only: nothing is compiled or run)."""
-  for attr in ("observation_size", "action_size", "final_target", "failure_modes", "config"):
+  for attr in ("observation_size", "action_size", "final_target", "failure_modes", "physics",
+               "config"):
     if not hasattr(env, attr):
       raise TypeError(f"{type(env).__name__} lacks {attr!r} (mhsa_clppo.envs.contract)")
   if "episode_length" not in env.config:

@@ -120,7 +120,7 @@ REST_MAX_ANG_SPEED = 0.5
 REST_REGION = {"x": (-0.06, 0.10), "y": (-0.05, 0.05), "z": (-0.008, 0.03)}
 OBS_QUATS = ("hemisphere", "raw")
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
-IMPLS = ("auto", "jax", "warp")
+PHYSICS = ("auto", "jax", "warp")
 # MuJoCo Warp's per-world overflow bits (mujoco_warp OverflowType) that mean lost contacts or
 # constraint rows: NEFC 1, NJMAX_NNZ 2, BROADPHASE 4, NARROWPHASE 8, CCD 16, NVMAX 128. Bits
 # 512/1024 (solver/linesearch iteration limit) are normal with iterations=4 and not counted.
@@ -211,7 +211,7 @@ def legacy_config() -> ml_collections.ConfigDict:
   c.unstable_qvel = 100.0   # |qvel| above this (or NaN) is a blown-up simulation
   # Physics backend: "jax" (MJX), "warp" (MuJoCo Warp, CUDA GPUs; needs warp-lang) or "auto"
   # (Warp on a CUDA GPU when warp-lang imports, else JAX: on a CPU Warp is far slower).
-  c.impl = "auto"
+  c.physics = "auto"
   # MuJoCo Warp's buffers: contacts per env (all worlds share naconmax * batch) and constraint
   # rows per env. Measured maxima: docs/task_design_notes.md; these leave headroom.
   c.naconmax = 32     # this hand: 12 cube-hand pairs, up to 30 contacts
@@ -307,17 +307,17 @@ def dr_config() -> ml_collections.ConfigDict:
   return c
 
 
-def resolve_impl(impl: str) -> str:
-  """"jax" or "warp" for a config's impl ("auto": Warp on a CUDA GPU when warp-lang imports)."""
-  if impl not in IMPLS:
-    raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
-  if impl == "jax" or (impl == "auto" and jax.default_backend() != "gpu"):
+def resolve_physics(physics: str) -> str:
+  """"jax" or "warp" for a config's physics ("auto": Warp on a CUDA GPU when warp-lang imports)."""
+  if physics not in PHYSICS:
+    raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {physics!r}")
+  if physics == "jax" or (physics == "auto" and jax.default_backend() != "gpu"):
     return "jax"
   try:
     import warp  # pylint: disable=import-outside-toplevel
   except ImportError:
-    if impl == "warp":   # MJX's own error, later, is a long traceback
-      raise ImportError('impl="warp" needs warp-lang: pip install -e ".[warp]"') from None
+    if physics == "warp":   # MJX's own error, later, is a long traceback
+      raise ImportError('physics="warp" needs warp-lang: pip install -e ".[warp]"') from None
     return "jax"
   # No init banner and no per-module load lines (one per kernel, ~40 a run), whether Warp was
   # asked for by name or picked by "auto".
@@ -327,8 +327,8 @@ def resolve_impl(impl: str) -> str:
 
 def validate_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError (one line) for settings that make no sense."""
-  if c.impl not in IMPLS:
-    raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {c.impl!r}")
+  if c.physics not in PHYSICS:
+    raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {c.physics!r}")
   if int(c.naconmax) <= 0 or int(c.njmax) <= 0:
     raise ValueError(f"naconmax and njmax must be positive, got {c.naconmax}, {c.njmax}")
   n_sub = round(c.ctrl_dt / c.sim_dt)
@@ -415,11 +415,11 @@ class HandCubeFlip(Env):
     self._n_substeps = round(c.ctrl_dt / c.sim_dt)
     self.mj_model = mujoco.MjModel.from_xml_path(str(resources.xml_path(c.model_xml)))
     self.mj_model.opt.timestep = c.sim_dt
-    self.impl = resolve_impl(c.impl)
+    self.physics = resolve_physics(c.physics)   # contract: the resolved backend
     # This process's first device: MJX's default, jax.devices()[0], is process 0's in a
     # multi-process run, out of reach of the others.
-    self.mjx_model = mjx.put_model(self.mj_model, impl=self.impl, device=jax.local_devices()[0])
-    if self.impl == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
+    self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=jax.local_devices()[0])
+    if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
     self._batch_size = 1
@@ -513,12 +513,12 @@ class HandCubeFlip(Env):
 
   def set_batch_size(self, n: int) -> None:
     """Envs per vmapped batch. MuJoCo Warp allocates contacts for the whole batch (naconmax *
-    n, shared by all worlds), so reset() must know it; no effect with impl="jax"."""
+    n, shared by all worlds), so reset() must know it; no effect with physics "jax"."""
     self._batch_size = int(n)
 
   def _make_data(self) -> mjx.Data:
     """The initial Data (qpos0, zeros), built once on the host per batch size."""
-    if self.impl == "jax":
+    if self.physics == "jax":
       return mjx.make_data(self.mjx_model, impl="jax")
     if self._batch_size not in self._data_cache:
       # reset() runs under jit/vmap: concrete arrays, not tracers that would leak into the cache.
@@ -530,8 +530,8 @@ class HandCubeFlip(Env):
 
   def _overflow(self, data: mjx.Data) -> jax.Array:
     """1.0 if MuJoCo Warp dropped contacts or constraint rows in this episode (the bits are
-    sticky until reset), else 0.0 (always with impl="jax", which never drops them)."""
-    if self.impl != "warp":
+    sticky until reset), else 0.0 (always with physics "jax", which never drops them)."""
+    if self.physics != "warp":
       return jnp.zeros(())
     return ((data._impl.overflow & WARP_CAPACITY_OVERFLOW) != 0).astype(real_dtype())  # pylint: disable=protected-access
 

@@ -48,6 +48,7 @@ class Episode:
 
 class HandCubeMujoco:
   """One plain-MuJoCo simulator for many episodes; `env` (HandCubeFlip) decides every rule."""
+  physics = "mujoco"   # the env contract's name for this backend (float64, on the CPU)
 
   def __init__(self, env: Optional[hand_cube.HandCubeFlip] = None, config=None):
     self.env = env if env is not None else hand_cube.HandCubeFlip(config)

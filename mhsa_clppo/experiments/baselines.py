@@ -91,7 +91,7 @@ def measure(env, env_name: str, env_set: Sequence[str], starts: int, search: int
   the best 5 of them then run on all starts."""
   t0 = time.time()
   length = int(env.config.episode_length)
-  log(f"{env_name} (physics {env.impl}) on {jax.devices()[0].device_kind}: {starts} starts, "
+  log(f"{env_name} (physics {env.physics}) on {jax.devices()[0].device_kind}: {starts} starts, "
       f"{length} steps")
   keys = jax.random.split(jax.random.PRNGKey(seed), starts)
   rng = np.random.default_rng(seed)
@@ -120,7 +120,7 @@ def measure(env, env_name: str, env_set: Sequence[str], starts: int, search: int
     return dict(name=name, successes=k, starts=n, success_rate=k / n, ci95=wilson_interval(k, n),
                 **(extra or {}))
   return {"env": env_name, "env_set": list(env_set), "start": start_region(env),
-          "physics": env.impl,
+          "physics": env.physics,
           "device": jax.devices()[0].device_kind,
           "seed": seed, "starts": starts, "episode_length": length,
           "searched": int(len(cands)), "structured": int(len(cands) - extra),

@@ -41,7 +41,7 @@ def paired(loaded, episodes: int, seed: int, against: str = "mujoco",
   return {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
           "episodes": episodes, "seed": seed,
           "mjx_float": "float64" if jax.config.jax_enable_x64 else "float32",
-          "mjx_impl": str(loaded.env.impl),
+          "physics": str(loaded.env.physics),
           "mjx_success_rate": runs["mjx"]["success_rate"],
           "against": ("plain MuJoCo" if against == "mujoco" else
                       f"MJX with {other_num_envs} episodes at once (vs {runs['mjx']['num_envs']})"),

@@ -18,9 +18,9 @@ ORDER = ["ddpg", "ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo"]
 
 
 def physics_of(cfg) -> str:
-  """The physics backend a trainer config's env will run on here ("jax" for envs without one)."""
-  from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
-  return hand_cube.resolve_impl(cfg.env.impl) if "impl" in cfg.env else "jax"
+  """The physics backend a trainer config's env runs on here (the env's `physics`)."""
+  from mhsa_clppo import envs  # pylint: disable=import-outside-toplevel
+  return envs.load(cfg.env_name, config=cfg.env).physics
 
 
 def load(results: pathlib.Path) -> Dict[str, dict]:

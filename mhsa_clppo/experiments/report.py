@@ -324,10 +324,8 @@ PHYSICS = {"jax": "MJX-JAX", "warp": "MuJoCo Warp"}
 
 
 def _physics(rec) -> str:
-  """The physics a grid row trained on: as `run` resolved it, or (records written before it
-  recorded that) as the config asked."""
-  impl = rec.get("physics") or rec.get("config", {}).get("env", {}).get("impl", "jax")
-  return PHYSICS.get(impl, impl)
+  """The physics a grid row trained on, as `run` resolved it."""
+  return PHYSICS.get(rec["physics"], rec["physics"])
 
 
 # Said once in the report because a reader cannot tell from "± std" alone, and with 2-3 seeds

@@ -151,8 +151,8 @@ def write(results: pathlib.Path, doc: pathlib.Path, plot: pathlib.Path, root: pa
   for f in paired:
     d = json.loads(f.read_text())
     either = d["same_outcome_where_either_succeeded"]
-    # Files written by older versions name neither: MJX-JAX in float32.
-    extras = [x for x in (d.get("mjx_impl", "jax"), d.get("mjx_float", "float32"))
+    # Files written by older versions do not name the float width: float32.
+    extras = [x for x in (d["physics"], d.get("mjx_float", "float32"))
               if x not in ("jax", "float32")]
     mjx = "MJX" + (f" ({', '.join(extras)})" if extras else "")
     lines += [f"{f.stem}: {d['episodes']} episodes of `{d['env']}`"

@@ -1,6 +1,7 @@
-"""Orbax checkpoints of the whole learner state plus the run config as JSON.
+"""Orbax checkpoints of the whole learner state.
 
-Layout: <run>/checkpoints/<update>/{state, config}. Orbax writes each step to a temporary folder
+Layout: <run>/checkpoints/<update>/state, beside the run's manifest <run>/run.json (its settings
+and provenance: manifest.py). Orbax writes each step to a temporary folder
 (<update>.orbax-checkpoint-tmp) and renames it when complete, so a kill during a save leaves the
 previous step as the latest readable one (an unfinished step is never listed); a save that fails
 (a full disk) removes its temporary folder, and a new manager removes those a kill left.
@@ -9,7 +10,6 @@ previous step as the latest readable one (an unfinished step is never listed); a
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import pathlib
@@ -54,8 +54,8 @@ def _unflat(flat: Dict[str, Any], template: Any) -> Any:
   return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
 
-def save(mgr: ocp.CheckpointManager, step: int, state: Any, config: Dict[str, Any]) -> None:
-  """Saves `state` (any pytree of arrays) and `config` (JSON-able dict) as step `step`.
+def save(mgr: ocp.CheckpointManager, step: int, state: Any) -> None:
+  """Saves `state` (any pytree of arrays) as step `step`.
 
   A failed save raises utils.WriteError (one line) and leaves no trace of `step`; the steps
   saved before are untouched (orbax deletes old steps only after a save completes)."""
@@ -63,8 +63,7 @@ def save(mgr: ocp.CheckpointManager, step: int, state: Any, config: Dict[str, An
   level = absl.level
   absl.setLevel(logging.CRITICAL)   # orbax's threads log each failed write with a traceback
   try:
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
-                                           config=ocp.args.JsonSave(config)), force=True)
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state))), force=True)
     mgr.wait_until_finished()
   except Exception as e:  # pylint: disable=broad-except  (TensorStore's errors are ValueErrors)
     with contextlib.suppress(Exception):
@@ -96,7 +95,7 @@ def find_step_dir(path: str | pathlib.Path) -> pathlib.Path:
     raise CheckpointError(f"no such path: {p}")
   if not p.is_dir():
     raise CheckpointError(f"not a checkpoint folder: {p}")
-  if (p / "state").is_dir() and (p / "config").is_dir():
+  if (p / "state").is_dir():
     return p
   root = p / "checkpoints" if (p / "checkpoints").is_dir() else p
   steps = sorted((int(d.name), d) for d in root.iterdir()
@@ -111,12 +110,9 @@ def find_step_dir(path: str | pathlib.Path) -> pathlib.Path:
   return steps[-1][1]
 
 
-def read_config(step_dir: pathlib.Path) -> Dict[str, Any]:
-  f = step_dir / "config" / "metadata"
-  try:
-    return json.loads(f.read_text())
-  except (OSError, ValueError) as e:
-    raise CheckpointError(f"unreadable checkpoint config {f}: {e.__class__.__name__}") from None
+def run_dir(step_dir: pathlib.Path) -> pathlib.Path:
+  """The run folder a step folder belongs to (<run>/checkpoints/<update>), where its run.json is."""
+  return step_dir.parent.parent
 
 
 def saved_shapes(step_dir: pathlib.Path) -> Optional[Dict[str, Tuple[int, ...]]]:

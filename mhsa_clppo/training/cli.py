@@ -12,8 +12,9 @@ Examples:
   python train.py ... --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 0   # host 0 of 2
                                                     # (docs/distributed.md: clusters, SLURM)
 
-Writes to --out: config.json, metrics.jsonl, TensorBoard events (tb/), learning_curve.png and
-orbax checkpoints (checkpoints/<update>/) of the whole learner state.
+Writes to --out: run.json (settings and provenance: training/manifest.py), metrics.jsonl,
+TensorBoard events (tb/), learning_curve.png and orbax checkpoints (checkpoints/<update>/) of
+the whole learner state.
 
 Exit codes: 0 done; 130 stopped by Ctrl-C / SIGTERM (checkpoint saved); 2 bad input, e.g. an
 --out that cannot be written (one line, nothing written); 74 a write failed during the run, e.g.
@@ -133,11 +134,11 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
   """(trainer ConfigDict, run folder) from parsed flags: the run's saved settings with --resume,
   else the algo's defaults for the env and device (`device_config`); then flags, --set and
   --env-set on top (`with_overrides`)."""
-  from mhsa_clppo.training import checkpoint, loading, slim  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.training import checkpoint, loading, manifest  # pylint: disable=import-outside-toplevel
   if args.init_from is not None and not args.resume:   # the source's algo and env by default
     try:
-      src = slim.as_trained(checkpoint.read_config(checkpoint.find_step_dir(args.init_from)))
-    except checkpoint.CheckpointError as e:
+      src, _ = manifest.read(checkpoint.run_dir(checkpoint.find_step_dir(args.init_from)))
+    except (checkpoint.CheckpointError, manifest.ManifestError) as e:
       raise ValueError(f"--init-from: {e}") from None
     args.algo = args.algo or src.get("algo")
     args.env = args.env or src.get("env_name")
@@ -149,11 +150,10 @@ def make_config(args: argparse.Namespace, backend: str = "cpu", device_count: in
   if args.resume:
     # The run's own settings, then whatever this command line overrides.
     first = out if args.num_seeds == 1 else os.path.join(out, "seed0")
-    found = checkpoint.latest(first)
-    if found is None:
+    if checkpoint.latest(first) is None:
       raise ValueError(f"--resume: no checkpoint to resume in {first} (drop --resume to start "
                        f"a fresh run)")
-    cfg = loading.config_from_saved(slim.as_trained(checkpoint.read_config(found[1])))
+    cfg = loading.config_from_settings(manifest.as_trained(*manifest.read(first)))
     for name, key in (("algo", "algo"), ("env", "env_name")):
       if getattr(args, name) is not None and getattr(args, name) != cfg[key]:
         raise ValueError(f"--resume: the run in {out} trains {key}={cfg[key]!r}, not "

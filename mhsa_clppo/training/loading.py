@@ -1,8 +1,8 @@
-"""Rebuild a trained policy from its checkpoint folder: config -> agent -> checked restore.
+"""Rebuild a trained policy from its run folder: run.json's settings -> agent -> checked restore.
 
-The saved config alone decides what is built (trainer module, networks, env and its config);
-`checkpoint.restore` is the one restore path, with its shape and finite checks, here and in
-train.py --resume alike.
+The manifest's settings alone decide what is built (trainer module, networks, env and its
+config); `checkpoint.restore` is the one restore path, with its shape and finite checks, here
+and in train.py --resume alike.
 """
 
 from __future__ import annotations
@@ -15,72 +15,52 @@ import jax
 import ml_collections
 
 from mhsa_clppo import config as config_lib, training
-from mhsa_clppo.training import checkpoint, networks
-
-
-# Written beside the trainer settings: by a slim export (slim.write: what was trained, on which
-# backend), and the physics backend the saved env batch ran on (run.train).
-METADATA_KEYS = ("env_steps_trained", "trained_num_envs", "trained_num_minibatches",
-                 "trained_physics", "physics")
-# Provenance beside the trainer settings that a resume carries on: a warm start's source
-# (run.warm_start, train.py --init-from).
-RECORD_KEYS = ("init_from",)
-# Settings older runs saved that no longer exist (DDPG's placeholders for PPO-only keys).
-LEGACY_KEYS = {"ddpg": ("num_minibatches", "num_epochs")}
+from mhsa_clppo.training import checkpoint, manifest, networks
 
 
 class LoadError(Exception):
-  """A checkpoint whose config cannot be turned back into an agent (one-line message)."""
+  """A checkpoint whose manifest cannot be turned back into an agent (one-line message)."""
 
 
-def config_from_saved(saved: Dict[str, Any]) -> ml_collections.ConfigDict:
-  """The trainer ConfigDict a run was saved with: its algo's defaults for its env, overridden by
-  every saved value (type-checked). Runs saved before the env config lived under `env` kept
-  only dotted `env_overrides`; those are applied to the env's defaults."""
-  if not isinstance(saved, dict) or "algo" not in saved:
-    raise LoadError("the saved config names no algo")
-  saved = dict(saved)
-  legacy = saved.pop("env_overrides", None)
-  if legacy is not None and "env" not in saved:
-    saved["env"] = {}
-    # Before the env config moved under `env`, the benchmark name meant the first hand.
-    if saved.get("env_name") == "UnderactuatedHandCubeFlip":
-      saved["env_name"] = "UnderactuatedHandCubeFlipLegacy"
-  for k in METADATA_KEYS + RECORD_KEYS + LEGACY_KEYS.get(saved["algo"], ()):
-    saved.pop(k, None)
-  init = saved.get("env", {}).get("init")
-  if isinstance(init, dict):
-    # Saved before the start region had a yaw centre and y slots: yaw was centred
-    # on 0 and y uniform, whereas the benchmark's defaults are now pi and the finger grooves;
-    # before the yaw gap existed every heading in the range was drawn.
-    saved["env"] = dict(saved["env"], init={"cube_yaw": 0.0, "cube_y_slots": [],
-                                            "cube_yaw_gap": 0.0, **init})
+def config_from_settings(settings: Dict[str, Any]) -> ml_collections.ConfigDict:
+  """The trainer ConfigDict of a run's settings: its algo's defaults for its env, overridden by
+  every saved value (type-checked; a setting added after the run was saved keeps its default)."""
+  if not isinstance(settings, dict) or "algo" not in settings:
+    raise LoadError("the saved settings name no algo")
   try:
-    cfg = training.default_config(saved["algo"], saved.get("env_name"))
-    if "obs_quat" in cfg.env and "obs_quat" not in saved.get("env", {"obs_quat": None}):
-      # Trained (before version 0.2) on the simulator's quaternion, either sign.
-      saved["env"] = dict(saved["env"], obs_quat="raw")
-    if legacy:
-      cfg.env = config_lib.apply_overrides(cfg.env, legacy, what="env config")
-    return config_lib.apply_overrides(cfg, config_lib.flatten(saved), what="saved config")
+    cfg = training.default_config(settings["algo"], settings.get("env_name"))
+    return config_lib.apply_overrides(cfg, config_lib.flatten(settings), what="saved config")
   except (ValueError, KeyError, TypeError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-    raise LoadError(f"cannot rebuild the agent from its config: {msg}") from None
+    raise LoadError(f"cannot rebuild the agent from its settings: {msg}") from None
+
+
+def read(step_dir: pathlib.Path) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+  """(settings, provenance) of the run a step folder belongs to; LoadError (one line)."""
+  try:
+    return manifest.read(checkpoint.run_dir(step_dir))
+  except manifest.ManifestError as e:
+    raise LoadError(str(e)) from None
 
 
 @dataclasses.dataclass
 class Loaded:
-  """A restored checkpoint: what acting needs, rebuilt from the saved config alone."""
+  """A restored checkpoint: what acting needs, rebuilt from its run's settings alone."""
   step_dir: pathlib.Path
   config: ml_collections.ConfigDict   # the trainer config
   module: Any                         # the trainer module (ppo.py, ddpg.py)
   agent: Any
   params: networks.PolicyParams       # actor params + observation normaliser
   step: int                           # the checkpoint's step (updates done)
-  env_steps: Optional[int]            # env steps trained
-  init_from: Optional[Dict[str, Any]] = None   # a warm start's source (train.py --init-from)
+  env_steps: int                      # env steps trained
+  provenance: Dict[str, Any]          # run.json's (manifest.py)
   env_set: Tuple[str, ...] = ()       # the --env-set 'KEY=VALUE' strings that changed the saved env
   cache: Dict = dataclasses.field(default_factory=dict)   # compiled runners, by their settings
+
+  @property
+  def init_from(self) -> Optional[Dict[str, Any]]:
+    """A warm start's source (train.py --init-from), or None."""
+    return self.provenance["init_from"]
 
   @property
   def algo(self) -> str:
@@ -108,18 +88,18 @@ class Loaded:
         actor, params.actor_params, networks.normalize(params.normalizer, obs))
 
 
-def load(path, impl: Optional[str] = "jax") -> Loaded:
-  """Finds the step folder, rebuilds the agent from its saved config and restores the policy.
+def load(path, physics: Optional[str] = "jax") -> Loaded:
+  """Finds the step folder, rebuilds the agent from its run's settings and restores the policy.
 
-  impl: the physics backend to act in, whatever the run trained with (default "jax": MJX is
+  physics: the backend to act in, whatever the run trained with (default "jax": MJX is
   bit-reproducible with deterministic GPU ops, MuJoCo Warp is not); None keeps the saved one.
   """
   step_dir = checkpoint.find_step_dir(path)
-  saved = checkpoint.read_config(step_dir)
+  settings, prov = read(step_dir)
   try:
-    cfg = config_from_saved(saved)
-    if impl is not None and "impl" in cfg.env:
-      cfg.env.impl = impl
+    cfg = config_from_settings(settings)
+    if physics is not None and "physics" in cfg.env:
+      cfg.env.physics = physics
     if cfg.get("mhsa_pallas"):
       # The Pallas kernels pay only in a GPU's SGD phase; acting from a checkpoint (evaluation,
       # ONNX export, the MuJoCo twin) uses the XLA layer: the same values on every backend.
@@ -140,9 +120,8 @@ def load(path, impl: Optional[str] = "jax") -> Loaded:
   params = networks.PolicyParams(got["actor_params"], got["normalizer"])
   update = int(got["update"])
   step = int(step_dir.name) if step_dir.name.isdigit() else update
-  # An exported (slim) checkpoint keeps one env of the batch; it records what was trained.
-  env_steps = saved.get("env_steps_trained", update * int(agent.steps_per_update))
-  return Loaded(step_dir, cfg, module, agent, params, step, env_steps, saved.get("init_from"))
+  return Loaded(step_dir, cfg, module, agent, params, step,
+                manifest.env_steps(settings, prov, update), prov)
 
 
 def load_with_env_set(path, env_set: Optional[Iterable[str]]) -> Loaded:

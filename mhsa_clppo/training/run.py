@@ -23,7 +23,7 @@ import numpy as np
 
 from mhsa_clppo import plotting, utils
 from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config,
-                                 distributed, slim, trainer_module)
+                                 distributed, manifest, trainer_module)
 
 # One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
 # learning curves of the grid, fine enough to show the first 10% of a run.
@@ -96,9 +96,9 @@ def _keep_until(path: pathlib.Path, update: int) -> List[Dict[str, Any]]:
   return kept
 
 
-# Config keys that may differ between a run and its resumption; all others must match.
+# Settings that may differ between a run and its resumption; all others must match.
 # mhsa_fused_grad and mhsa_pallas change how the layer is computed, not what it computes.
-RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices", "physics",
+RESUMABLE_KEYS = ("total_steps", "checkpoint_every", "updates_per_call", "num_devices",
                   "mhsa_fused_grad", "mhsa_pallas")
 
 
@@ -123,12 +123,13 @@ CRITIC_FIELDS = ("critic_params", "critic_opt", "privileged_normalizer")
 
 def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
                num_seeds: int) -> tuple[Any, Dict[str, Any]]:
-  """(state with the learned fields of `source`'s latest checkpoint, a provenance record for the
-  run's config). Every vmapped seed starts from the same learner. Raises ConfigMismatch for
-  another algorithm, CheckpointError for networks of other shapes (one line each)."""
+  """(state with the learned fields of `source`'s latest checkpoint, the record of it for the
+  run's provenance, init_from). Every vmapped seed starts from the same learner. Raises
+  ConfigMismatch for another algorithm, CheckpointError for networks of other shapes,
+  ManifestError for a source without a manifest (one line each)."""
   step_dir = checkpoint.find_step_dir(source)
-  raw = checkpoint.read_config(step_dir)
-  saved = slim.as_trained(raw)
+  settings, prov = manifest.read(checkpoint.run_dir(step_dir))
+  saved = manifest.as_trained(settings, prov)
   algo = agent.cfg.algo
   if saved.get("algo") != algo:
     raise ConfigMismatch(f"--init-from: {step_dir} is a {saved.get('algo')} checkpoint; this run "
@@ -150,15 +151,14 @@ def warm_start(state: Any, mod: Any, agent: Any, source: str | pathlib.Path,
   # Each leaf keeps the placement (device, sharding) of the fresh state it replaces.
   got = jax.tree.map(lambda new, old: distributed.to_global(new, old.sharding), got,
                      {f: getattr(state, f) for f in got})
-  steps = raw.get("env_steps_trained")   # a slim export records it; a run's step folder is
-  if steps is None and step_dir.name.isdigit() and "unroll_length" in saved:   # its update
-    steps = int(step_dir.name) * int(saved["num_envs"]) * int(saved["unroll_length"])
+  steps = (manifest.env_steps(settings, prov, int(step_dir.name)) if step_dir.name.isdigit()
+           else prov["env_steps_trained"])   # a run's step folder is named by its update
   record = {"checkpoint": str(step_dir), "env_name": saved.get("env_name"),
             "env_steps_trained": steps}
   if other_critic:
     record["fresh_critic"] = True
-  if saved.get("init_from"):   # a warm start of a warm start keeps the whole chain
-    record["init_from"] = saved["init_from"]
+  if prov["init_from"]:   # a warm start of a warm start keeps the whole chain
+    record["init_from"] = prov["init_from"]
   return state.replace(**got), record
 
 
@@ -288,7 +288,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   """Trains per `cfg` into `out`; returns the last logged row of seed 0 (plus timings).
 
   init_from: a checkpoint to warm-start a fresh run from (`warm_start`), e.g. a nominal policy
-  fine-tuned on the domain-randomised env; its record is saved in the run's config.
+  fine-tuned on the domain-randomised env; its record is in the run's provenance (run.json).
   from_intact: with resume, a damaged latest checkpoint is set aside (<step>.damaged) and the
   newest intact one continued; without it, a damaged latest checkpoint is an error that names
   the intact one (`_intact_step`).
@@ -311,19 +311,21 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   if mesh is not None and num_seeds > 1:
     raise ValueError("--num-seeds > 1 runs on one device; drop --devices or train seeds apart")
   agent = mod.make_agent(cfg, mesh=mesh)
-  if getattr(agent.env, "impl", None) == "warp" and (num_seeds > 1 or mesh is not None):
+  physics = agent.env.physics
+  if physics == "warp" and (num_seeds > 1 or mesh is not None):
     # Warp's contact buffers are shared by all worlds of a batch: vmapped seeds would share one
     # and per-seed slicing breaks them; sharding them over devices is untested.
     raise ValueError("MuJoCo Warp physics trains one seed on one device: drop --num-seeds / "
-                     "--devices, or pass --env-set impl=jax")
+                     "--devices, or pass --env-set physics=jax")
   cfg_dict = cfg.to_dict()
 
   # Seed k of a vmapped group is exactly the run `--seed cfg.seed + k`.
   seeds = [cfg.seed + k for k in range(num_seeds)]
-  # "physics" records the backend the env batch in the checkpoints runs on (env.impl "auto"
+  seed_cfgs = [dict(cfg_dict, seed=s) for s in seeds]
+  # The provenance records the backend the env batch in the checkpoints runs on (physics "auto"
   # resolves per machine), so that a resume elsewhere knows whether it can keep that batch.
-  physics = getattr(agent.env, "impl", None)
-  seed_cfgs = [dict(cfg_dict, seed=s, **({"physics": physics} if physics else {})) for s in seeds]
+  prov = manifest.provenance(physics, None, cfg.num_envs, cfg.get("num_minibatches"))
+  provs = [dict(prov) for _ in seeds]
   if resume and init_from is not None:
     raise ValueError("--init-from starts a new run; --resume continues one from its own checkpoint")
   if resume and checkpoint.latest(dirs[0]) is None:
@@ -337,14 +339,14 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       if found is None:
         raise checkpoint.CheckpointError(f"--resume: no checkpoint in {d}")
       found = _intact_step(found, template, from_intact, num_seeds, log)
-      raw = checkpoint.read_config(found[1])
-      exported = slim.is_slim(raw)
-      saved = slim.as_trained(raw)
-      if "init_from" in saved:   # a warm-started run keeps its provenance across resumes
-        seed_cfgs[len(states)]["init_from"] = saved["init_from"]
+      settings, saved_prov = manifest.read(d)
+      exported = manifest.is_export(settings, saved_prov)
+      saved = manifest.as_trained(settings, saved_prov)
+      # A warm start's source and the run's start carry on across resumes.
+      provs[len(states)].update(init_from=saved_prov["init_from"], created=saved_prov["created"])
       check_resumable(saved, seed_cfgs[len(states)], default_config(cfg.algo, cfg.env_name).to_dict())
       unreadable = None
-      if not exported and saved.get("physics", physics) == physics:
+      if not exported and saved_prov["physics"] == physics:
         try:
           states.append(checkpoint.restore(found[1], template))
           continue
@@ -355,7 +357,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       # start a fresh env batch (as the first update does).
       why = ("is a slim export (one env)" if exported else
              f"has an unreadable env batch ({unreadable})" if unreadable else
-             f"ran its envs on {saved['physics']} physics, this run on {physics}")
+             f"ran its envs on {saved_prov['physics']} physics, this run on {physics}")
       log(f"resume: {d} {why}: keeping the learner, starting a fresh batch of envs")
       got = checkpoint.restore_learner(found[1], template)
       keys = jax.random.split(jax.random.fold_in(got["rng"], 1), cfg.num_envs)
@@ -368,28 +370,33 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     state = mod.init_state(agent, keys[0]) if num_seeds == 1 else mod.init_state_seeds(agent, keys)
     if init_from is not None:
       state, source = warm_start(state, mod, agent, init_from, num_seeds)
-      for c in seed_cfgs:
-        c["init_from"] = source
+      for p in provs:
+        p["init_from"] = source
       steps = source["env_steps_trained"]
       log(f"warm start from {source['checkpoint']} ({source['env_name']}"
           f"{'' if steps is None else f', {steps:,} env steps'}): its networks, optimisers, "
           f"normaliser and curriculum; fresh update counter, RNG and env batch")
   # After the resume (which may have set a damaged step aside): the managers list the steps.
   mgrs = [checkpoint.manager(d) for d in dirs]
-  for d, c in zip(dirs, seed_cfgs):
+  update0 = int(jnp.ravel(state.update)[0])
+
+  def write_manifests(update: int) -> None:
+    """Each seed's run.json, its provenance at `update` (at the start and after each save)."""
+    for d, c, p in zip(dirs if lead else [], seed_cfgs, provs):
+      manifest.write(d, c, dict(p, env_steps_trained=update * agent.steps_per_update))
+
+  for d in dirs:
     d.mkdir(parents=True, exist_ok=True)
-    if lead:
-      utils.write_text(d / "config.json", json.dumps(c, indent=2))
+  write_manifests(update0)
   loggers = [_Logger(d, resume) for d in dirs] if lead else []
 
   chunk = mod.train_chunk if num_seeds == 1 else mod.train_chunk_seeds
   per_call = int(cfg.updates_per_call)
   total_updates = per_call * math.ceil(cfg.total_steps / agent.steps_per_update / per_call)
-  update0 = int(jnp.ravel(state.update)[0])
   actor = getattr(agent, "actor", None)   # which MHSA core trains (ppo.uses_pallas decided)
   core = (f", MHSA core: {'Pallas kernels' if actor.mhsa_pallas else 'XLA'}"
           if getattr(actor, "use_mhsa", False) else "")
-  log(f"{cfg.algo} on {cfg.env_name} (physics: {getattr(agent.env, 'impl', 'n/a')}{core}): "
+  log(f"{cfg.algo} on {cfg.env_name} (physics: {physics}{core}): "
       f"{cfg.num_envs} envs x {cfg.unroll_length} steps = {agent.steps_per_update:,} "
       f"env steps/update, {total_updates} updates ({total_updates * agent.steps_per_update:,} "
       f"env steps){'' if num_seeds == 1 else f', {num_seeds} seeds vmapped'}, device "
@@ -414,8 +421,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   def save(step: int, st) -> int:
     """One checkpoint per seed's folder at `step`; returns it."""
     for k, mgr in enumerate(mgrs):
-      checkpoint.save(mgr, step, st if num_seeds == 1 else jax.tree.map(lambda x: x[k], st),
-                      seed_cfgs[k])
+      checkpoint.save(mgr, step, st if num_seeds == 1 else jax.tree.map(lambda x: x[k], st))
+    write_manifests(step)
     return step
 
   def write_failed(e: utils.WriteError) -> utils.WriteError:
