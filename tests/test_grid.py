@@ -173,7 +173,7 @@ def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
   assert exported.step == 7 and exported.config.num_envs == 1
   _, prov = manifest.read(tmp_path / "slim")
   assert prov["physics"] == "warp" and prov["num_envs"] == cfg.num_envs
-  assert prov["env_steps_trained"] == 7 * cfg.num_envs * cfg.unroll_length
+  assert prov["env_steps_trained"] == cfg.num_envs * cfg.unroll_length   # its one update
   for x, y in zip(jax.tree.leaves(exported.params.actor_params), jax.tree.leaves(state.actor_params)):
     np.testing.assert_array_equal(x, y)
   # Exporting again into the same folder replaces the earlier export (gpu_grid.sh reruns do);
