@@ -101,9 +101,11 @@ def _numbers(res):
 
 
 def _copy_step(run_dir, dst) -> pathlib.Path:
+  """The run's latest step folder copied into a run folder `dst`, with its run.json."""
   src = checkpoint.find_step_dir(run_dir)
-  shutil.copytree(src, dst / src.name)
-  return dst / src.name
+  shutil.copytree(src, dst / "checkpoints" / src.name)
+  shutil.copy(pathlib.Path(run_dir) / manifest.FILE, dst)
+  return dst / "checkpoints" / src.name
 
 
 def _cli(argv, capsys):
@@ -392,18 +394,17 @@ def test_error_not_a_checkpoint(tmp_path, capsys, sentinels):
 @pytest.mark.parametrize("key,value", [("hidden", 64), ("head_dim", 8), ("env_name", "ToyReach")])
 def test_error_network_or_obs_size_mismatch(run_dir, tmp_path, capsys, sentinels, key, value):
   step = _copy_step(run_dir, tmp_path)
-  meta = step / "config" / "metadata"
-  cfg = json.loads(meta.read_text())
+  cfg, prov = manifest.read(tmp_path)
   cfg[key] = value
   if key == "env_name":   # a whole other env: its own config too
     cfg["env"] = envs.get_default_config(value).to_dict()
-  meta.write_text(json.dumps(cfg))
+  manifest.write(tmp_path, cfg, prov)
   _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), "do not match")
 
 
 # orbax leaves async tasks behind when a restore fails: harmless "Event loop is closed" noise
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-@pytest.mark.parametrize("damage", ["truncate", "garble", "metadata", "config"])
+@pytest.mark.parametrize("damage", ["truncate", "garble", "metadata", "manifest"])
 def test_error_corrupted_files(run_dir, tmp_path, capsys, sentinels, damage):
   step = _copy_step(run_dir, tmp_path)
   data = sorted((p for p in (step / "state").rglob("*") if p.is_file() and "/d/" in str(p)),
@@ -421,8 +422,9 @@ def test_error_corrupted_files(run_dir, tmp_path, capsys, sentinels, damage):
     p = step / "state" / "_METADATA"
     p.write_bytes(p.read_bytes()[:100])
   else:
-    (step / "config" / "metadata").write_text("{not json")
-  _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), str(step))
+    (tmp_path / manifest.FILE).write_text("{not json")
+  where = tmp_path / manifest.FILE if damage == "manifest" else step
+  _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), str(where))
 
 
 def test_error_bad_arguments(run_dir, capsys, sentinels):

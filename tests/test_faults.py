@@ -78,17 +78,17 @@ def fail_half_way(write_half: Callable[..., None]) -> Callable[..., None]:
 
 
 def fail_checkpoint(monkeypatch, after: int) -> None:
-  """The (after + 1)-th checkpoint fails as orbax writes its config item, its arrays written."""
+  """The (after + 1)-th checkpoint fails as orbax writes its arrays (their writes under way)."""
   import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
-  real, calls = ocp.JsonCheckpointHandler._save_fn, []  # pylint: disable=protected-access
+  real, calls = ocp.StandardCheckpointHandler.async_save, []
 
-  async def save_fn(self, x, directory):
+  async def async_save(self, directory, *args, **kwargs):
     calls.append(directory)
+    futures = await real(self, directory, *args, **kwargs)
     if len(calls) > after:
-      (directory / "metadata").write_text(json.dumps(x)[:10])
       raise enospc()
-    return await real(self, x, directory)
-  monkeypatch.setattr(ocp.JsonCheckpointHandler, "_save_fn", save_fn)
+    return futures
+  monkeypatch.setattr(ocp.StandardCheckpointHandler, "async_save", async_save)
 
 
 def mount_tmpfs(where: pathlib.Path, options: str, request) -> pathlib.Path:
