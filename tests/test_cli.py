@@ -154,3 +154,21 @@ def test_plotting_cli_draws_a_run_and_refuses_a_missing_file(tmp_path, capsys):
   assert (tmp_path / "e.png").read_bytes()[:4] == b"\x89PNG" and "2 runs" in capsys.readouterr().out
   assert plotting.main(two + [str(tmp_path / "f.png"), "--labels", "a"]) == 2
   assert "2 inputs" in capsys.readouterr().err and not (tmp_path / "f.png").exists()
+
+
+@pytest.mark.slow
+def test_warp_buffer_overflow_stops_training(tmp_path, capsys):
+  """Contact buffers far too small (1 contact per env) on MuJoCo Warp (its CPU device, 2 envs):
+  training stops at the first logged update with one line naming the setting, exit code 3, and
+  saves no checkpoint of the overflowed state."""
+  pytest.importorskip("warp")
+  out = tmp_path / "run"
+  code = cli.main(["--env", "UnderactuatedHandCubeFlipEasy", "--env-set", "physics=warp",
+                   "--env-set", "naconmax=1", "--num-envs", "2", "--total-steps", "64",
+                   "--set", "unroll_length=8", "--set", "num_minibatches=1", "--set", "num_epochs=1",
+                   "--no-plot", "--out", str(out)])
+  err = [l for l in capsys.readouterr().err.splitlines() if l.startswith("error:")]
+  assert code == cli.EX_OVERFLOW == 3
+  assert len(err) == 1 and "ran out of contact/constraint buffers" in err[0]
+  assert "env.naconmax (now 1)" in err[0] and "no checkpoint was saved" in err[0]
+  assert not list((out / "checkpoints").glob("[0-9]*"))
