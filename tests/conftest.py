@@ -1,5 +1,5 @@
-"""Setup shared by every test module: free the compiled XLA programs before the process runs
-out of memory mappings.
+"""Setup shared by every test module: the toy run that tests needing a trained checkpoint share,
+and freeing the compiled XLA programs before the process runs out of memory mappings.
 
 One pytest process compiles several hundred XLA:CPU programs, and JAX keeps each one alive in its
 jit caches. Each program's machine code sits in memory mappings of its own (a full run reaches
@@ -15,6 +15,22 @@ after every module instead made the suite much slower (more recompiles).
 
 import jax
 import pytest
+
+from mhsa_clppo import envs
+from mhsa_clppo.training import cli
+from tests.toy_env import STEPS_PER_UPDATE, TRAIN_FLAGS, ToyReach, default_config
+
+envs.register("ToyReach", ToyReach, default_config)
+
+
+@pytest.fixture(scope="session")
+def toy_run(tmp_path_factory):
+  """A run of train.py's command line on the toy env, once per pytest process: 3 updates of
+  32 envs x 8 steps, checkpoints 1, 2 and 3. For every test that only needs a trained run (to
+  load, evaluate, export, resume or damage); copy it before changing anything in it."""
+  out = tmp_path_factory.mktemp("toy") / "run"
+  assert cli.main(["--out", str(out), "--total-steps", str(3 * STEPS_PER_UPDATE), *TRAIN_FLAGS]) == 0
+  return out
 
 
 def _read_int(path: str, default: int) -> int:

@@ -373,7 +373,7 @@ def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
   assert resets >= 8   # every env ended at least twice, so the swap was exercised
 
 
-
+@pytest.mark.slow
 def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   out = tmp_path / "m.json"
   assert mhsa_layer_cli.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
@@ -401,6 +401,9 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert sorted(bf16) == ["core_fwd", "core_vjp"] and all(1e-4 < e < 0.1 for e in bf16.values()), bf16
   from mhsa_clppo.training import networks
   assert networks.fused_attention.__name__ == "fused_attention"
+
+
+def test_mhsa_layer_cli_refuses_bad_input_and_parses_kernel_shapes():
   assert mhsa_layer_cli.main(["--batch", "0"]) == 2
   assert mhsa_layer.parse_config("64x2") == (64, 2, 32)
   assert mhsa_layer.parse_config("64x2x4") == (64, 2, 4)
@@ -409,11 +412,15 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
       mhsa_layer.parse_config(bad)
 
 
+def test_profile_sgd_counts_overlapping_kernels_once():
+  assert profile_sgd._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
+
+
+@pytest.mark.slow
 def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
   from mhsa_clppo.training import pallas_attention
   for name in ("BLOCK", "NUM_WARPS", "ROWS"):   # --pallas-config sets them; put them back after
     monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
-  assert profile_sgd._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
   assert profile_sgd_cli.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
                     "--calls", "1", "--pallas", "--pallas-config", "16x1x8", "--out", str(out)]) == 0

@@ -146,6 +146,7 @@ def test_the_hand_env_lowers_over_two_processes():
     assert p.returncode == 0, err[-3000:]
 
 
+@pytest.mark.slow
 def test_processes_started_with_different_flags_all_stop_with_one_line(tmp_path):
   """Process 0 joins by flags, process 1 by JAX_* variables; their --num-envs differ."""
   port = launch.free_port()

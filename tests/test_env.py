@@ -98,7 +98,9 @@ def _quat_angle_deg(q1, q2):
 
 
 # --- registry, sizes ------------------------------------------------------------------------
-@pytest.mark.parametrize("name", envs.ALL_ENVS)
+# Each env but ENV_NAME is a compile of its own (~1 min here): those are in the slow tier.
+@pytest.mark.parametrize("name", [n if n == ENV_NAME else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in envs.ALL_ENVS])
 def test_registered_env_resets_and_steps_a_batch(name, sim):
   s = sim if name == ENV_NAME else _jitted(envs.load(name))
   state = s.reset(jax.random.split(jax.random.PRNGKey(1), B))
@@ -490,6 +492,7 @@ def test_changing_align_target_does_not_recompile(sim, state0, joint_range):
 
 
 # --- Brax training wrappers -----------------------------------------------------------------
+@pytest.mark.slow
 def test_brax_training_wrappers(sim):
   length = 40    # the scripted flip lies E up after ~15 steps, then holds for hold_steps
   env = brax_training.wrap(sim.env, episode_length=length)   # AutoReset(Episode(Vmap(env)))
@@ -561,6 +564,7 @@ def test_scripted_actions_map_to_the_intended_targets(sim, joint_range):
   assert traced.shape == (3, 12) and np.all(np.abs(np.asarray(traced)) <= 1.0)
 
 
+@pytest.mark.slow
 def test_scripted_flip_succeeds_from_most_starts(sim, joint_range):
   """The open-loop script (mhsa_clppo/scripted.py) flips the cube within 100 steps, no drop."""
   caps = np.array([0.8, 0.8, 0.5, 0.5, 0.5, 0.5])   # joints' actuatorfrcrange, N m

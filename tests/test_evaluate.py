@@ -112,6 +112,7 @@ def _cli(argv, capsys):
 
 
 # --- the evaluation --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_restores_agent_from_saved_config(loaded, run_dir):
   assert loaded.algo == "mhsa-cl-ppo" and loaded.config.hidden == 32
   assert loaded.step == 1 and loaded.env_steps == 64
@@ -123,6 +124,7 @@ def test_restores_agent_from_saved_config(loaded, run_dir):
   np.testing.assert_array_equal(restored, saved.actor_params["params"]["fc"]["kernel"])
 
 
+@pytest.mark.slow
 def test_counts_exactly_n_episodes(result):
   assert result["episodes"] == EPISODES
   pe = result["per_episode"]
@@ -146,6 +148,7 @@ def test_counts_exactly_n_episodes(result):
     assert key in result
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers_and_episodes_independent_of_n(loaded, result, tmp_path):
   again = _eval(loaded, tmp_path)
   assert _numbers(again) == _numbers(result)
@@ -158,6 +161,7 @@ def test_same_seed_same_numbers_and_episodes_independent_of_n(loaded, result, tm
   assert other["per_episode"]["ret"] != result["per_episode"]["ret"]
 
 
+@pytest.mark.slow
 def test_progress_moves_between_device_calls_and_changes_no_number(loaded, result, tmp_path,
                                                                     capsys, monkeypatch):
   """The MJX runner reports finished episodes after each device call (a quarter episode length
@@ -218,6 +222,7 @@ def test_wilson_interval():
   assert ev.wilson_interval(0, 10)[0] == 0.0 and ev.wilson_interval(10, 10)[1] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_attention_map(result):
   att = result["attention"]
   assert pathlib.Path(att["png"]).stat().st_size > 10_000
@@ -229,6 +234,7 @@ def test_attention_map(result):
                                                    reverse=True)[:5]
 
 
+@pytest.mark.slow
 def test_cli_json_agrees_with_function_and_renders_video(run_dir, result, tmp_path):
   gif, thumb = tmp_path / "eval.gif", tmp_path / "thumb.png"
   env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -269,6 +275,7 @@ def mjx_env():
   return env, jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
 
+@pytest.mark.slow
 def test_mujoco_backend_obs_match_mjx(mjx_env):
   """Reset and 5 steps of a fixed action: the MuJoCo backend's obs track the MJX env's.
 
@@ -298,6 +305,7 @@ def test_mujoco_backend_obs_match_mjx(mjx_env):
     assert reward == pytest.approx(float(state.reward[0]), abs=0.2)   # 8 x the align drift
 
 
+@pytest.mark.slow
 def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
   run = lambda **kw: ev.evaluate(loaded, episodes=3, seed=SEED, num_envs=2, backend="mujoco",
                                  return_episodes=True, **kw)
@@ -312,6 +320,7 @@ def test_mujoco_backend_exact_count_and_stochastic_policy(loaded):
   assert stoch["per_episode"]["ret"] != res["per_episode"]["ret"]
 
 
+@pytest.mark.slow
 def test_paired_check_compares_the_same_episodes(loaded):
   from mhsa_clppo.experiments import checks  # pylint: disable=import-outside-toplevel
   d = checks.paired(loaded, 4, 0)
@@ -388,9 +397,10 @@ def test_error_not_a_checkpoint(tmp_path, capsys, sentinels):
   _assert_error(*_cli(["--checkpoint", tmp_path / "empty" / "notes.txt"], capsys), "not a checkpoint")
 
 
-@pytest.mark.parametrize("key,value", [("hidden", 64), ("head_dim", 8), ("env_name", "ToyReach")])
-def test_error_network_or_obs_size_mismatch(run_dir, tmp_path, capsys, sentinels, key, value):
-  step = _copy_step(run_dir, tmp_path)
+@pytest.mark.parametrize("key,value", [("hidden", 64), ("head_dim", 8),
+                                       ("env_name", "UnderactuatedHandCubeFlipLegacy")])
+def test_error_network_or_obs_size_mismatch(toy_run, tmp_path, capsys, sentinels, key, value):
+  step = _copy_step(toy_run, tmp_path)
   meta = step / "config" / "metadata"
   cfg = json.loads(meta.read_text())
   cfg[key] = value
@@ -403,8 +413,8 @@ def test_error_network_or_obs_size_mismatch(run_dir, tmp_path, capsys, sentinels
 # orbax leaves async tasks behind when a restore fails: harmless "Event loop is closed" noise
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.parametrize("damage", ["truncate", "garble", "metadata", "config"])
-def test_error_corrupted_files(run_dir, tmp_path, capsys, sentinels, damage):
-  step = _copy_step(run_dir, tmp_path)
+def test_error_corrupted_files(toy_run, tmp_path, capsys, sentinels, damage):
+  step = _copy_step(toy_run, tmp_path)
   data = sorted((p for p in (step / "state").rglob("*") if p.is_file() and "/d/" in str(p)),
                 key=lambda p: -p.stat().st_size)
   if damage == "truncate":
@@ -424,18 +434,18 @@ def test_error_corrupted_files(run_dir, tmp_path, capsys, sentinels, damage):
   _assert_error(*_cli(["--checkpoint", step, *sentinels], capsys), str(step))
 
 
-def test_error_bad_arguments(run_dir, capsys, sentinels):
-  _assert_error(*_cli(["--checkpoint", run_dir, "--backend", "brax", *sentinels], capsys),
+def test_error_bad_arguments(toy_run, capsys, sentinels):
+  _assert_error(*_cli(["--checkpoint", toy_run, "--backend", "brax", *sentinels], capsys),
                 "unknown --backend")
   for bad in ("0", "-5"):
-    _assert_error(*_cli(["--checkpoint", run_dir, "--episodes", bad, *sentinels], capsys),
+    _assert_error(*_cli(["--checkpoint", toy_run, "--episodes", bad, *sentinels], capsys),
                   "--episodes must be positive")
-  _assert_error(*_cli(["--checkpoint", run_dir, "--episodes", "many"], capsys), "invalid int")
-  _assert_error(*_cli(["--checkpoint", run_dir, "--video", "x.avi"], capsys), ".gif or .mp4")
-  _assert_error(*_cli(["--checkpoint", run_dir, "--env-set", "init.cube_yawnoise=0.1", *sentinels],
+  _assert_error(*_cli(["--checkpoint", toy_run, "--episodes", "many"], capsys), "invalid int")
+  _assert_error(*_cli(["--checkpoint", toy_run, "--video", "x.avi"], capsys), ".gif or .mp4")
+  _assert_error(*_cli(["--checkpoint", toy_run, "--env-set", "init.cube_yawnoise=0.1", *sentinels],
                       capsys), "cube_yawnoise")
   with pytest.raises(ValueError):
-    ev.evaluate(run_dir, episodes=0)
+    ev.evaluate(toy_run, episodes=0)
 
 
 def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
@@ -461,9 +471,9 @@ def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
   assert res["env_set"] == ["init.finger_noise=0.02"]
 
 
-def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):
+def test_cli_error_is_one_line_as_a_module(toy_run, tmp_path):
   """The real command line, on a truncated checkpoint (orbax's noisiest failure)."""
-  step = _copy_step(run_dir, tmp_path)
+  step = _copy_step(toy_run, tmp_path)
   for p in (step / "state").rglob("*"):
     if p.is_file() and "/d/" in str(p):
       p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
@@ -475,8 +485,9 @@ def test_cli_error_is_one_line_as_a_module(run_dir, tmp_path):
   assert len(lines) == 1 and lines[0].startswith(f"error: cannot restore {step}"), proc.stderr
 
 
-def test_nan_weights_are_reported(loaded):
+def test_nan_weights_are_reported(toy_run):
   """Damaged array bytes can restore without an orbax error; non-finite weights are caught."""
+  loaded = ev.load(toy_run)
   bad = jax.tree.map(lambda x: x, loaded.params)
   kernel = np.array(bad.actor_params["params"]["fc"]["kernel"])
   kernel[3, 4] = np.nan
@@ -561,12 +572,12 @@ def test_evaluate_says_whether_deterministic_gpu_ops_are_in_force():
   assert in_force("early", XLA_FLAGS="--xla_gpu_deterministic_ops=false") == "False"
 
 
-def test_mp4_without_ffmpeg_is_one_line_before_any_episode(run_dir, tmp_path, capsys, monkeypatch):
+def test_mp4_without_ffmpeg_is_one_line_before_any_episode(toy_run, tmp_path, capsys, monkeypatch):
   """An mp4 asked for without the video extra stops at once with one line (no GIF written in
   its place, no evaluation run)."""
   from mhsa_clppo import media  # pylint: disable=import-outside-toplevel
   monkeypatch.setattr(media, "_ffmpeg_available", lambda: False)
   out = tmp_path / "x.mp4"
-  _assert_error(*_cli(["--checkpoint", run_dir, "--video", out, "--episodes", "2"], capsys),
+  _assert_error(*_cli(["--checkpoint", toy_run, "--video", out, "--episodes", "2"], capsys),
                 "imageio-ffmpeg", "x.gif")
   assert not list(tmp_path.iterdir())

@@ -33,13 +33,10 @@ import pytest
 import train
 from mhsa_clppo import envs, evaluate, export, utils
 from mhsa_clppo.training import checkpoint, ppo
-from tests.toy_env import ToyReach, default_config as toy_config
+from tests.toy_env import STEPS_PER_UPDATE as UPDATE, TRAIN_FLAGS as TOY, ToyReach, default_config as toy_config
 
 envs.register("ToyReach", ToyReach, toy_config)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-UPDATE = 32 * 8      # env steps per update of the toy run
-TOY = ["--env", "ToyReach", "--num-envs", "32", "--unroll-length", "8", "--num-minibatches", "4",
-       "--epochs", "1", "--updates-per-call", "1", "--checkpoint-every", "1", "--no-plot"]
 NO_SPACE = os.strerror(errno.ENOSPC)
 
 
@@ -339,21 +336,21 @@ def eval_checkpoint(tmp_path_factory):
   return out
 
 
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory):
-  """A toy run with checkpoints 1, 2, 3 (copied for each row that damages one)."""
-  out = tmp_path_factory.mktemp("trained") / "run"
-  assert train.main(train_into(out)) == 0
-  return out
+# Rows that train, render or export for real (10-30 s each on a 2-core CPU): the slow tier.
+SLOW = {"ENOSPC in a checkpoint (the third)", "ENOSPC in a metrics.jsonl row (the third)",
+        "a real full disk (a 2.4 MB tmpfs holds ~3 checkpoints)", "ENOSPC writing the video",
+        "ENOSPC writing the ONNX file"}
+assert SLOW <= {r.fault for r in ROWS}
 
 
-@pytest.mark.parametrize("row", ROWS, ids=[r.fault for r in ROWS])
-def test_fault(row, tmp_path, monkeypatch, capfd, request, eval_checkpoint, trained_run):
+@pytest.mark.parametrize("row", [pytest.param(r, marks=pytest.mark.slow) if r.fault in SLOW else r
+                                 for r in ROWS], ids=[r.fault for r in ROWS])
+def test_fault(row, tmp_path, monkeypatch, capfd, request, eval_checkpoint, toy_run):
   if row.tool == "export":
     pytest.importorskip("jax2onnx")
   paths = {"tmp": tmp_path, "run": tmp_path / "run", "ckpt": eval_checkpoint,
            "trained": tmp_path / "trained"}
-  shutil.copytree(trained_run, paths["trained"])
+  shutil.copytree(toy_run, paths["trained"])   # toy_run: checkpoints 1, 2, 3
   argv = row.argv(paths, request)
   row.inject(paths, monkeypatch)
   capfd.readouterr()

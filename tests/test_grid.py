@@ -148,21 +148,24 @@ def test_task_report_comes_from_the_result_files(tmp_path):
     task_report.write(tmp_path / "nope", doc, png, ROOT)
 
 
-def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path):
+def test_export_reads_a_run_whose_env_batch_another_backend_saved(tmp_path, toy_run):
   """A MuJoCo Warp run saves its env batch in Warp's Data layout (e.g. a sparse mass matrix
   M [B, 28] where MJX-JAX has [B, 18, 18]); export must read the learner and leave that alone."""
+  import shutil  # pylint: disable=import-outside-toplevel
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
-  from mhsa_clppo.training import checkpoint, loading, run  # pylint: disable=import-outside-toplevel
-  from tests.test_training import toy_cfg  # pylint: disable=import-outside-toplevel  (registers ToyReach)
+  from mhsa_clppo.training import checkpoint, loading, ppo  # pylint: disable=import-outside-toplevel
 
-  cfg = toy_cfg(total_steps=32 * 8, updates_per_call=1)
   d = tmp_path / "run"
-  state = run.train(cfg, d, log=lambda _: None, plot=False)["final_state"]
+  shutil.copytree(toy_run, d)
+  saved = json.loads((d / "config.json").read_text())
+  cfg = loading.config_from_saved(saved)
+  state = checkpoint.restore(checkpoint.find_step_dir(d),
+                             ppo.init_state(ppo.make_agent(cfg), jax.random.PRNGKey(0)))
   foreign = state.replace(env_state={"pipeline_state": {"_impl": {"M": jnp.ones((cfg.num_envs, 28))}}})
   mgr = checkpoint.manager(d)
-  checkpoint.save(mgr, 7, foreign, dict(json.loads((d / "config.json").read_text()), physics="warp"))
+  checkpoint.save(mgr, 7, foreign, dict(saved, physics="warp"))
   mgr.close()
   with pytest.raises(checkpoint.CheckpointError, match="env_state"):
     checkpoint.restore(d / "checkpoints" / "7", state)       # the whole state cannot be read back

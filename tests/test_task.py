@@ -177,6 +177,7 @@ def test_speed_and_torque_caps_hold_under_a_saturating_action(bench):
   assert np.all(speed.max(axis=0) >= 0.5 * bench.vel_limit), (speed.max(0), bench.vel_limit)
 
 
+@pytest.mark.slow
 def test_dr_ranges_are_honoured_numpy_and_mjx(dr_mjx):
   env, reset, step = dr_mjx
   r = env.config.randomize
@@ -263,6 +264,7 @@ def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):
   assert abs(sink[0.022] - sink[0.020]) < 3e-4, sink
 
 
+@pytest.mark.slow
 def test_a_float64_step_keeps_every_dtype():
   """Under jax.enable_x64 (the paired check's --x64, MJX in float64 like plain MuJoCo) a step
   returns each state leaf in the dtype it came in, as an episode loop's carry needs."""
@@ -277,6 +279,7 @@ def test_a_float64_step_keeps_every_dtype():
     assert after == before, {k: (before[k], after.get(k)) for k in before if before[k] != after.get(k)}
 
 
+@pytest.mark.slow
 def test_baseline_script_runs(tmp_path):
   out = tmp_path / "b.json"
   proc = subprocess.run([sys.executable, "scripts/baselines.py", "--env", "UnderactuatedHandCubeFlipEasy",

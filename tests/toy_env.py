@@ -14,6 +14,12 @@ from brax.envs.base import Env, State
 
 from mhsa_clppo.envs import contract
 
+# train.py's flags for a tiny run on it (tests/conftest.py's shared run, tests/test_faults.py's
+# rows): updates of 32 envs x 8 steps, one epoch each, a checkpoint after every update.
+STEPS_PER_UPDATE = 32 * 8
+TRAIN_FLAGS = ["--env", "ToyReach", "--num-envs", "32", "--unroll-length", "8", "--num-minibatches",
+               "4", "--epochs", "1", "--updates-per-call", "1", "--checkpoint-every", "1", "--no-plot"]
+
 
 def default_config():
   c = ml_collections.ConfigDict()
