@@ -253,6 +253,7 @@ def test_ceiling_and_step_loop_on_warps_cpu_device():
   assert x["physics"] == "warp" and x["steps_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_warp_env_only_on_cpu_two_envs():
   """One real MuJoCo Warp env-only measurement (Warp's CPU device, 2 envs): about 25 s here with
   Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""

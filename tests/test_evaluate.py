@@ -471,9 +471,10 @@ def test_error_attention_without_mhsa(ppo_dir, tmp_path, capsys):
   assert res["env_set"] == ["init.finger_noise=0.02"]
 
 
-def test_cli_error_is_one_line_as_a_module(toy_run, tmp_path):
+@pytest.mark.slow
+def test_cli_error_is_one_line_as_a_module(ppo_dir, tmp_path):
   """The real command line, on a truncated checkpoint (orbax's noisiest failure)."""
-  step = _copy_step(toy_run, tmp_path)
+  step = _copy_step(ppo_dir, tmp_path)
   for p in (step / "state").rglob("*"):
     if p.is_file() and "/d/" in str(p):
       p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])

@@ -111,6 +111,24 @@ def test_other_actors_match_jax(kind, tmp_path):
   assert np.max(np.abs(_run_onnx(path, obs) - want)) <= ATOL
 
 
+def test_onnx_runner_times_a_policy_and_refuses_what_it_cannot_run(tmp_path, capsys):
+  """onnx_runner's latency timing and its errors on a small exported actor (its episodes on
+  plain MuJoCo are the slow test below)."""
+  from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
+  actor = networks.Actor(use_mhsa=False, hidden=16)
+  params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 27)))
+  path = tmp_path / "mlp.onnx"
+  export.export_onnx(actor, params, networks.normalizer_init(27), path, metadata={"algo": "ppo"},
+                     check=None)
+  sess, meta = onnx_runner.load_session(path)
+  lat = onnx_runner.latency(sess, np.zeros(27), calls=20, warmup=2)
+  assert lat["calls"] == 20 and 0 < lat["median_us"] <= lat["p99_us"], lat
+  with pytest.raises(onnx_runner.RunnerError, match="names no env"):
+    onnx_runner.make_env(meta)
+  assert onnx_runner.main(["--onnx", str(tmp_path / "nope.onnx"), "--latency-calls", "0"]) == 2
+  assert capsys.readouterr().err.startswith(f"error: cannot load {tmp_path / 'nope.onnx'}")
+
+
 def _cli(argv, capsys):
   rc = export.main(argv)
   err = capsys.readouterr().err.strip().splitlines()
@@ -137,6 +155,7 @@ def test_cli_errors(case, tmp_path, capsys):
   assert not (tmp_path / "p.onnx").exists()
 
 
+@pytest.mark.slow
 def test_cli_module_entry_point(tmp_path):
   """`python -m mhsa_clppo.export` with a bad path: exit 2, one line on stderr, nothing else."""
   res = subprocess.run([sys.executable, "-m", "mhsa_clppo.export", "--checkpoint",

@@ -11,6 +11,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "render.py"
 
 
+@pytest.mark.slow   # tests/test_scripts.py runs every script's --help in one process
 def test_render_help():
   out = subprocess.run([sys.executable, str(SCRIPT), "--help"], capture_output=True, text=True,
                        check=True, timeout=60)
@@ -57,3 +58,24 @@ def test_start_map_and_filmstrip_of_the_shipped_policy(tmp_path):
   import re  # pylint: disable=import-outside-toplevel
   printed = float(re.search(r"yaw (-?[0-9.]+), flipped", proc.stdout).group(1))
   assert abs(abs(printed) - max(flipped)) < 0.006
+
+
+def test_start_map_record_and_plot_of_a_measured_map(tmp_path):
+  """scripts/start_map.py's JSON and figure from a measure() result, made up here (the MJX
+  measurement is the slow test above)."""
+  import types  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo import evaluate  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.experiments import start_map  # pylint: disable=import-outside-toplevel
+  loaded = types.SimpleNamespace(config=types.SimpleNamespace(env_name="UnderactuatedHandCubeFlip"),
+                                 algo="ppo", env_steps=64)
+  smap = {"x_mm": np.array([40.126, 51.0, 60.0]), "y_mm": np.array([-16.5, 3.004, 22.5]),
+          "yaw": np.array([1.23456, -2.0, 3.0]),
+          "outcome": np.array([evaluate.SUCCESS, evaluate.TIMEOUT, evaluate.DROPPED]),
+          "eval": {"success_rate": 1 / 3, "episodes": 3}}
+  assert start_map.record(loaded, smap, 5) == {
+      "env": "UnderactuatedHandCubeFlip", "algo": "ppo", "env_steps_trained": 64, "seed": 5,
+      "x_mm": [40.13, 51.0, 60.0], "y_mm": [-16.5, 3.0, 22.5], "yaw": [1.235, -2.0, 3.0],
+      "outcome": [evaluate.SUCCESS, evaluate.TIMEOUT, evaluate.DROPPED]}
+  start_map.plot(loaded, smap, tmp_path / "map.png")
+  assert (tmp_path / "map.png").stat().st_size > 1000

@@ -151,6 +151,7 @@ def _start_contacts(env, qpos):
   return np.array(depth), np.array(on_palm)
 
 
+@pytest.mark.slow
 def test_start_rows_stay_on_the_hand():
   """2,000 MJX resets per row: the spread rows' cube centres lie inside init.cube_xy_clip (the
   fingers) and the env's hand region, in front of the palm block (its edge at x 0.020 plus the

@@ -279,6 +279,19 @@ def test_a_float64_step_keeps_every_dtype():
     assert after == before, {k: (before[k], after.get(k)) for k in before if before[k] != after.get(k)}
 
 
+def test_baseline_actions_and_table():
+  """The constant actions a person would try (in range, all different) and the table printed
+  from a measured result (the committed one README cites; the script's own run is slow)."""
+  from mhsa_clppo.experiments import baselines  # pylint: disable=import-outside-toplevel
+  actions = baselines.structured_actions()
+  assert actions.shape == (288, 12) and np.abs(actions).max() == 1.0
+  assert len(np.unique(actions, axis=0)) == len(actions)
+  res = json.loads((ROOT / "results" / "held" / "checks" / "baselines_easy.json").read_text())
+  assert baselines.table_lines(res)[2:] == [
+      "| best constant action | 52.3% | 46.2-58.4% |", "| open-loop scripted flip | 44.1% | 38.2-50.3% |",
+      "| random actions | 46.1% | 40.1-52.2% |", "(searched 100 constant actions on 32 starts; 952 s)"]
+
+
 @pytest.mark.slow
 def test_baseline_script_runs(tmp_path):
   out = tmp_path / "b.json"

@@ -152,6 +152,7 @@ def _random_mhsa(b=6):
   return _randomise(_mhsa_init(jax.random.PRNGKey(1), s)), s
 
 
+@pytest.mark.slow
 def test_factored_mhsa_equals_the_textbook_layer():
   params, s = _random_mhsa()
   got, inter = _mhsa_apply(params, s)
@@ -181,6 +182,7 @@ def _assert_trees_close(got, want, rtol, scale_atol):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow
 def test_mhsa_fused_vjp_equals_autodiff_of_the_factored_form():
   # float32, what training runs: the two differ by rounding only (each is as far from the
   # float64 gradients as the other).
@@ -197,6 +199,7 @@ def test_mhsa_fused_vjp_equals_autodiff_of_the_factored_form():
     _assert_trees_close(fused, plain64, rtol=1e-4, scale_atol=1e-5)   # float32 near the truth
 
 
+@pytest.mark.slow
 def test_mhsa_fused_vjp_with_a_leading_time_and_batch_shape():
   params, s = _random_mhsa(b=6)
   st = s.reshape(2, 3, 27)                                          # [T, B, n]
@@ -223,6 +226,7 @@ def test_mhsa_fused_vjp_numerically():
     check_grads(fused, args, order=1, modes=["rev"], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_mhsa_fused_vjp_keeps_no_attention_sized_tensor():
   # What the backward pass keeps (the leaves of jax.vjp's function): with the fused VJP nothing
   # of [B, h, n, n]; plain autodiff keeps at least one (so this test can tell them apart).
@@ -247,6 +251,7 @@ def _mhsa_grads_pallas(block, rows, params, s):
   return jax.grad(lambda p, x: jnp.sum(jnp.sin(layer.apply(p, x)) * w), argnums=(0, 1))(params, s)
 
 
+@pytest.mark.slow
 def test_mhsa_pallas_kernels_equal_the_fused_layer(monkeypatch):
   # 37 samples: not a multiple of either block, so the padded samples (and the 5 padded tokens)
   # must drop out of the values and of every gradient.
@@ -302,6 +307,7 @@ def test_mhsa_pallas_kernels_lower_for_triton():
     pallas_attention._interpret = real
 
 
+@pytest.mark.slow
 def test_a_checkpoint_saved_with_the_pallas_core_acts_without_it(tmp_path):
   # A run trained with mhsa_pallas: its saved config says so; acting from it must not need Pallas
   # (its interpreter is slow on a CPU, and ONNX export cannot trace a pallas_call).
@@ -400,6 +406,7 @@ def toy_agent():
   return ppo.make_agent(toy_cfg())
 
 
+@pytest.mark.slow
 def test_trainer_solves_toy_reach(toy_agent):
   compiled_before = ppo.train_chunk._cache_size()   # other tests' agents share the jit cache
   state = ppo.init_state(toy_agent, jax.random.PRNGKey(0))
@@ -427,6 +434,7 @@ def _sgd_inputs(agent, n=256):
   return (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt), data, k[4]
 
 
+@pytest.mark.slow
 def test_target_kl_stops_the_remaining_epochs():
   cfg = toy_cfg(num_epochs=3, lr_actor=1e-2)
   carry, data, key = _sgd_inputs(ppo.make_agent(cfg))
@@ -450,6 +458,7 @@ def test_target_kl_stops_the_remaining_epochs():
     ppo.make_agent(toy_cfg(target_kl=-1.0))
 
 
+@pytest.mark.slow
 def test_max_std_caps_what_an_entropy_bonus_would_widen():
   obs = jax.random.normal(jax.random.PRNGKey(3), (64, 4))
 
@@ -480,6 +489,7 @@ def test_resume_treats_settings_added_later_as_their_default():
                       {"mhsa_fused_grad": True})
 
 
+@pytest.mark.slow
 def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
   state = ppo.init_state(toy_agent, jax.random.PRNGKey(3))
   state, _ = ppo.train_chunk(toy_agent, state, 10)
@@ -502,6 +512,7 @@ def test_checkpoint_roundtrip_identical_actions(toy_agent, tmp_path):
     np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(tmp_path):
   cfg = toy_cfg(total_steps=32 * 8 * 20)
   full = run.train(cfg, tmp_path / "full", log=lambda _: None, plot=False)
@@ -524,6 +535,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     np.testing.assert_allclose(a["episode_reward"], b["episode_reward"], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
   """A slim export (one env, one minibatch: what the device tool can carry back) resumes with the
   settings it was trained with: the learner exactly as saved, a fresh env batch."""
@@ -547,6 +559,7 @@ def test_resume_from_a_slim_export_keeps_the_learner_and_trains_on(tmp_path):
               log=lambda _: None, plot=False)
 
 
+@pytest.mark.slow
 def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
   """--init-from: networks, optimisers, normaliser and curriculum from the source; counter, RNG
   and env batch as a fresh run of this seed has them. The source is recorded, across a resume."""
@@ -592,6 +605,7 @@ def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
     run.warm_start(ppo.init_state(small, jax.random.PRNGKey(0)), ppo, small, tmp_path / "src", 1)
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):
   lines = []
 
@@ -613,6 +627,7 @@ def test_ctrl_c_saves_the_last_whole_update_and_resume_continues_it(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_stop_request_saves_that_update_and_resume_continues_it(tmp_path):
   # train.py's SIGINT/SIGTERM handler only sets a flag (an exception raised from a signal can
   # land inside MuJoCo Warp's FFI callback and abort the process); run.train polls it per call.
@@ -632,12 +647,14 @@ def test_stop_request_saves_that_update_and_resume_continues_it(tmp_path):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_config(tmp_path):
   run.train(toy_cfg(), tmp_path, log=lambda _: None, plot=False)
   with pytest.raises(run.ConfigMismatch, match="num_envs"):
     run.train(toy_cfg(num_envs=16, num_minibatches=4), tmp_path, resume=True, log=lambda _: None)
 
 
+@pytest.mark.slow
 def test_vmapped_seeds_equal_single_runs(tmp_path):
   # One update: vmapped and single runs agree up to float reassociation (they drift apart
   # chaotically over many updates, as any two float orderings do).
@@ -661,6 +678,7 @@ def test_bad_config_is_rejected():
     ppo.default_config("a2c")
 
 
+@pytest.mark.slow
 def test_ddpg_runs_on_device_and_fills_its_replay_buffer(tmp_path):
   from mhsa_clppo.training import ddpg
   c = ddpg.default_config("ddpg", "ToyReach")
@@ -675,6 +693,7 @@ def test_ddpg_runs_on_device_and_fills_its_replay_buffer(tmp_path):
   assert res["critic_loss"] > 0 and checkpoint.latest(tmp_path)[0] == 3
 
 
+@pytest.mark.slow
 def test_resume_compiles_the_update_once(tmp_path):
   cfg = lambda n: toy_cfg(total_steps=32 * 8 * n, updates_per_call=5, checkpoint_every=10)
   run.train(cfg(10), tmp_path, log=lambda _: None, plot=False)
@@ -683,6 +702,7 @@ def test_resume_compiles_the_update_once(tmp_path):
   assert ppo.train_chunk._cache_size() - before == 1     # restored state: same signature
 
 
+@pytest.mark.slow
 def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
   from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
   out = tmp_path / "run"
@@ -701,6 +721,7 @@ def test_cli_resume_keeps_the_runs_settings(tmp_path, capsys):
   assert "--init-from starts a new run" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resume_with_a_damaged_latest_checkpoint_names_and_takes_the_intact_one(tmp_path):
   """A damaged latest checkpoint stops --resume with one line naming the newest intact one;
   with from_intact (train.py --resume-from-intact) the run continues from that one, the damaged
@@ -728,6 +749,7 @@ def test_resume_with_a_damaged_latest_checkpoint_names_and_takes_the_intact_one(
 
 
 # --- the asymmetric critic -----------------------------------------------------------------------
+@pytest.mark.slow
 def test_asymmetric_critic_reads_privileged_state_and_the_actor_never_does():
   """Two envs alike but for an offset on info["privileged"]: the same policy acts identically
   in both over a whole rollout while the critic's values differ; an SGD pass on data that differs
@@ -769,6 +791,7 @@ def test_asymmetric_critic_reads_privileged_state_and_the_actor_never_does():
     ppo.make_agent(toy_cfg(asymmetric_critic=True))
 
 
+@pytest.mark.slow
 def test_asymmetric_critic_is_saved_and_a_warm_start_from_the_paper_critic_starts_it_fresh(tmp_path):
   """Its normaliser is in the checkpoint (restored as saved); a warm start from a run without
   it keeps the actor and the observation normaliser and starts the critic afresh."""
