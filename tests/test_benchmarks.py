@@ -251,6 +251,7 @@ def test_ceiling_and_step_loop_on_warps_cpu_device():
   assert x["physics"] == "warp" and x["steps_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_warp_env_only_on_cpu_two_envs():
   """One real MuJoCo Warp env-only measurement (Warp's CPU device, 2 envs): about 25 s here with
   Warp's kernel cache filled, ~90 s when Warp compiles its kernels first."""
@@ -371,7 +372,7 @@ def test_brax_batch_axis_wrap_matches_braxs_own_wrappers_on_batch_leaves():
   assert resets >= 8   # every env ended at least twice, so the swap was exercised
 
 
-
+@pytest.mark.slow
 def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   out = tmp_path / "m.json"
   assert mhsa_layer_cli.main(["--batch", "16", "--repeats", "1", "--out", str(out)]) == 0
@@ -399,6 +400,9 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
   assert sorted(bf16) == ["core_fwd", "core_vjp"] and all(1e-4 < e < 0.1 for e in bf16.values()), bf16
   from mhsa_clppo.training import networks
   assert networks.fused_attention.__name__ == "fused_attention"
+
+
+def test_mhsa_layer_cli_refuses_bad_input_and_parses_kernel_shapes():
   assert mhsa_layer_cli.main(["--batch", "0"]) == 2
   assert mhsa_layer.parse_config("64x2") == (64, 2, 32)
   assert mhsa_layer.parse_config("64x2x4") == (64, 2, 4)
@@ -407,11 +411,15 @@ def test_mhsa_layer_benchmark_times_every_piece(tmp_path):
       mhsa_layer.parse_config(bad)
 
 
+def test_profile_sgd_counts_overlapping_kernels_once():
+  assert profile_sgd._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
+
+
+@pytest.mark.slow
 def test_profile_sgd_reads_its_trace_on_the_toy_env(tmp_path, monkeypatch):
   from mhsa_clppo.training import pallas_attention
   for name in ("BLOCK", "NUM_WARPS", "ROWS"):   # --pallas-config sets them; put them back after
     monkeypatch.setattr(pallas_attention, name, getattr(pallas_attention, name))
-  assert profile_sgd._union_ns([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
   out = tmp_path / "p.json"
   assert profile_sgd_cli.main(["--algos", "mhsa-cl-ppo", "ppo", "--env", "ToyReach", "--num-envs", "8",
                     "--calls", "1", "--pallas", "--pallas-config", "16x1x8", "--out", str(out)]) == 0

@@ -177,6 +177,7 @@ def test_speed_and_torque_caps_hold_under_a_saturating_action(bench):
   assert np.all(speed.max(axis=0) >= 0.5 * bench.vel_limit), (speed.max(0), bench.vel_limit)
 
 
+@pytest.mark.slow
 def test_dr_ranges_are_honoured_numpy_and_mjx(dr_mjx):
   env, reset, step = dr_mjx
   r = env.config.randomize
@@ -263,6 +264,7 @@ def test_a_larger_cube_rests_on_the_palm_as_the_nominal_one_does(dr_mjx):
   assert abs(sink[0.022] - sink[0.020]) < 3e-4, sink
 
 
+@pytest.mark.slow
 def test_a_float64_step_keeps_every_dtype():
   """Under jax.enable_x64 (the paired check's --x64, MJX in float64 like plain MuJoCo) a step
   returns each state leaf in the dtype it came in, as an episode loop's carry needs."""
@@ -277,6 +279,20 @@ def test_a_float64_step_keeps_every_dtype():
     assert after == before, {k: (before[k], after.get(k)) for k in before if before[k] != after.get(k)}
 
 
+def test_baseline_actions_and_table():
+  """The constant actions a person would try (in range, all different) and the table printed
+  from a measured result (the committed one README cites; the script's own run is slow)."""
+  from mhsa_clppo.experiments import baselines  # pylint: disable=import-outside-toplevel
+  actions = baselines.structured_actions()
+  assert actions.shape == (288, 12) and np.abs(actions).max() == 1.0
+  assert len(np.unique(actions, axis=0)) == len(actions)
+  res = json.loads((ROOT / "results" / "held" / "checks" / "baselines_easy.json").read_text())
+  assert baselines.table_lines(res)[2:] == [
+      "| best constant action | 52.3% | 46.2-58.4% |", "| open-loop scripted flip | 44.1% | 38.2-50.3% |",
+      "| random actions | 46.1% | 40.1-52.2% |", "(searched 100 constant actions on 32 starts; 952 s)"]
+
+
+@pytest.mark.slow
 def test_baseline_script_runs(tmp_path):
   out = tmp_path / "b.json"
   proc = subprocess.run([sys.executable, "scripts/baselines.py", "--env", "UnderactuatedHandCubeFlipEasy",
