@@ -5,7 +5,9 @@ checkpoint (one PPO update through run.train), restores it once (`loaded`) and c
 evaluation program: every MJX evaluation below goes through `_eval` (NUM_ENVS envs,
 deterministic, with the attention map), the CLI subprocess too, which finds that program in the
 persistent compile cache. The stochastic policy is exercised on the MuJoCo backend, which
-compiles only the policy.
+compiles only the policy. Those tests are the slow tier. The fast tier trains nothing on the hand:
+its error tests read the shared toy run (tests/conftest.py) or a fresh PPO learner saved as step
+0 (`ppo_dir`), which also evaluates on the MuJoCo backend.
 """
 
 from __future__ import annotations
