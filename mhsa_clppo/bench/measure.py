@@ -239,11 +239,7 @@ def measure_ceiling(num_envs: int, steps: int, repeats: int,
 
   call()
   t_first = time.perf_counter()
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    call()
-    times.append(time.perf_counter() - t0)
+  times = _timed_calls(call, repeats)   # call() syncs Warp's device itself; nothing to block on
   row = {"kind": "ceiling", "impl": "mujoco_warp", "algo": None, "num_envs": num_envs,
          "steps": steps, "physics": env.physics, "naconmax": int(c.naconmax),
          "njmax": int(c.njmax), "n_substeps": env.n_substeps,
