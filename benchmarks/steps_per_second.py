@@ -126,6 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--startup-strict-cold", action="store_true",
                  help="also a cold start with MHSA_CLPPO_NO_CACHE=1 (the default cold run uses an "
                       "empty cache folder)")
+  p.add_argument("--startup-ab", action="store_true",
+                 help="also a cold start with MuJoCo Warp's kernels built inside the jitted step "
+                      "(MHSA_CLPPO_WARP_PREBUILD=0), against the default thread that builds them "
+                      "beside JAX's compiling")
   p.add_argument("--startup-timeout", type=float, default=600.0)
   p.add_argument("--isolate", dest="isolate", action="store_true", default=None,
                  help="each measurement in its own process: own peak memory, OOM-safe "

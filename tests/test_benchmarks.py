@@ -308,6 +308,50 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
                              "programs": 0, "rest_s": 12.5}
 
 
+def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):
+  calls = []
+
+  def fake(label, workdir, extra_env, timeout_s, extra_args=None):
+    calls.append((label, dict(extra_env)))
+    return {"kind": "startup", "label": label, "first_log_s": 1.0, "status": "ok",
+            "target_s": startup.target_s(label)}
+
+  monkeypatch.setattr(startup, "train_py_first_update", fake)
+  args = argparse.Namespace(startup_ab=True, startup_strict_cold=True, startup_timeout=5)
+  rows = startup.run_startup(args)
+  assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-no-cache", "cold", "warm"]
+  env = dict(calls)
+  assert env["cold-no-prebuild"]["MHSA_CLPPO_WARP_PREBUILD"] == "0"
+  assert "MHSA_CLPPO_WARP_PREBUILD" not in env["cold"]
+  # every cold row starts from its own empty Warp kernel cache; warm reads the cold row's
+  warps = [env[k]["WARP_CACHE_PATH"] for k in ("cold-no-prebuild", "cold-no-cache", "cold")]
+  assert len(set(warps)) == 3 and env["warm"] == env["cold"]
+  assert startup.target_s("warm") == 10.0 and startup.target_s("cold-no-prebuild") == 40.0
+  s = report.summarize([], rows, {})
+  assert s["startup_cold_met"] and s["startup_warm_met"]
+
+
+def test_warp_kernel_prebuild_only_on_a_gpu(monkeypatch):
+  from mhsa_clppo.envs import hand_cube, warp_build
+  env = hand_cube.HandCubeFlip()
+  assert warp_build.start(env.mj_model, 16, 80, env.n_substeps) is None   # JAX on the CPU here
+  assert warp_build.summary() is None
+
+
+@pytest.mark.slow
+def test_warp_kernel_build_thread_steps_one_world_on_warps_cpu_device():
+  """The build thread's own work (one world, n_substeps mujoco_warp steps) on Warp's CPU device:
+  finishes without error and reports its time in the start-up line's words."""
+  pytest.importorskip("warp")
+  import jax
+  from mhsa_clppo.envs import hand_cube, warp_build
+  env = hand_cube.HandCubeFlip()
+  b = warp_build.KernelBuild(env.mj_model, jax.devices("cpu")[0], 16, 80, env.n_substeps)
+  b.start()
+  b.join(timeout=600)
+  assert b.error is None and b.seconds is not None and b.seconds > 0
+
+
 def test_isolated_worker_measures_in_its_own_process_and_records_failures():
   env = measure.repo_on_path(dict(os.environ, JAX_PLATFORMS="cpu"))
   r = bench_plan.run_isolated({"kind": "probe", "num_envs": 1}, 120, env)

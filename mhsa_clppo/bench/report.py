@@ -148,13 +148,14 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
   checks = [v for r in ratios for k, v in r.items() if k.endswith("_met")]
   checks += [r["met"] for r in ceiling if r["met"] is not None]
   st = {r["label"]: r.get("first_log_s") for r in startup}
-  startup_max = TARGETS["startup_first_update_s"]["max"]
+  st_target = TARGETS["startup_first_update_s"]
   summary = {"summary": True, **info, "targets_are_for": "one GPU", "gpu_run": gpu,
              "physics": sorted({r["physics"] for r in results}),
              "ratios": ratios, "ceiling": ceiling, "cross_physics": cross_physics(ok),
              "startup_first_update_s": st or None,
-             "startup_target_s": startup_max if startup else None,
-             "startup_cold_met": (st.get("cold") or math.inf) <= startup_max if startup else None,
+             "startup_target_s": dict(st_target) if startup else None,
+             "startup_cold_met": (st.get("cold") or math.inf) <= st_target["cold_max"] if startup else None,
+             "startup_warm_met": (st.get("warm") or math.inf) <= st_target["warm_max"] if startup else None,
              "throughput_targets_met": all(checks) if checks else None,
              "counts": {s: sum(r.get("status") == s for r in results)
                         for s in sorted({r.get("status") for r in results})}}
@@ -238,11 +239,10 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
       lines.append("\n(The throughput targets are for one GPU; on CPU they are shown for reference.)")
   if startup:
     lines += ["", "| train.py start | first update line after (s) | run.train clock (s) | "
-              f"target <= {TARGETS['startup_first_update_s']['max']:g} s | status |",
-              "|---|---:|---:|---|---|"]
+              "target (s) | | status |", "|---|---:|---:|---:|---|---|"]
     for r in startup:
       lines.append(f"| {r['label']} | {fmt_num(r.get('first_log_s'), 1)} | "
-                   f"{fmt_num(r.get('in_process_first_update_s'), 1)} | "
+                   f"{fmt_num(r.get('in_process_first_update_s'), 1)} | <= {r['target_s']:g} | "
                    f"{'met' if r.get('target_met') else 'NOT met'} | {r['status']} |")
   return "\n".join(lines)
 

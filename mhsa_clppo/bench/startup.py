@@ -75,25 +75,39 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
   else:
     row.setdefault("error", "train.py ended without an update line")
     row["tail"] = tail
-  row["target_s"] = TARGETS["startup_first_update_s"]["max"]
+  row["target_s"] = target_s(label)
   row["target_met"] = row.get("first_log_s", math.inf) <= row["target_s"]
   return row
 
 
+def target_s(label: str) -> float:
+  """The start-up target of a row: cold rows (no cache of any kind) and warm ones."""
+  t = TARGETS["startup_first_update_s"]
+  return t["warm_max"] if label.startswith("warm") else t["cold_max"]
+
+
 def run_startup(args) -> List[Dict[str, Any]]:
-  """The cold and warm rows (first a cold one without any cache with --startup-strict-cold),
-  each printed as it comes."""
+  """The start-up rows, each printed as it comes: `cold` (an empty XLA cache folder and an empty
+  Warp kernel cache, WARP_CACHE_PATH: what a fresh machine has) and `warm` (both as the cold run
+  left them); with --startup-ab first `cold-no-prebuild` (the same, MuJoCo Warp's kernels built
+  on their first launch inside the jitted step, MHSA_CLPPO_WARP_PREBUILD=0); with
+  --startup-strict-cold also `cold-no-cache` (XLA's cache off, MHSA_CLPPO_NO_CACHE=1)."""
   rows = []
   with tempfile.TemporaryDirectory(prefix="sps-startup-") as tmp:
     tmp = pathlib.Path(tmp)
-    cache = tmp / "xla-cache"
     plan = []
+    if getattr(args, "startup_ab", False):
+      plan.append(("cold-no-prebuild", {"MHSA_CLPPO_CACHE": str(tmp / "xla-ab"),
+                                        "WARP_CACHE_PATH": str(tmp / "warp-ab"),
+                                        "MHSA_CLPPO_WARP_PREBUILD": "0"}))
     if args.startup_strict_cold:
-      plan.append(("cold-no-cache", {"MHSA_CLPPO_NO_CACHE": "1"}))
-    # An empty cache folder is a cold start too (nothing to load); it also fills the cache
-    # that the warm run then reads.
-    plan.append(("cold", {"MHSA_CLPPO_CACHE": str(cache)}))
-    plan.append(("warm", {"MHSA_CLPPO_CACHE": str(cache)}))
+      plan.append(("cold-no-cache", {"MHSA_CLPPO_NO_CACHE": "1",
+                                     "WARP_CACHE_PATH": str(tmp / "warp-strict")}))
+    # Empty cache folders are a cold start (nothing to load); the cold run fills them for the
+    # warm one.
+    caches = {"MHSA_CLPPO_CACHE": str(tmp / "xla-cache"), "WARP_CACHE_PATH": str(tmp / "warp-cache")}
+    plan.append(("cold", caches))
+    plan.append(("warm", caches))
     for label, extra in plan:
       r = train_py_first_update(label, tmp, extra, args.startup_timeout)
       rows.append(r)

@@ -21,6 +21,7 @@ TARGETS = {
         "min": 2.0, "algo": "mhsa-cl-ppo", "num_envs": 4096, "reference_sps": 255_000.0,
         "reference": ("MHSA-CL-PPO training on JAX (MJX) physics at 4,096 envs on one H200, "
                       "measured earlier, with version 0.1 (a fixed reference, not this run)")},
-    # `python train.py` (default args) from launch to its first update line, seconds.
-    "startup_first_update_s": {"max": 60.0},
+    # `python train.py` (default args) from launch to its first update line, seconds: with no
+    # compile cache of any kind (XLA's and Warp's kernel cache empty), and with both filled.
+    "startup_first_update_s": {"cold_max": 40.0, "warm_max": 10.0},
 }

@@ -22,6 +22,7 @@ import ml_collections
 import numpy as np
 
 from mhsa_clppo import plotting, utils
+from mhsa_clppo.envs import warp_build
 from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config,
                                  distributed, manifest, trainer_module)
 
@@ -76,7 +77,7 @@ def startup_line(first_update_s: float, updates: int) -> str:
   return (f"start-up: first update after {first_update_s:.1f} s = {t['trace_s']:.1f} s tracing "
           f"+ {t['compile_s']:.1f} s XLA compiling ({t['programs']} programs) + {other:.1f} s the "
           f"rest (env and model build, MuJoCo Warp kernels on their first launch, the first "
-          f"{updates} update(s) run)")
+          f"{updates} update(s) run)" + (f"; {built}" if (built := warp_build.summary()) else ""))
 
 
 def curve_row(update: int, steps_per_update: int, metrics: Dict[str, Any],

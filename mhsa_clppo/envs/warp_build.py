@@ -1,0 +1,86 @@
+"""Builds MuJoCo Warp's kernels for a model in a background thread, while JAX traces and compiles.
+
+On a machine with an empty Warp kernel cache, the kernels a MuJoCo Warp step needs are compiled
+(NVRTC) the first time they launch: inside MJX's jitted FFI call, that is after JAX has traced
+and XLA has compiled the whole training update, and one after another. Stepping one world with
+mujoco_warp directly launches the same kernels; doing that in a thread as soon as the env exists
+overlaps their compilation with JAX's, and the jitted step then finds them built (or in Warp's
+kernel cache, `WARP_CACHE_PATH`). With a warm cache the thread only loads them (about a second).
+
+Only on a CUDA device (on the CPU, Warp's kernels are built by LLVM in the step as before).
+MHSA_CLPPO_WARP_PREBUILD=0 turns it off (the A/B in the benchmark's start-up rows).
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import threading
+import time
+from typing import Dict, Optional, Tuple
+
+import jax
+import mujoco
+
+_BUILDS: Dict[Tuple, "KernelBuild"] = {}
+
+
+class KernelBuild(threading.Thread):
+  """One model's kernel build; `seconds` (wall) and `error` (a string) once it has finished."""
+
+  def __init__(self, mj_model: mujoco.MjModel, device: jax.Device, naconmax: int, njmax: int,
+               n_substeps: int):
+    super().__init__(name="warp-kernel-build", daemon=True)
+    self._args = (mj_model, device, naconmax, njmax, n_substeps)
+    self.seconds: Optional[float] = None
+    self.error: Optional[str] = None
+
+  def run(self) -> None:
+    t0 = time.perf_counter()
+    mj_model, device, naconmax, njmax, n_substeps = self._args
+    try:
+      import warp as wp  # pylint: disable=import-outside-toplevel
+      from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
+      # ScopedDevice also makes the device's CUDA context current in this new thread.
+      with wp.ScopedDevice(wp.device_from_jax(device)):
+        m = mjw.put_model(mj_model)
+        d = mjw.make_data(mj_model, nworld=1, naconmax=naconmax, njmax=njmax)
+        for _ in range(n_substeps):
+          mjw.step(m, d)
+        wp.synchronize_device()
+    except Exception as e:  # pylint: disable=broad-except
+      # Nothing is lost: the jitted step builds whatever is missing itself, as without the thread.
+      self.error = f"{type(e).__name__}: {e}"
+    self.seconds = time.perf_counter() - t0
+
+
+def start(mj_model: mujoco.MjModel, naconmax: int, njmax: int, n_substeps: int) -> Optional[KernelBuild]:
+  """Starts (once per process and model) building the kernels of `n_substeps` MuJoCo Warp steps
+  on this process's first device; returns the build, or None where there is nothing to do."""
+  device = jax.local_devices()[0]
+  if device.platform != "gpu" or os.environ.get("MHSA_CLPPO_WARP_PREBUILD", "1") == "0":
+    return None
+  # The kernels depend on the model's structure and options, not on which MjModel object holds it.
+  key = (mj_model.nq, mj_model.nv, mj_model.ngeom, mj_model.nu, naconmax, njmax, n_substeps)
+  if key not in _BUILDS:
+    _BUILDS[key] = KernelBuild(mj_model, device, naconmax, njmax, n_substeps)
+    _BUILDS[key].start()
+  return _BUILDS[key]
+
+
+def summary() -> Optional[str]:
+  """One phrase on this process's builds for the start-up line, or None if it started none."""
+  if not _BUILDS:
+    return None
+  parts = []
+  for b in _BUILDS.values():
+    parts.append("still building" if b.seconds is None else
+                 f"failed after {b.seconds:.1f} s ({b.error})" if b.error else f"{b.seconds:.1f} s")
+  return f"MuJoCo Warp kernels built beside it in a thread: {', '.join(parts)}"
+
+
+@atexit.register
+def _join() -> None:
+  # A daemon thread cut off inside a CUDA call at interpreter exit can crash it; let it finish.
+  for b in _BUILDS.values():
+    b.join(timeout=300)
