@@ -334,8 +334,11 @@ def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):
 def test_warp_kernel_prebuild_only_on_a_gpu(monkeypatch):
   from mhsa_clppo.envs import hand_cube, warp_build
   env = hand_cube.HandCubeFlip()
-  assert warp_build.start(env.mj_model, 16, 80, env.n_substeps) is None   # JAX on the CPU here
+  assert warp_build.start(env) is None       # MJX-JAX physics
+  monkeypatch.setattr(env, "physics", "warp")
+  assert warp_build.start(env) is None       # JAX on the CPU here
   assert warp_build.summary() is None
+  warp_build.wait()                          # nothing started: returns at once
 
 
 @pytest.mark.slow

@@ -836,3 +836,22 @@ def test_asymmetric_critic_trains_on_the_randomised_hand_without_nan():
   pn = state.privileged_normalizer
   friction = float(pn.mean[0])
   assert 0.5 < friction < 1.5 and float(pn.m2[0]) > 0 and float(pn.count) == 2 * 8 * 8
+
+
+def test_compiling_the_update_ahead_trains_the_same(tmp_path, monkeypatch):
+  """With MuJoCo Warp on a GPU, run.train compiles the update ahead and waits for the kernel
+  build before running it (envs/warp_build.py): the same program, the same metrics."""
+  from mhsa_clppo.envs import warp_build
+  from mhsa_clppo.training import cli
+  from tests.toy_env import STEPS_PER_UPDATE, TRAIN_FLAGS
+  flags = ["--total-steps", str(3 * STEPS_PER_UPDATE), *TRAIN_FLAGS]
+  assert cli.main(["--out", str(tmp_path / "jit"), *flags]) == 0
+  waited = []
+  monkeypatch.setattr(warp_build, "start", lambda env: object())
+  monkeypatch.setattr(warp_build, "wait", lambda: waited.append(True))
+  assert cli.main(["--out", str(tmp_path / "ahead"), *flags]) == 0
+  assert waited == [True]
+  rows = [[{k: v for k, v in json.loads(line).items() if k not in ("steps_per_second", "wall_s")}
+           for line in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
+          for d in ("jit", "ahead")]
+  assert len(rows[0]) == 3 and rows[0] == rows[1]

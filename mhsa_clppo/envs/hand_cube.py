@@ -54,7 +54,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from mhsa_clppo import resources
-from mhsa_clppo.envs import contract, warp_build
+from mhsa_clppo.envs import contract
 
 ACTUATED_JOINTS = ("thumb_rot", "thumb_flex", "index_prox", "middle_prox", "ring_prox",
                    "little_prox")
@@ -420,7 +420,6 @@ class HandCubeFlip(Env):
     # multi-process run, out of reach of the others.
     self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=jax.local_devices()[0])
     if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
-      warp_build.start(self.mj_model, int(c.naconmax), int(c.njmax), self._n_substeps)
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
     self._batch_size = 1

@@ -3,11 +3,14 @@
 On a machine with an empty Warp kernel cache, the kernels a MuJoCo Warp step needs are compiled
 (NVRTC) the first time they launch: inside MJX's jitted FFI call, that is after JAX has traced
 and XLA has compiled the whole training update, and one after another. Stepping one world with
-mujoco_warp directly launches the same kernels; doing that in a thread as soon as the env exists
-overlaps their compilation with JAX's, and the jitted step then finds them built (or in Warp's
-kernel cache, `WARP_CACHE_PATH`). With a warm cache the thread only loads them (about a second).
+mujoco_warp directly launches the same kernels; doing that in a thread while XLA compiles the
+update overlaps the two, and the jitted step then finds the kernels built (or in Warp's kernel
+cache, `WARP_CACHE_PATH`). With a warm cache the thread only loads them (about a second).
 
-Only on a CUDA device (on the CPU, Warp's kernels are built by LLVM in the step as before).
+The caller must `wait` for the build before it runs anything that launches Warp kernels: a
+step running its CUDA graph capture while the thread loads modules and launches kernels failed
+with CUDA_ERROR_ILLEGAL_ADDRESS (one H200). run.train starts it after the first env batch exists
+and waits between compiling the first update and running it. Only on a CUDA device;
 MHSA_CLPPO_WARP_PREBUILD=0 turns it off (the A/B in the benchmark's start-up rows).
 """
 
@@ -54,18 +57,29 @@ class KernelBuild(threading.Thread):
     self.seconds = time.perf_counter() - t0
 
 
-def start(mj_model: mujoco.MjModel, naconmax: int, njmax: int, n_substeps: int) -> Optional[KernelBuild]:
-  """Starts (once per process and model) building the kernels of `n_substeps` MuJoCo Warp steps
-  on this process's first device; returns the build, or None where there is nothing to do."""
+def start(env) -> Optional[KernelBuild]:
+  """Starts (once per process and model) building the kernels of one step of `env` (an env
+  with MuJoCo Warp physics, or a wrapper of one) on this process's first device; returns the
+  build, or None where there is nothing to do (other physics, not a CUDA device, turned off)."""
+  env = getattr(env, "unwrapped", env)
   device = jax.local_devices()[0]
-  if device.platform != "gpu" or os.environ.get("MHSA_CLPPO_WARP_PREBUILD", "1") == "0":
+  if (getattr(env, "physics", None) != "warp" or device.platform != "gpu"
+      or os.environ.get("MHSA_CLPPO_WARP_PREBUILD", "1") == "0"):
     return None
+  mj_model, c = env.mj_model, env.config
   # The kernels depend on the model's structure and options, not on which MjModel object holds it.
-  key = (mj_model.nq, mj_model.nv, mj_model.ngeom, mj_model.nu, naconmax, njmax, n_substeps)
+  key = (mj_model.nq, mj_model.nv, mj_model.ngeom, mj_model.nu, int(c.naconmax), int(c.njmax),
+         env.n_substeps)
   if key not in _BUILDS:
-    _BUILDS[key] = KernelBuild(mj_model, device, naconmax, njmax, n_substeps)
+    _BUILDS[key] = KernelBuild(mj_model, device, int(c.naconmax), int(c.njmax), env.n_substeps)
     _BUILDS[key].start()
   return _BUILDS[key]
+
+
+def wait() -> None:
+  """Returns once every build this process started has finished (at once if none)."""
+  for b in _BUILDS.values():
+    b.join()
 
 
 def summary() -> Optional[str]:

@@ -415,6 +415,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     for d in dirs:
       (d / CURVE_FILE).unlink(missing_ok=True)
   first_update_s, startup = None, None
+  compile_ahead_s = 0.0
   last_ckpt = update0
   u = update0
   interrupted = False
@@ -436,10 +437,20 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
             "no checkpoint was completed")
     return utils.WriteError(f"{e}; training stopped at update {u}; {kept}")
 
+  run_chunk = lambda st: chunk(agent, st, per_call)
   try:
-    while u < total_updates:
+    # MuJoCo Warp's kernels build in a thread while XLA compiles the update, which must not run
+    # before they are built (warp_build): with the first env batch made (nothing of Warp's runs
+    # beside the thread), compile the update ahead, wait, then run that program.
+    jax.block_until_ready(state)
+    if warp_build.start(agent.env) is not None:
       t0 = time.time()
-      state, metrics = chunk(agent, state, per_call)
+      run_chunk = chunk.lower(agent, state, per_call).compile()
+      warp_build.wait()
+      compile_ahead_s = time.time() - t0
+    while u < total_updates:
+      t0 = time.time() - (compile_ahead_s if first_update_s is None else 0.0)
+      state, metrics = run_chunk(state)
       metrics = jax.device_get(metrics)
       dt = time.time() - t0
       if first_update_s is None:
