@@ -1,6 +1,6 @@
 """MHSA-CL-PPO: PPO with multi-head self-attention and curriculum learning, on MJX."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 
 def _setup_gl() -> None:
