@@ -296,6 +296,7 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
   from mhsa_clppo.training import run
   run.CompileClock.reset()
   line = run.startup_line(12.5, 4)     # the trainer's own start-up line, as it prints it
+  line += "; MuJoCo Warp kernels built beside it in a thread: 25.7 s"   # as with Warp on a GPU
   fake = tmp_path / "train.py"
   fake.write_text("import time\nprint('preamble', flush=True)\n"
                   f"print({line!r}, flush=True)\n"
@@ -305,7 +306,7 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
   r = startup.train_py_first_update("t", tmp_path, {}, timeout_s=30)
   assert r["status"] == "ok" and r["first_log_s"] < 20 and r["target_met"]
   assert r["in_process"] == {"first_update_s": 12.5, "trace_s": 0.0, "compile_s": 0.0,
-                             "programs": 0, "rest_s": 12.5}
+                             "programs": 0, "rest_s": 12.5, "warp_build_s": 25.7}
 
 
 def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):

@@ -23,6 +23,7 @@ FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after s
 # run.train's start-up line: where the time to the first update went.
 STARTUP_LINE = re.compile(r"^start-up: first update after ([\d.]+) s = ([\d.]+) s tracing \+ "
                           r"([\d.]+) s XLA compiling \((\d+) programs\) \+ ([\d.]+) s the rest")
+WARP_BUILD = re.compile(r"MuJoCo Warp kernels built beside it in a thread: ([\d.]+) s")
 
 
 def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str, str],
@@ -53,6 +54,9 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
         row["in_process"] = dict(zip(("first_update_s", "trace_s", "compile_s", "programs", "rest_s"),
                                      (float(su.group(1)), float(su.group(2)), float(su.group(3)),
                                       int(su.group(4)), float(su.group(5)))))
+        wb = WARP_BUILD.search(line)
+        if wb:
+          row["in_process"]["warp_build_s"] = float(wb.group(1))
       if time.perf_counter() > deadline:
         row["error"] = f"no update line within {timeout_s:.0f} s"
         break
