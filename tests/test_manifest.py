@@ -40,7 +40,8 @@ def test_round_trip_keeps_settings_and_provenance_apart(tmp_path):
                           "num_minibatches", "physics", "versions"]
   assert {"mhsa_clppo", "jax", "mujoco", "mujoco_mjx", "brax", "flax"} <= set(prov["versions"])
   assert prov["versions"]["jax"] == jax.__version__ and prov["created"].endswith("+00:00")
-  assert prov["commit"] is None or len(prov["commit"]) == 40
+  assert prov["commit"] is None or (len(prov["commit"].removesuffix("-dirty")) == 40
+                                    and int(prov["commit"][:40], 16) >= 0)
   assert loading.config_from_settings(settings).to_dict() == cfg.to_dict()
   loaded = loading.load(tmp_path)
   assert loaded.provenance == prov
@@ -132,3 +133,22 @@ def test_migration_applies_every_older_layouts_patch():
   assert prov["physics"] == "jax"      # before it was recorded: MJX-JAX, the only backend then
   assert prov["env_steps_trained"] == 2 * first["num_envs"] * first["unroll_length"]
   assert loading.config_from_settings(json.loads(json.dumps(first))).to_dict() == first
+
+
+def test_commit_says_when_the_files_differ_from_it(tmp_path, monkeypatch):
+  """A run from a tree with uncommitted changes (or a copy whose git metadata lags its files)
+  records the rev with "-dirty", not as if the tree were that commit."""
+  import shutil
+  import subprocess
+  if shutil.which("git") is None:
+    pytest.skip("no git")
+  git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)
+  git("init", "-q")
+  (tmp_path / "f.py").write_text("a = 1\n")
+  git("add", "f.py")
+  git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+  monkeypatch.setattr(manifest, "CHECKOUT", tmp_path)
+  rev = manifest.commit()
+  assert len(rev) == 40 and not rev.endswith("-dirty")
+  (tmp_path / "f.py").write_text("a = 2\n")
+  assert manifest.commit() == rev + "-dirty"

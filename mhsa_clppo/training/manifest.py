@@ -12,7 +12,8 @@
      "init_from": {...},    a warm start's source (train.py --init-from), or null
      "versions": {...},     mhsa_clppo, jax, mujoco, mujoco_mjx, brax, flax (and warp) last
                             trained with
-     "commit": "...",       the git rev of the package's checkout, or null (an installed package)
+     "commit": "...",       the git rev of the package's checkout (+ "-dirty" with uncommitted
+                            changes to tracked files), or null (an installed package)
      "created": "..."}}     when the run started, ISO date-time UTC
                             (versions, commit, created: null in a folder migrated from config.json)
 
@@ -65,15 +66,19 @@ def versions() -> Dict[str, str]:
 
 
 def commit() -> Optional[str]:
-  """The git rev of the checkout the package runs from; None for an installed package."""
+  """The git rev of the checkout the package runs from, with "-dirty" appended where tracked
+  files differ from it (a copy of the tree whose git metadata lags its files reads so too);
+  None for an installed package."""
   if not (CHECKOUT / ".git").exists():
     return None
+  git = lambda *a: subprocess.run(["git", "-C", str(CHECKOUT), *a], capture_output=True,
+                                  text=True, timeout=30, check=True).stdout.strip()
   try:
-    rev = subprocess.run(["git", "-C", str(CHECKOUT), "rev-parse", "HEAD"], capture_output=True,
-                         text=True, timeout=10, check=True).stdout.strip()
+    rev = git("rev-parse", "HEAD")
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
   except (OSError, subprocess.SubprocessError):
     return None
-  return rev or None
+  return (rev + ("-dirty" if dirty else "")) or None
 
 
 def provenance(physics: str, env_steps_trained: Optional[int], num_envs: int,
