@@ -384,6 +384,29 @@ def _run_stays_mujoco(loaded: Loaded, sim, act_fn, params, won, batch: int, step
   return out[False], out[True]
 
 
+def start_fns(env):
+  """The jitted pieces of evaluation's starts: (episode_keys, the env's batched reset)."""
+  return jax.jit(episode_keys), jax.jit(jax.vmap(env.reset))
+
+
+def evaluation_starts(sim, seed: int, idx: np.ndarray, fns=None):
+  """Plain-MuJoCo episodes idx [B] of evaluation `seed` on sim (a HandCubeMujoco), started
+  where the MJX runner starts them (the env's reset of episode_keys(PRNGKey(seed), idx)), each
+  with its own observation-noise rng from (seed, index): (episodes [B], obs [B, n_obs] float64,
+  action keys [B, 2]). fns: start_fns(sim.env), to reuse its compiles."""
+  keys, reset = start_fns(sim.env) if fns is None else fns
+  reset_keys, act_keys = keys(jax.random.PRNGKey(seed), jnp.asarray(idx, jnp.int32))
+  s = reset(reset_keys)
+  qpos0, ctrl0 = np.asarray(s.pipeline_state.qpos), np.asarray(s.pipeline_state.ctrl)
+  dr0 = jax.tree.map(np.asarray, s.info["dr"])
+  eps, obs = [], np.zeros((len(idx), sim.env.observation_size))
+  for i, e in enumerate(idx):
+    ep, obs[i] = sim.start(qpos0[i], ctrl0[i], {k: v[i] for k, v in dr0.items()},
+                           np.random.default_rng([seed, int(e)]))
+    eps.append(ep)
+  return eps, obs, act_keys
+
+
 def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: int,
                with_attention: bool, log: Callable[[str], None],
                stays_steps: int = STAYS_STEPS) -> Dict[str, Any]:
@@ -395,12 +418,10 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
   if "mujoco" not in loaded.cache:   # jit compiles lazily
     attention = loaded.attention_fn()
     loaded.cache["mujoco"] = dict(
-        reset=jax.jit(jax.vmap(loaded.env.reset)),
-        keys=jax.jit(episode_keys),
+        starts=start_fns(loaded.env),
         act={d: jax.jit(lambda p, o, k, t, d=d: actions(loaded, d, p, o, k, t)) for d in (True, False)},
         attn=None if attention is None else jax.jit(attention))
   fns = loaded.cache["mujoco"]
-  root = jax.random.PRNGKey(seed)
   B = num_envs
   per = {k: [] for k in PER_EPISODE}
   records, attn_sum, attn_n = [], None, 0.0
@@ -409,16 +430,8 @@ def run_mujoco(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs:
   bar = Progress(n, enabled=log is not None)
   for r in range(rounds):
     idx = r * B + np.arange(B, dtype=np.int32)
-    reset_keys, act_keys = fns["keys"](root, jnp.asarray(idx))
-    start = fns["reset"](reset_keys)
-    qpos0, ctrl0 = np.asarray(start.pipeline_state.qpos), np.asarray(start.pipeline_state.ctrl)
-    dr0 = jax.tree.map(np.asarray, start.info["dr"])
+    eps, obs, act_keys = evaluation_starts(sim, seed, idx, fns["starts"])
     active = idx < n
-    eps, obs = [], np.zeros((B, loaded.env.observation_size))
-    for i in range(B):
-      ep, obs[i] = sim.start(qpos0[i], ctrl0[i], {k: v[i] for k, v in dr0.items()},
-                             np.random.default_rng([seed, int(idx[i])]))
-      eps.append(ep)
     ret, steps = np.zeros(B), np.zeros(B, np.int32)
     outcome = np.full(B, -1, np.int32)
     final_align = np.asarray(obs[:, 0], np.float64).copy()

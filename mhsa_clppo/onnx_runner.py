@@ -5,9 +5,13 @@
 
 The policy runs in onnxruntime, the physics in MuJoCo (C, float64) and the task's rules (start
 distribution, actuation with latency, termination, success) are the env's own, called with numpy
-through its plain-MuJoCo twin (mhsa_clppo/envs/hand_cube_mujoco.py): no JAX computation. The env
-and its config come from the ONNX file's metadata (written by the export), so the episodes are
-those the policy was trained on. Prints the success rate with its 95% Wilson interval, the drop /
+through its plain-MuJoCo twin (mhsa_clppo/envs/hand_cube_mujoco.py): no JAX computation in the
+policy and physics loop. The env and its config come from the ONNX file's metadata (written by
+the export), so the episodes are those the policy was trained on. The starts are drawn with
+numpy, or with --same-starts exactly those of `python -m mhsa_clppo.evaluate --seed S` for
+episodes 0..N-1 (the env's JAX reset, run once before the loop: the only JAX computation, via
+episodes.evaluation_starts, which evaluate's mujoco backend calls too), so that its outcomes
+compare episode by episode with evaluate's. Prints the success rate with its 95% Wilson interval, the drop /
 time-out rates, the steps of successful episodes and the policy's single-observation latency
 (`latency`: onnxruntime on this CPU, one observation per call, median and p99 in microseconds).
 """
@@ -72,9 +76,13 @@ def latency(sess, obs: np.ndarray, calls: int = 1000, warmup: int = 100) -> Dict
 
 
 def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None,
-        latency_calls: int = 1000) -> Dict[str, Any]:
+        latency_calls: int = 1000, same_starts: bool = False,
+        return_episodes: bool = False) -> Dict[str, Any]:
   """Success statistics of the ONNX policy at `path` on `episodes` plain-MuJoCo episodes, and
-  its single-observation latency over `latency_calls` calls on the first start (0: not timed)."""
+  its single-observation latency over `latency_calls` calls on the first start (0: not timed).
+  same_starts: episode i starts (and draws its observation noise) as evaluate's episode i of
+  `seed` does; else all starts come from one numpy rng of `seed`. With return_episodes, also
+  "per_episode": {"index", "outcome" (names), "length"} lists [episodes]."""
   from mhsa_clppo.envs import hand_cube_mujoco  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
   if episodes <= 0:
@@ -86,10 +94,14 @@ def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None,
   env = make_env(meta)
   sim = hand_cube_mujoco.HandCubeMujoco(env)
   inp, out = sess.get_inputs()[0].name, sess.get_outputs()[0].name
-  rng = np.random.default_rng(seed)
-  started = [sim.reset(rng) for _ in range(episodes)]
-  eps = [e for e, _ in started]
-  obs = np.stack([o for _, o in started]).astype(np.float32)
+  if same_starts:
+    from mhsa_clppo import episodes as runners  # pylint: disable=import-outside-toplevel
+    eps, obs, _ = runners.evaluation_starts(sim, seed, np.arange(episodes, dtype=np.int32))
+  else:
+    rng = np.random.default_rng(seed)
+    started = [sim.reset(rng) for _ in range(episodes)]
+    eps, obs = [e for e, _ in started], np.stack([o for _, o in started])
+  obs = obs.astype(np.float32)
   timed = latency(sess, obs[0], latency_calls) if latency_calls else None
   active = np.ones(episodes, bool)
   outcome = np.array(["timeout"] * episodes, dtype=object)
@@ -111,23 +123,29 @@ def run(path: str, episodes: int = 200, seed: int = 0, log=lambda _: None,
       log(f"  step {t + 1}: {int((outcome == 'success').sum())}/{episodes} flipped so far")
   succ = outcome == "success"
   k = int(succ.sum())
-  return {"onnx": str(path), "env": meta.get("env_name"), "episodes": episodes, "seed": seed,
-          "successes": k, "success_rate": k / episodes,
-          "success_ci95": wilson_interval(k, episodes),
-          "drop_rate": float(np.mean(outcome == "dropped")),
-          "timeout_rate": float(np.mean(outcome == "timeout")),
-          "unstable_rate": float(np.mean(outcome == "unstable")),
-          "avg_steps": float(length[succ].mean()) if k else None,
-          "min_steps": int(length[succ].min()) if k else None,
-          "algo": meta.get("algo"), "backend": "mujoco (C) + onnxruntime",
-          "latency": timed, "wall_s": time.time() - t0}
+  res = {"onnx": str(path), "env": meta.get("env_name"), "episodes": episodes, "seed": seed,
+         "starts": "evaluate's" if same_starts else "numpy",
+         "successes": k, "success_rate": k / episodes,
+         "success_ci95": wilson_interval(k, episodes),
+         "drop_rate": float(np.mean(outcome == "dropped")),
+         "timeout_rate": float(np.mean(outcome == "timeout")),
+         "unstable_rate": float(np.mean(outcome == "unstable")),
+         "avg_steps": float(length[succ].mean()) if k else None,
+         "min_steps": int(length[succ].min()) if k else None,
+         "algo": meta.get("algo"), "backend": "mujoco (C) + onnxruntime",
+         "latency": timed, "wall_s": time.time() - t0}
+  if return_episodes:
+    res["per_episode"] = {"index": list(range(episodes)), "outcome": outcome.tolist(),
+                          "length": length.tolist()}
+  return res
 
 
 def format_result(r: Dict[str, Any]) -> str:
   lo, hi = r["success_ci95"]
   steps = ("n/a" if r["avg_steps"] is None else f"avg {r['avg_steps']:.1f}   min {r['min_steps']}")
   return "\n".join([
-      f"{r['onnx']} ({r['algo']}) on {r['env']}: {r['episodes']:,} episodes, {r['backend']}, seed {r['seed']}",
+      f"{r['onnx']} ({r['algo']}) on {r['env']}: {r['episodes']:,} episodes, {r['backend']}, "
+      f"seed {r['seed']} ({r['starts']} starts)",
       f"  success rate   {100 * r['success_rate']:6.2f} %   (95% CI {100 * lo:.2f} - {100 * hi:.2f} %)",
       f"  drop rate      {100 * r['drop_rate']:6.2f} %",
       f"  timeout rate   {100 * r['timeout_rate']:6.2f} %",
@@ -143,14 +161,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--onnx", required=True, help="policy file from python -m mhsa_clppo.export")
   p.add_argument("--episodes", type=int, default=200, help="episodes to run (default 200)")
-  p.add_argument("--seed", type=int, default=0, help="seed of the start states (numpy)")
+  p.add_argument("--seed", type=int, default=0, help="seed of the start states")
+  p.add_argument("--same-starts", action="store_true",
+                 help="start episode i where `evaluate --seed S` starts its episode i (the env's "
+                      "JAX reset, once, before the loop; the policy and physics stay JAX-free)")
   p.add_argument("--latency-calls", type=int, default=1000,
                  help="single-observation calls timed after 100 untimed ones (default 1000; 0: none)")
   p.add_argument("--json", action="store_true", help="also print the result as one JSON line")
   args = p.parse_args(argv)
   try:
     res = run(args.onnx, args.episodes, args.seed, log=lambda s: print(s, file=sys.stderr, flush=True),
-              latency_calls=args.latency_calls)
+              latency_calls=args.latency_calls, same_starts=args.same_starts)
   except (RunnerError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -18,6 +18,12 @@ chaos alone puts on the MJX vs MuJoCo agreement.
 
 runs MJX in float64 (jax_enable_x64; the policy's weights stay float32), as plain MuJoCo does:
 if the agreement stays put, float32 rounding is not what separates the two simulators.
+
+  python -m mhsa_clppo.export --checkpoint runs/x --onnx policy.onnx
+  python scripts/paired_check.py --checkpoint runs/x --episodes 1000 --against onnx --onnx policy.onnx
+
+runs the exported policy on plain MuJoCo (onnx_runner --same-starts) and the checkpoint's on
+plain MuJoCo and on MJX: does the deployment path reproduce the JAX evaluation episode by episode?
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import sys
 
 import jax
 
-from mhsa_clppo import evaluate as ev
+from mhsa_clppo import evaluate as ev, onnx_runner
 from mhsa_clppo.experiments import checks
 
 
@@ -39,8 +45,10 @@ def main(argv=None) -> int:
   p.add_argument("--episodes", type=int, default=200)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=None)
-  p.add_argument("--against", choices=["mujoco", "mjx-batch"], default="mujoco",
-                 help="the second run: plain MuJoCo (default) or MJX with --other-num-envs")
+  p.add_argument("--against", choices=["mujoco", "mjx-batch", "onnx"], default="mujoco",
+                 help="the second run: plain MuJoCo (default), MJX with --other-num-envs, or "
+                      "the --onnx export on plain MuJoCo (against both JAX backends)")
+  p.add_argument("--onnx", default=None, help="with --against onnx: the policy's ONNX export")
   p.add_argument("--other-num-envs", type=int, default=250,
                  help="with --against mjx-batch: episodes at once in the second MJX run")
   p.add_argument("--env-set", action="append", metavar="KEY=VALUE",
@@ -52,12 +60,16 @@ def main(argv=None) -> int:
   if args.episodes <= 0 or args.other_num_envs <= 0:
     print("error: --episodes and --other-num-envs must be positive", file=sys.stderr)
     return 2
+  if (args.against == "onnx") != (args.onnx is not None):
+    print("error: --against onnx and --onnx FILE go together", file=sys.stderr)
+    return 2
   if args.x64:
     jax.config.update("jax_enable_x64", True)
   try:
     loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
-    res = checks.paired(loaded, args.episodes, args.seed, args.against, args.other_num_envs)
-  except ev.ERRORS + (ev.EvaluationError,) as e:
+    res = (checks.paired_onnx(loaded, args.onnx, args.episodes, args.seed) if args.onnx else
+           checks.paired(loaded, args.episodes, args.seed, args.against, args.other_num_envs))
+  except ev.ERRORS + (ev.EvaluationError, onnx_runner.RunnerError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(json.dumps(res, indent=1))

@@ -180,3 +180,25 @@ def test_onnx_runner_flips_on_plain_mujoco(exported, capsys):
   assert onnx_runner.main(["--onnx", str(exported), "--latency-calls", "-1"]) == 2
   assert "--latency-calls must be >= 0" in capsys.readouterr().err
   assert onnx_runner.run(str(exported), episodes=1, latency_calls=0)["latency"] is None
+
+
+@pytest.mark.slow
+def test_onnx_runner_same_starts_as_evaluate(exported, capsys):
+  """--same-starts: the ONNX policy on plain MuJoCo ends each episode as evaluate's mujoco
+  backend does, at the same step (same start, same observation noise; the two policies differ
+  by ~1e-6). The numpy starts are other episodes."""
+  from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
+  from mhsa_clppo.experiments import checks  # pylint: disable=import-outside-toplevel
+  n, seed = 16, 3
+  d = checks.paired_onnx(evaluate.load(CKPT), str(exported), n, seed)
+  assert d["runs"]["onnx"]["starts"] == "evaluate's" and d["runs"]["mjx"]["backend"] == "mjx"
+  assert d["same_outcome_and_length_onnx_mujoco"] == n and d["onnx_mujoco_differ"] == [], d
+  assert d["onnx_success_rate"] == d["mujoco_success_rate"]
+  assert d["same_outcome_onnx_mjx"] == d["same_outcome_mujoco_mjx"] <= n
+  numpy_starts = onnx_runner.run(str(exported), n, seed, latency_calls=0, return_episodes=True)
+  same = onnx_runner.run(str(exported), n, seed, latency_calls=0, same_starts=True,
+                         return_episodes=True)
+  assert numpy_starts["per_episode"]["length"] != same["per_episode"]["length"]
+  argv = ["--onnx", str(exported), "--episodes", "2", "--same-starts", "--latency-calls", "0"]
+  assert onnx_runner.main(argv) == 0
+  assert "seed 0 (evaluate's starts)" in capsys.readouterr().out

@@ -26,6 +26,7 @@ BAD_INPUT = [
     ("scripts/grid.py export --best ppo --results {tmp} --out {tmp}/x", "no ppo.json in {tmp}"),
     ("scripts/baselines.py --starts 0", "--starts must be positive"),
     ("scripts/paired_check.py --checkpoint {tmp} --episodes 0", "--episodes and --other-num-envs"),
+    ("scripts/paired_check.py --checkpoint {tmp} --against onnx", "--against onnx and --onnx FILE"),
     ("scripts/rest_check.py --starts 0", "--starts and --steps must be positive"),
     ("scripts/rest_check.py --env-set init.cube_yawnoise=1", "cube_yawnoise"),
     ("scripts/contact_check.py --checkpoint {tmp} --every 0", "--every"),

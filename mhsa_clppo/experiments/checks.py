@@ -2,6 +2,8 @@
 
   paired    MJX vs plain MuJoCo (or MJX at another batch size) on the same episodes: how often
             they end the same way (`scripts/paired_check.py`);
+  paired_onnx  the exported ONNX policy on plain MuJoCo (onnx_runner --same-starts) vs the JAX
+            policy there (evaluate's mujoco backend) and on MJX (`paired_check.py --against onnx`);
   rest      does the cube rest where the env starts it, and what does a cube at rest read
             (`scripts/rest_check.py`);
   contacts  where the two engines disagree: contacts and accelerations recomputed from the same
@@ -53,6 +55,37 @@ def paired(loaded, episodes: int, seed: int, against: str = "mujoco",
           "mjx_device": runs["mjx"]["device"],
           f"{other}_device": runs["other"]["device"],
           **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
+
+
+def paired_onnx(loaded, onnx_path: str, episodes: int, seed: int) -> dict:
+  """The ONNX export of `loaded` at onnx_path on episodes 0..N-1 of `seed` in plain MuJoCo
+  (onnx_runner with evaluate's starts), against the deterministic JAX policy there (evaluate's
+  mujoco backend) and in MJX: success rates with 95% CIs, the episodes ending the same way
+  (outcome; outcome and length) per pair, and the ONNX / MuJoCo episodes that differ. Raises
+  evaluate.ERRORS / EvaluationError / onnx_runner.RunnerError."""
+  from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
+  runs = {"onnx": onnx_runner.run(onnx_path, episodes, seed, same_starts=True, return_episodes=True)}
+  for backend in ("mujoco", "mjx"):
+    runs[backend] = ev.evaluate(loaded, episodes=episodes, seed=seed, backend=backend,
+                                return_episodes=True, stays_steps=0)   # outcomes alone
+  per = {k: r.pop("per_episode") for k, r in runs.items()}
+  outcome = {k: np.array([p if isinstance(p, str) else ev.OUTCOME_NAMES[p] for p in v["outcome"]])
+             for k, v in per.items()}
+  length = {k: np.array(v["length"]) for k, v in per.items()}
+  same = lambda a, b: int(np.sum(outcome[a] == outcome[b]))
+  apart = np.flatnonzero((outcome["onnx"] != outcome["mujoco"]) | (length["onnx"] != length["mujoco"]))
+  return {"checkpoint": str(loaded.step_dir), "onnx": str(onnx_path), "env": str(loaded.config.env_name),
+          "episodes": episodes, "seed": seed, "success_rule": loaded.env.success_rule,
+          **{f"{k}_success_rate": r["success_rate"] for k, r in runs.items()},
+          **{f"{k}_success_ci95": r["success_ci95"] for k, r in runs.items()},
+          "same_outcome_onnx_mujoco": same("onnx", "mujoco"),
+          "same_outcome_and_length_onnx_mujoco": episodes - len(apart),
+          "same_outcome_onnx_mjx": same("onnx", "mjx"),
+          "same_outcome_mujoco_mjx": same("mujoco", "mjx"),
+          "onnx_mujoco_differ": [dict(index=int(i), onnx=[str(outcome["onnx"][i]), int(length["onnx"][i])],
+                                      mujoco=[str(outcome["mujoco"][i]), int(length["mujoco"][i])])
+                                 for i in apart],
+          "runs": runs}
 
 
 # The open hand: every position target at its joint's lower limit, no velocity target.
