@@ -2,6 +2,7 @@
 
   python -m mhsa_clppo.export --checkpoint checkpoints/mhsa-cl-ppo --onnx policy.onnx
   python -m mhsa_clppo.onnx_runner --onnx policy.onnx --episodes 200
+  python -m mhsa_clppo.onnx_runner --onnx policy.onnx --episodes 1000 --same-starts
 
 The policy runs in onnxruntime, the physics in MuJoCo (C, float64) and the task's rules (start
 distribution, actuation with latency, termination, success) are the env's own, called with numpy
@@ -11,9 +12,10 @@ the export), so the episodes are those the policy was trained on. The starts are
 numpy, or with --same-starts exactly those of `python -m mhsa_clppo.evaluate --seed S` for
 episodes 0..N-1 (the env's JAX reset, run once before the loop: the only JAX computation, via
 episodes.evaluation_starts, which evaluate's mujoco backend calls too), so that its outcomes
-compare episode by episode with evaluate's. Prints the success rate with its 95% Wilson interval, the drop /
-time-out rates, the steps of successful episodes and the policy's single-observation latency
-(`latency`: onnxruntime on this CPU, one observation per call, median and p99 in microseconds).
+compare episode by episode with evaluate's (`scripts/paired_check.py --against onnx`). Prints the
+success rate with its 95% Wilson interval, the drop / time-out rates, the steps of successful
+episodes and the policy's single-observation latency (`latency`: onnxruntime on this CPU, one
+observation per call, median and p99 in microseconds).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ runs MJX in float64 (jax_enable_x64; the policy's weights stay float32), as plai
 if the agreement stays put, float32 rounding is not what separates the two simulators.
 
   python -m mhsa_clppo.export --checkpoint runs/x --onnx policy.onnx
-  python scripts/paired_check.py --checkpoint runs/x --episodes 1000 --against onnx --onnx policy.onnx
+  python scripts/paired_check.py --checkpoint runs/x --against onnx --onnx policy.onnx
 
 runs the exported policy on plain MuJoCo (onnx_runner --same-starts) and the checkpoint's on
 plain MuJoCo and on MJX: does the deployment path reproduce the JAX evaluation episode by episode?

@@ -64,7 +64,8 @@ def paired_onnx(loaded, onnx_path: str, episodes: int, seed: int) -> dict:
   (outcome; outcome and length) per pair, and the ONNX / MuJoCo episodes that differ. Raises
   evaluate.ERRORS / EvaluationError / onnx_runner.RunnerError."""
   from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
-  runs = {"onnx": onnx_runner.run(onnx_path, episodes, seed, same_starts=True, return_episodes=True)}
+  runs = {"onnx": onnx_runner.run(onnx_path, episodes, seed, same_starts=True,
+                                  return_episodes=True)}
   for backend in ("mujoco", "mjx"):
     runs[backend] = ev.evaluate(loaded, episodes=episodes, seed=seed, backend=backend,
                                 return_episodes=True, stays_steps=0)   # outcomes alone
@@ -73,17 +74,19 @@ def paired_onnx(loaded, onnx_path: str, episodes: int, seed: int) -> dict:
              for k, v in per.items()}
   length = {k: np.array(v["length"]) for k, v in per.items()}
   same = lambda a, b: int(np.sum(outcome[a] == outcome[b]))
-  apart = np.flatnonzero((outcome["onnx"] != outcome["mujoco"]) | (length["onnx"] != length["mujoco"]))
-  return {"checkpoint": str(loaded.step_dir), "onnx": str(onnx_path), "env": str(loaded.config.env_name),
-          "episodes": episodes, "seed": seed, "success_rule": loaded.env.success_rule,
+  apart = np.flatnonzero((outcome["onnx"] != outcome["mujoco"])
+                         | (length["onnx"] != length["mujoco"]))
+  ends = lambda k, i: [str(outcome[k][i]), int(length[k][i])]
+  return {"checkpoint": str(loaded.step_dir), "onnx": str(onnx_path),
+          "env": str(loaded.config.env_name), "episodes": episodes, "seed": seed,
+          "success_rule": loaded.env.success_rule,
           **{f"{k}_success_rate": r["success_rate"] for k, r in runs.items()},
           **{f"{k}_success_ci95": r["success_ci95"] for k, r in runs.items()},
           "same_outcome_onnx_mujoco": same("onnx", "mujoco"),
           "same_outcome_and_length_onnx_mujoco": episodes - len(apart),
           "same_outcome_onnx_mjx": same("onnx", "mjx"),
           "same_outcome_mujoco_mjx": same("mujoco", "mjx"),
-          "onnx_mujoco_differ": [dict(index=int(i), onnx=[str(outcome["onnx"][i]), int(length["onnx"][i])],
-                                      mujoco=[str(outcome["mujoco"][i]), int(length["mujoco"][i])])
+          "onnx_mujoco_differ": [dict(index=int(i), onnx=ends("onnx", i), mujoco=ends("mujoco", i))
                                  for i in apart],
           "runs": runs}
 
