@@ -4,7 +4,7 @@
   python scripts/timeouts.py --checkpoint checkpoints/benchmark-held262m --episodes 500 \
       [--out results/held/checks/timeouts.json]
 
-Runs the checkpoint's deterministic policy in the env's plain-MuJoCo twin (numpy starts) and
+Runs the checkpoint's deterministic policy in the env's plain-MuJoCo twin (evaluate's starts) and
 sorts the last state of every episode that ran out of time by the env's own rules
 (mhsa_clppo/experiments/timeouts.py says how); prints a table, writes the JSON with --out.
 """

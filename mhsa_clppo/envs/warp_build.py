@@ -34,21 +34,21 @@ class KernelBuild(threading.Thread):
   def __init__(self, mj_model: mujoco.MjModel, device: jax.Device, naconmax: int, njmax: int,
                n_substeps: int):
     super().__init__(name="warp-kernel-build", daemon=True)
-    self._args = (mj_model, device, naconmax, njmax, n_substeps)
+    self.mj_model, self.device = mj_model, device
+    self.naconmax, self.njmax, self.n_substeps = naconmax, njmax, n_substeps
     self.seconds: Optional[float] = None
     self.error: Optional[str] = None
 
   def run(self) -> None:
     t0 = time.perf_counter()
-    mj_model, device, naconmax, njmax, n_substeps = self._args
     try:
       import warp as wp  # pylint: disable=import-outside-toplevel
       from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
       # ScopedDevice also makes the device's CUDA context current in this new thread.
-      with wp.ScopedDevice(wp.device_from_jax(device)):
-        m = mjw.put_model(mj_model)
-        d = mjw.make_data(mj_model, nworld=1, naconmax=naconmax, njmax=njmax)
-        for _ in range(n_substeps):
+      with wp.ScopedDevice(wp.device_from_jax(self.device)):
+        m = mjw.put_model(self.mj_model)
+        d = mjw.make_data(self.mj_model, nworld=1, naconmax=self.naconmax, njmax=self.njmax)
+        for _ in range(self.n_substeps):
           mjw.step(m, d)
         wp.synchronize_device()
     except Exception as e:  # pylint: disable=broad-except
@@ -61,9 +61,9 @@ def start(env) -> Optional[KernelBuild]:
   """Starts (once per process and model) building the kernels of one step of `env` (an env
   with MuJoCo Warp physics, or a wrapper of one) on this process's first device; returns the
   build, or None where there is nothing to do (other physics, not a CUDA device, turned off)."""
-  env = getattr(env, "unwrapped", env)
+  env = env.unwrapped
   device = jax.local_devices()[0]
-  if (getattr(env, "physics", None) != "warp" or device.platform != "gpu"
+  if (env.physics != "warp" or device.platform != "gpu"
       or os.environ.get("MHSA_CLPPO_WARP_PREBUILD", "1") == "0"):
     return None
   mj_model, c = env.mj_model, env.config
@@ -76,10 +76,11 @@ def start(env) -> Optional[KernelBuild]:
   return _BUILDS[key]
 
 
-def wait() -> None:
-  """Returns once every build this process started has finished (at once if none)."""
+def wait(timeout: Optional[float] = None) -> None:
+  """Returns once every build this process started has finished (at once if none), or after
+  `timeout` seconds per build."""
   for b in _BUILDS.values():
-    b.join()
+    b.join(timeout)
 
 
 def summary() -> Optional[str]:
@@ -93,8 +94,5 @@ def summary() -> Optional[str]:
   return f"MuJoCo Warp kernels built beside it in a thread: {', '.join(parts)}"
 
 
-@atexit.register
-def _join() -> None:
-  # A daemon thread cut off inside a CUDA call at interpreter exit can crash it; let it finish.
-  for b in _BUILDS.values():
-    b.join(timeout=300)
+# A daemon thread cut off inside a CUDA call at interpreter exit can crash it; let it finish.
+atexit.register(wait, 300)

@@ -2,7 +2,7 @@
 
 Under the held rule most episodes of today's policies end at the time limit, many of them after
 passing delta_align 0.9 (the paper's rule). This rolls a checkpoint's deterministic policy out in
-the env's plain-MuJoCo twin (numpy starts, as the ONNX runner draws them) and sorts the last
+the env's plain-MuJoCo twin (evaluate's starts: `episodes.evaluation_starts`) and sorts the last
 state of every time-out by the env's own rules (`at_rest_on_hand`, the final criterion):
 
   E up at rest    past the final criterion and at rest on the hand: the hold was under way, or
@@ -47,16 +47,14 @@ def end_kind(env: hand_cube.HandCubeFlip, qpos: np.ndarray, qvel: np.ndarray) ->
 
 def run(loaded, episodes: int, seed: int = 0, log: Optional[Callable[[str], None]] = None
         ) -> Dict[str, Any]:
-  """The deterministic policy of `loaded` (training.loading.Loaded) on `episodes` numpy starts
-  (episode i from np.random.default_rng([seed, i])) for the env's episode length; the outcome
-  counts and the time-outs sorted by KINDS."""
+  """The deterministic policy of `loaded` (training.loading.Loaded) on episodes 0..N-1 of
+  `seed`, started as `evaluate --backend mujoco` starts them, for the env's episode length; the
+  outcome counts and the time-outs sorted by KINDS."""
   env = loaded.env
   sim = HandCubeMujoco(env)
   t0 = time.time()
-  started = [sim.reset(np.random.default_rng([seed, i])) for i in range(episodes)]
-  eps = [e for e, _ in started]
-  obs = np.stack([o for _, o in started]).astype(np.float32)
-  keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+  eps, obs, keys = runners.evaluation_starts(sim, seed, np.arange(episodes, dtype=np.int32))
+  obs = obs.astype(np.float32)
   act = jax.jit(lambda o, t: runners.actions(loaded, True, loaded.params, o, keys, t))
   length = int(loaded.episode_length)
   running = np.ones(episodes, bool)
@@ -92,7 +90,7 @@ def run(loaded, episodes: int, seed: int = 0, log: Optional[Callable[[str], None
                   "spin_median_rad_s": float(np.median(v[:, 1])) if idx else None}
   rates = {k: float(np.mean(outcome == k)) for k in ("success", "dropped", "timeout", "unstable")}
   return {"checkpoint": str(loaded.step_dir), "env": str(loaded.config.env_name),
-          "episodes": episodes, "seed": seed, "backend": "mujoco (numpy starts)",
+          "episodes": episodes, "seed": seed, "backend": "mujoco (evaluate's starts)",
           "success_rule": env.success_rule, "episode_length": length, "rates": rates,
           "timeouts": int(len(timeouts)),
           "timeouts_that_passed_0.9": float(np.mean(passed[timeouts])) if len(timeouts) else None,

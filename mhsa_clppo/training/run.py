@@ -415,7 +415,6 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     for d in dirs:
       (d / CURVE_FILE).unlink(missing_ok=True)
   first_update_s, startup = None, None
-  compile_ahead_s = 0.0
   last_ckpt = update0
   u = update0
   interrupted = False
@@ -443,13 +442,13 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     # before they are built (warp_build): with the first env batch made (nothing of Warp's runs
     # beside the thread), compile the update ahead, wait, then run that program.
     jax.block_until_ready(state)
+    t0 = time.time()   # the first call's time counts its compile, whichever way it is compiled
     if warp_build.start(agent.env) is not None:
-      t0 = time.time()
       run_chunk = chunk.lower(agent, state, per_call).compile()
       warp_build.wait()
-      compile_ahead_s = time.time() - t0
     while u < total_updates:
-      t0 = time.time() - (compile_ahead_s if first_update_s is None else 0.0)
+      if first_update_s is not None:
+        t0 = time.time()
       state, metrics = run_chunk(state)
       metrics = jax.device_get(metrics)
       dt = time.time() - t0
