@@ -68,14 +68,19 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   sub = p.add_subparsers(dest="cmd", required=True)
   r = sub.add_parser("run", help="train + evaluate algorithms, write results/grid/<algo>.json")
-  r.add_argument("--algos", nargs="+", default=grid.ORDER, choices=grid.ORDER)
-  r.add_argument("--seeds", type=int, default=3)
-  r.add_argument("--seed", type=int, default=0)
-  r.add_argument("--total-steps", type=int, default=30_000_000)
-  r.add_argument("--num-envs", type=int, default=None)
-  r.add_argument("--episodes", type=int, default=10_000)
-  r.add_argument("--out", default="runs/grid")
-  r.add_argument("--results", default=str(ROOT / "results" / "grid"))
+  r.add_argument("--algos", nargs="+", default=grid.ORDER, choices=grid.ORDER,
+                 help="the rows to train, in this order (default: all five)")
+  r.add_argument("--seeds", type=int, default=3,
+                 help="seeds per row: seed..seed+N-1 (vmapped on MJX-JAX, in turn on MuJoCo Warp)")
+  r.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+  r.add_argument("--total-steps", type=int, default=30_000_000, help="env steps per seed")
+  r.add_argument("--num-envs", type=int, default=None,
+                 help="parallel envs per seed (default: the trainer's, 64 CPU / 4096 GPU)")
+  r.add_argument("--episodes", type=int, default=10_000,
+                 help="evaluation episodes per seed (MJX-JAX, deterministic policy, seed 1000 + k for the k-th seed)")
+  r.add_argument("--out", default="runs/grid", help="runs folder: <out>/<algo>[/seed<k>]")
+  r.add_argument("--results", default=str(ROOT / "results" / "grid"),
+                 help="where <algo>.json goes (default results/grid)")
   r.add_argument("--set", action="append", metavar="KEY=VALUE", help="trainer config override")
   r.add_argument("--env-set", action="append", metavar="KEY=VALUE",
                  help="env config override by dotted key (= --set env.KEY=VALUE)")
