@@ -361,7 +361,7 @@ def run_mjx(loaded: Loaded, n: int, seed: int, deterministic: bool, num_envs: in
 
 def _run_stays_mujoco(loaded: Loaded, sim, act_fn, params, won, batch: int, steps: int):
   """(stays, stays_policy) [K] bool for K <= batch plain-MuJoCo successes won = [(episode copy,
-  obs [27], action key, t0)], stepped in lockstep: one policy call per step on a batch padded
+  obs [n_obs], action key, t0)], stepped in lockstep: one policy call per step on a batch padded
   to `batch` rows (the shape the episode loop compiled)."""
   env, K = loaded.env, len(won)
   pad = lambda x: np.concatenate([x, np.repeat(x[:1], batch - K, 0)])

@@ -342,7 +342,7 @@ def evaluate(checkpoint_path, episodes: Optional[int] = None, seed: int = 0,
   if attention is not None:
     mean_heads = out["attn_sum"] / max(out["attn_n"], 1.0)         # [heads, n, n]
     mean = mean_heads.mean(axis=0)
-    names = media.obs_names(mean.shape[-1])
+    names = media.obs_names(loaded.env)
     received = mean.mean(axis=0)
     order = np.argsort(-received)
     title = (f"{loaded.algo} (step {loaded.step}): MHSA attention over {int(out['attn_n']):,} states "

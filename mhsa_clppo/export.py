@@ -9,8 +9,9 @@ older one stays as it was).
 
 The ONNX graph is the deterministic policy: observation normaliser (the running mean / std frozen
 at the checkpoint, clipped to +-10) -> actor (MHSA or plain MLP, PPO family; DDPG's mu(s) too)
--> mean action. Input `obs` float32 [N, 27] (any N), output `action` float32 [N, 12] in [-1, 1],
-in the env's observation / action layout (mhsa_clppo/envs/hand_cube.py); the model's metadata
+-> mean action. Input `obs` float32 [N, n_obs] (any N; n_obs 27, or 27 k with the env's
+obs_history k), output `action` float32 [N, 12] in [-1, 1], in the env's observation / action
+layout (mhsa_clppo/envs/hand_cube.py); the model's metadata
 (`metadata_props`) names every observation and action entry and records the algo, the env steps
 trained and the checkpoint. With onnxruntime installed the export is checked against the JAX
 policy on observations drawn around the normaliser's statistics (--no-check skips that).
@@ -152,21 +153,20 @@ def load_checkpoint(path):
     loaded = loading.load(path)
   except evaluate.ERRORS as e:
     raise ExportError(utils.first_line(e)) from None
-  actor = loaded.agent.actor
+  actor, env = loaded.agent.actor, loaded.env
   meta = {"algo": str(loaded.algo), "env_steps_trained": loaded.env_steps,
           "checkpoint_step": int(loaded.step), "checkpoint": str(loaded.step_dir),
           "env_name": str(loaded.config.env_name), "env_config": loaded.config.env.to_dict(),
-          "mhsa": bool(getattr(actor, "use_mhsa", False))}
+          "mhsa": bool(getattr(actor, "use_mhsa", False)),
+          "obs_names": env.obs_names() if hasattr(env, "obs_names") else None}
   return actor, loaded.params.actor_params, loaded.params.normalizer, meta
 
 
-def layout_metadata(obs_size: int, action_size: int) -> Dict[str, Any]:
-  """Names of the observation and action entries of UnderactuatedHandCubeFlip (if they fit)."""
+def layout_metadata(action_size: int) -> Dict[str, Any]:
+  """Names of the action entries of UnderactuatedHandCubeFlip (if they fit); the observation's
+  come from the env (`load_checkpoint`)."""
   from mhsa_clppo.envs import hand_cube  # pylint: disable=import-outside-toplevel
   meta: Dict[str, Any] = {}
-  obs_names = list(getattr(hand_cube, "OBS_NAMES", []))
-  if len(obs_names) == obs_size:
-    meta["obs_names"] = obs_names
   joints = list(getattr(hand_cube, "ACTUATED_JOINTS", []))
   if 2 * len(joints) == action_size:
     meta["action_names"] = [f"pos_target/{j}" for j in joints] + [f"vel_target/{j}" for j in joints]
@@ -186,7 +186,7 @@ def export_checkpoint(checkpoint_path, onnx_path, opset: int = DEFAULT_OPSET,
   obs_size = int(np.shape(normalizer.mean)[-1])
   action_size = int(jax.eval_shape(policy_fn(actor, params, normalizer),
                                    jax.ShapeDtypeStruct((1, obs_size), jnp.float32)).shape[-1])
-  meta = {**meta, **layout_metadata(obs_size, action_size)}
+  meta = {**meta, **layout_metadata(action_size)}
   meta = {k: v for k, v in meta.items() if v is not None}
   return {**export_onnx(actor, params, normalizer, onnx_path, metadata=meta, opset=opset,
                         check=check), "algo": meta.get("algo"),

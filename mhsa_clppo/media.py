@@ -14,20 +14,21 @@ from typing import Callable, Dict, List, Optional, Sequence
 import numpy as np
 
 from mhsa_clppo import utils
-from mhsa_clppo.envs import hand_cube
 
 
 class RenderError(Exception):
   """Offscreen rendering is not available here (one-line message)."""
 
 
-def obs_names(size: int) -> List[str]:
-  """The hand env's observation names, or s0, s1, ... for another size."""
-  return list(hand_cube.OBS_NAMES) if size == len(hand_cube.OBS_NAMES) else [f"s{i}" for i in range(size)]
+def obs_names(env) -> List[str]:
+  """The env's observation names (the hand's `obs_names`), or s0, s1, ... for an env without."""
+  if hasattr(env, "obs_names"):
+    return env.obs_names()
+  return [f"s{i}" for i in range(env.observation_size)]
 
 
 def plot_attention(mean_attn: np.ndarray, names: Sequence[str], out, title: str) -> None:
-  """27x27 query->key heatmap plus a bar chart of the attention each key receives."""
+  """n x n query->key heatmap plus a bar chart of the attention each key receives."""
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel

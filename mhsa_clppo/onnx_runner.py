@@ -61,7 +61,7 @@ def make_env(meta: Dict[str, str]):
 
 
 def latency(sess, obs: np.ndarray, calls: int = 1000, warmup: int = 100) -> Dict[str, Any]:
-  """Wall time of `calls` single-observation calls of `sess` on obs [27] (after `warmup`
+  """Wall time of `calls` single-observation calls of `sess` on obs [n_obs] (after `warmup`
   untimed ones): {"median_us", "p99_us", "calls", "threads"}, threads being onnxruntime's
   intra-op setting (0: its default, one per core)."""
   inp, out = sess.get_inputs()[0].name, sess.get_outputs()[0].name

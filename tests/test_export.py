@@ -92,21 +92,24 @@ def _perturbed(params, key, scale=0.1):
                                    for x, k in zip(leaves, keys)])
 
 
-@pytest.mark.parametrize("kind", ["ppo-mlp", "ddpg"])
+@pytest.mark.parametrize("kind", ["ppo-mlp", "ddpg", "mhsa-history"])
 def test_other_actors_match_jax(kind, tmp_path):
-  """A plain-MLP PPO actor (PPO / CL-PPO rows) and DDPG's mu(s), with non-trivial weights and
-  normaliser (random, not trained: the conversion is what is tested)."""
+  """A plain-MLP PPO actor (PPO / CL-PPO rows), DDPG's mu(s) and an MHSA actor over the 54
+  floats of the env's obs_history 2, with non-trivial weights and normaliser (random, not
+  trained: the conversion is what is tested)."""
   key = jax.random.PRNGKey(7)
-  actor = networks.Actor(use_mhsa=False, hidden=64) if kind == "ppo-mlp" else ddpg.DetActor(12, 64)
-  params = _perturbed(actor.init(key, jnp.zeros((1, 27))), key)
+  n = 54 if kind == "mhsa-history" else 27
+  actor = {"ppo-mlp": networks.Actor(use_mhsa=False, hidden=64), "ddpg": ddpg.DetActor(12, 64),
+           "mhsa-history": networks.Actor(hidden=32, head_dim=4)}[kind]
+  params = _perturbed(jax.jit(actor.init)(key, jnp.zeros((1, n))), key)
   k1, k2 = jax.random.split(key)
-  norm = networks.NormalizerState(jax.random.normal(k1, (27,)),
-                                  50.0 * jnp.exp(jax.random.normal(k2, (27,))), jnp.asarray(51.0))
+  norm = networks.NormalizerState(jax.random.normal(k1, (n,)),
+                                  50.0 * jnp.exp(jax.random.normal(k2, (n,))), jnp.asarray(51.0))
   path = tmp_path / f"{kind}.onnx"
   res = export.export_onnx(actor, params, norm, path, metadata={"algo": kind}, check=None)
   assert res["action_size"] == 12 and path.is_file()
   obs = _observations(norm)
-  out = actor.apply(params, networks.normalize(norm, jnp.asarray(obs)))
+  out = jax.jit(actor.apply)(params, networks.normalize(norm, jnp.asarray(obs)))
   want = np.asarray(out[0] if isinstance(out, tuple) else out)
   assert np.max(np.abs(_run_onnx(path, obs) - want)) <= ATOL
 

@@ -278,8 +278,8 @@ def test_mhsa_pallas_kernels_equal_the_fused_layer(monkeypatch):
   assert ppo.default_config().mhsa_pallas and jax.default_backend() == "cpu"
   assert not ppo.make_agent(toy_cfg(mhsa_pallas=True)).actor.mhsa_pallas
   monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-  assert ppo.uses_pallas(toy_cfg()) and not ppo.uses_pallas(toy_cfg(mhsa_pallas=False))
-  assert not ppo.uses_pallas(toy_cfg(), mesh=object())   # several devices: XLA's layer
+  assert ppo.uses_pallas(toy_cfg(), 27) and not ppo.uses_pallas(toy_cfg(mhsa_pallas=False), 27)
+  assert not ppo.uses_pallas(toy_cfg(), 27, mesh=object())   # several devices: XLA's layer
 
 
 def test_mhsa_pallas_kernels_lower_for_triton():

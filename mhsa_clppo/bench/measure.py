@@ -315,11 +315,10 @@ def _ours_cfg(algo: str, num_envs: int, env_name: str, physics: Optional[str] = 
   return cfg
 
 
-def _pallas_fields(cfg) -> Dict[str, Any]:
-  """{"mhsa_pallas": whether the MHSA core ran as Pallas kernels, and if so their shape, e.g.
-  "pallas_config": "32x2x4"}."""
-  from mhsa_clppo.training import ppo
-  if not (cfg.use_mhsa and ppo.uses_pallas(cfg)):
+def _pallas_fields(agent) -> Dict[str, Any]:
+  """{"mhsa_pallas": whether the agent's MHSA core ran as Pallas kernels (ppo.uses_pallas
+  decided), and if so their shape, e.g. "pallas_config": "32x2x4"}."""
+  if not (agent.actor.use_mhsa and agent.actor.mhsa_pallas):
     return {"mhsa_pallas": False}
   from mhsa_clppo.training import pallas_attention as pa
   return {"mhsa_pallas": True, "pallas_config": f"{pa.BLOCK}x{pa.NUM_WARPS}x{pa.ROWS}"}
@@ -354,7 +353,7 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
   times = _timed_calls(call, repeats)
   row = {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
-         "physics": env.physics, **_pallas_fields(cfg),
+         "physics": env.physics, **_pallas_fields(agent),
          "unroll_length": UNROLL, "num_minibatches": cfg.num_minibatches, "num_epochs": EPOCHS,
          "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled)}
   return _finish(row, t_start, t_first, times, updates * agent.steps_per_update)
@@ -421,7 +420,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
          "physics": ph["physics"], "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
-         **_pallas_fields(cfg), "sgd_s_per_update": statistics.median(times),
+         **_pallas_fields(agent), "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
   return _finish(row, ph["t_start"], ph["t_first"], times, n)

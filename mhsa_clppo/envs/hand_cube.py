@@ -19,6 +19,11 @@ Observation, 27 floats in this order:
   [20:23]  cube position in the palm frame, m
   [23:27]  cube orientation quaternion (w, x, y, z), world frame (= palm frame: the base is fixed),
            sign-fixed to one hemisphere (config.obs_quat, `observed_quat`): q and -q read alike
+With config.obs_history k > 1 (not the paper's; off by default, docs/task.md) the policy reads
+the last k such frames concatenated, newest first: [27 * k], frame i (i steps old) at
+[27 i : 27 (i + 1)] (`obs_names`). The frame has the cube's pose but not its velocity, so one
+frame cannot tell a cube at rest from one rolling. A reset fills the older frames with copies
+of the first (a cube at rest); each step shifts the previous observation (`stack_frames`).
 Action, 12 floats in [-1, 1]:
   [0:6]    joint position targets, mapped linearly onto each actuated joint's range
   [6:12]   joint velocity targets, mapped onto [-vel_limit, vel_limit] rad/s per joint
@@ -43,7 +48,7 @@ it in one line.
 
 from __future__ import annotations
 
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, List, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -190,6 +195,9 @@ def legacy_config() -> ml_collections.ConfigDict:
   # "raw" feeds the simulator's quaternion as it is (the paper's, and checkpoints before 0.2).
   c.obs_quat = "hemisphere"
   c.quat_ref_yaw = 0.0
+  # Frames of the observation the policy reads, newest first: 1 = the paper's 27 floats; k > 1
+  # adds the k - 1 previous ones (27 * k floats), so that it can see the cube move.
+  c.obs_history = 1
   c.align_min = 0.5         # r_align is paid only above this alignment
   c.init = ml_collections.ConfigDict()
   c.init.cube_pos = (0.049, 0.018, 0.01)  # nominal cube centre: across palm edge and 2 fingers
@@ -360,6 +368,9 @@ def validate_config(c: ml_collections.ConfigDict) -> None:
   for k in ("x", "y", "z"):
     if len(c.rest[k]) != 2 or not c.rest[k][0] < c.rest[k][1]:
       raise ValueError(f"rest.{k} must be a range lo < hi (m, palm frame), got {tuple(c.rest[k])}")
+  k = c.obs_history
+  if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+    raise ValueError(f"obs_history must be a whole number of frames >= 1, got {k!r}")
   if c.obs_quat not in OBS_QUATS:
     raise ValueError(f"obs_quat must be one of {', '.join(OBS_QUATS)}, got {c.obs_quat!r}")
   for name in ("cube_xy_noise",):
@@ -422,6 +433,7 @@ class HandCubeFlip(Env):
     if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
+    self.obs_history = int(c.obs_history)
     self._batch_size = 1
     self._data_cache: Dict[int, Any] = {}
     m = self.mj_model
@@ -468,7 +480,11 @@ class HandCubeFlip(Env):
   # --- Brax Env interface / contract -----------------------------------------------------------
   @property
   def observation_size(self) -> int:
-    return OBS_SIZE
+    return OBS_SIZE * self.obs_history
+
+  def obs_names(self) -> List[str]:
+    """[observation_size] names: OBS_NAMES, then the older frames', e.g. q_index_prox@t-1."""
+    return list(OBS_NAMES) + [f"{n}@t-{i}" for i in range(1, self.obs_history) for n in OBS_NAMES]
 
   @property
   def action_size(self) -> int:
@@ -766,8 +782,9 @@ class HandCubeFlip(Env):
     return xp.where((dot < 0)[..., None], -quat, quat)
 
   def observation(self, qpos, qvel, qfrc_actuator, drop_flag, noise=None, xp=jnp):
-    """[27] observation in the documented order (OBS_NAMES); noise: standard normal draws [27]
-    scaled by config.obs_noise per group, with delta_align then read off the noisy quaternion."""
+    """[27] frame of the observation in the documented order (OBS_NAMES; the observation itself
+    with obs_history 1, see `stack_frames`); noise: standard normal draws [27] scaled by
+    config.obs_noise per group, with delta_align then read off the noisy quaternion."""
     obs = xp.concatenate([xp.stack([0.0 * drop_flag, drop_flag * 1.0]), qpos[self.qadr],
                           qvel[self.dadr], qfrc_actuator[self.dadr], self.cube_pos_palm(qpos),
                           self.observed_quat(self.cube_quat(qpos), xp)])
@@ -778,6 +795,17 @@ class HandCubeFlip(Env):
       obs = obs + std * noise
     align = delta_align_quat(obs[23:27])
     return xp.concatenate([align[None], obs[1:]])
+
+  def stack_frames(self, frame, prev_obs=None, xp=jnp):
+    """The observation [27 * obs_history] whose newest frame is `frame` [27] (`observation`),
+    followed by the newest obs_history - 1 frames of the previous observation prev_obs
+    [27 * obs_history]; at a start (prev_obs None) by copies of frame, a cube at rest. Older
+    frames keep the noise they were seen with. obs_history 1: frame itself."""
+    k = self.obs_history
+    if k == 1:
+      return frame
+    older = xp.tile(frame, k - 1) if prev_obs is None else prev_obs[:OBS_SIZE * (k - 1)]
+    return xp.concatenate([frame, older])
 
   def privileged(self, qpos, qvel, dr, hold, xp=jnp):
     """[len(PRIVILEGED_NAMES)] the state an asymmetric critic may read and the policy may not:
@@ -820,8 +848,8 @@ class HandCubeFlip(Env):
     metrics.update({k: z for k in (contract.SUCCESS, contract.FINAL_SUCCESS, "aligned")
                     + self.failure_modes},
                    delta_align=delta_align_quat(self.cube_quat(qpos)), overflow=z)
-    obs = self.observation(qpos, data.qvel, data.qfrc_actuator, z,
-                           jax.random.normal(k_noise, (OBS_SIZE,)))
+    obs = self.stack_frames(self.observation(qpos, data.qvel, data.qfrc_actuator, z,
+                                             jax.random.normal(k_noise, (OBS_SIZE,))))
     return State(data, obs, z, z, metrics, info)
 
   def step(self, state: State, action: jax.Array) -> State:
@@ -853,7 +881,9 @@ class HandCubeFlip(Env):
     if self.has_obs_noise:
       rng, k_noise = jax.random.split(rng)
       noise = jax.random.normal(k_noise, (OBS_SIZE,))
-    obs = self.observation(data.qpos, data.qvel, data.qfrc_actuator, out["dropped"], noise)
+    # From state.obs, not info: an auto-reset swaps in the reset's obs, restarting the history.
+    obs = self.stack_frames(self.observation(data.qpos, data.qvel, data.qfrc_actuator,
+                                             out["dropped"], noise), state.obs)
     flags = {contract.SUCCESS: out["success"], contract.FINAL_SUCCESS: out["final_success"],
              "aligned": out["aligned"], "dropped": out["dropped"], "unstable": unstable}
     flags = {k: v.astype(real_dtype()) for k, v in flags.items()}

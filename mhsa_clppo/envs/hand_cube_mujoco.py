@@ -31,19 +31,21 @@ from mhsa_clppo.envs import hand_cube
 @dataclasses.dataclass
 class Episode:
   """One episode's simulator state: its model (randomised or the env's), data, actuation queue
-  [L, 12], physics parameters, the generator of its observation noise and the held-success
-  counters [2] (the MJX env's info["hold"])."""
+  [L, 12], physics parameters, the generator of its observation noise, its last observation
+  [env.observation_size] (the MJX env's state.obs: the frames the next one keeps) and the
+  held-success counters [2] (the MJX env's info["hold"])."""
   model: mujoco.MjModel
   data: mujoco.MjData
   queue: np.ndarray
   dr: Dict[str, Any]
   rng: np.random.Generator
+  obs: np.ndarray
   hold: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2, np.int32))
 
   def copy(self) -> "Episode":
     """An independent copy (shared model), to run on from the same state in two ways."""
     return Episode(self.model, copy.deepcopy(self.data), self.queue.copy(), self.dr,
-                   copy.deepcopy(self.rng), self.hold.copy())
+                   copy.deepcopy(self.rng), self.obs.copy(), self.hold.copy())
 
 
 class HandCubeMujoco:
@@ -80,9 +82,10 @@ class HandCubeMujoco:
     d.ctrl[:] = ctrl
     queue = np.broadcast_to(np.asarray(ctrl, np.float64), (self.env.queue_length, len(ctrl))).copy()
     # Like the env's reset: no forward pass, so qfrc_actuator is 0 (exact at rest, ctrl = q).
-    obs = self.env.observation(d.qpos, d.qvel, d.qfrc_actuator, np.float64(0.0),
-                               rng.standard_normal(hand_cube.OBS_SIZE), xp=np)
-    return Episode(model, d, queue, dr, rng), obs
+    frame = self.env.observation(d.qpos, d.qvel, d.qfrc_actuator, np.float64(0.0),
+                                 rng.standard_normal(hand_cube.OBS_SIZE), xp=np)
+    obs = self.env.stack_frames(frame, xp=np)
+    return Episode(model, d, queue, dr, rng, obs.copy()), obs
 
   def reset(self, rng: np.random.Generator) -> Tuple[Episode, np.ndarray]:
     """A start and physics parameters drawn with numpy from the env's distributions."""
@@ -93,7 +96,8 @@ class HandCubeMujoco:
 
   def step(self, ep: Episode, action: np.ndarray, target: Optional[float] = None
            ) -> Tuple[np.ndarray, float, bool, Dict[str, float]]:
-    """One control step in place: (obs [27], reward, terminated, info) as the env's step.
+    """One control step in place: (obs [env.observation_size], reward, terminated, info) as the
+    env's step.
 
     info: align, align_prev, success, final_success, aligned, dropped, unstable (floats 0/1 but
     align)
@@ -123,5 +127,7 @@ class HandCubeMujoco:
                 aligned=float(out["aligned"]), dropped=float(out["dropped"]), unstable=float(unstable),
                 **{f"reward/{k}": 0.0 if unstable else float(v) for k, v in terms.items()})
     noise = ep.rng.standard_normal(hand_cube.OBS_SIZE) if env.has_obs_noise else None
-    obs = env.observation(d.qpos, d.qvel, d.qfrc_actuator, out["dropped"], noise, xp=np)
+    frame = env.observation(d.qpos, d.qvel, d.qfrc_actuator, out["dropped"], noise, xp=np)
+    obs = env.stack_frames(frame, ep.obs, xp=np)
+    ep.obs = obs.copy()
     return obs, reward, bool(out["success"] | out["dropped"] | unstable), info

@@ -44,7 +44,7 @@ def wrap_env(env: Env, episode_length: int, batch_size: int | None = None) -> En
 
 @struct.dataclass
 class Transition:
-  """One rollout, time-major: obs [T, B, 27], action [T, B, 12], the rest [T, B]."""
+  """One rollout, time-major: obs [T, B, n_obs], action [T, B, 12], the rest [T, B]."""
   obs: jax.Array
   action: jax.Array
   extras: Dict[str, jax.Array]  # the policy's extras, e.g. "log_prob" [T, B]
@@ -174,7 +174,7 @@ def rollout(env: Env, policy: Policy,
             env_state: State, reset_state: State, curric: cl.CurriculumState, ep: EpisodeAcc,
             key: jax.Array, unroll_length: int, curriculum_kwargs: Dict, privileged: bool = False,
             ) -> Tuple[State, cl.CurriculumState, EpisodeAcc, Transition, Dict[str, jax.Array]]:
-  """Runs `unroll_length` steps of `policy(obs [B, 27], key) -> (action [B, 12], extras)`.
+  """Runs `unroll_length` steps of `policy(obs [B, n_obs], key) -> (action [B, 12], extras)`.
 
   Returns the env state to continue from, the curriculum and episode accumulators after the
   rollout, the Transition batch [T, B, ...] and metric sums over the rollout. privileged: the

@@ -106,7 +106,7 @@ class QCritic(nn.Module):
 
 @struct.dataclass
 class Replay:
-  """Circular buffer on the device: obs/next_obs [N, 27], action [N, 12], reward/term [N]."""
+  """Circular buffer on the device: obs/next_obs [N, n_obs], action [N, 12], reward/term [N]."""
   obs: jax.Array
   action: jax.Array
   reward: jax.Array
@@ -177,7 +177,7 @@ def replay_insert(rb: Replay, batch: Dict[str, jax.Array]) -> Replay:
 
 
 def make_policy(agent: DDPGAgent, params, deterministic: bool = False) -> acting.Policy:
-  """policy(obs [B, 27], key) -> (action [B, 12], {}): mu(s), plus Gaussian exploration noise
+  """policy(obs [B, n_obs], key) -> (action [B, 12], {}): mu(s), plus Gaussian exploration noise
   unless deterministic. params: a DDPGState or networks.PolicyParams."""
   def policy(obs, key):
     a = agent.actor.apply(params.actor_params, networks.normalize(params.normalizer, obs))

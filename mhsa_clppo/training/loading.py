@@ -143,4 +143,8 @@ def with_env(loaded: Loaded, overrides: Mapping[str, Any]) -> Loaded:
   except (ValueError, KeyError, TypeError) as e:
     msg = e.args[0] if isinstance(e, KeyError) and e.args else e
     raise LoadError(f"{loaded.step_dir}: {msg}") from None
+  n_obs, trained = agent.env.observation_size, loaded.params.normalizer.mean.shape[-1]
+  if n_obs != trained:   # e.g. another obs_history: the policy's inputs are fixed
+    raise LoadError(f"{loaded.step_dir}: the policy reads {trained} observation floats, the "
+                    f"changed env gives {n_obs} (keep obs_history as trained)")
   return dataclasses.replace(loaded, config=cfg, agent=agent, cache={})

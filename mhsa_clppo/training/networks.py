@@ -10,7 +10,8 @@ token e_i = s_i * w_i + b_i (a learned per-feature embedding, [27, d]); h = 3 he
 the 27 tokens; the heads are concatenated, projected by W^O and then back to one value per
 token, so the layer maps (27) -> (27) as in Table 1. A residual connection (s + MHSA(s)) keeps
 the layer near identity at initialisation. The attention weights [.., h, 27, 27] are sown as
-`intermediates/attention` so analysis can read them (see `actor_attention`).
+`intermediates/attention` so analysis can read them (see `actor_attention`). The layer takes any
+token count n: with the env's obs_history k the state has 27 k dimensions and as many tokens.
 """
 
 from __future__ import annotations
@@ -249,8 +250,8 @@ def gaussian_entropy(std: jax.Array) -> jax.Array:
 # --- Observation normaliser (running mean / variance, on-device) -------------------------------
 @struct.dataclass
 class NormalizerState:
-  mean: jax.Array     # [27]
-  m2: jax.Array       # [27] sum of squared deviations (Welford / Chan parallel update)
+  mean: jax.Array     # [n]
+  m2: jax.Array       # [n] sum of squared deviations (Welford / Chan parallel update)
   count: jax.Array    # [] float32
 
 
@@ -279,7 +280,7 @@ def normalize(st: NormalizerState, x: jax.Array, clip: float = 10.0) -> jax.Arra
 
 
 def actor_attention(actor: Actor, params, s_norm: jax.Array) -> jax.Array:
-  """Attention weights [..., heads, 27, 27] of an MHSA actor on normalised states s_norm [..., 27]."""
+  """Attention weights [..., heads, n, n] of an MHSA actor on normalised states s_norm [..., n]."""
   _, inter = actor.apply(params, s_norm, mutable=["intermediates"])
   return inter["intermediates"]["mhsa"]["attention"][0]
 

@@ -20,7 +20,7 @@ first layout) there were too few warps to hide latency and the kernels lost to X
 row chunks with 2 warps per 32 samples (32x2x4, the default) the SGD phase of an update at 4,096
 envs took 48.9 ms against XLA's 76.6 ms in the same profile (an H100), and MHSA-CL-PPO training on
 MuJoCo Warp ran at 0.70x the env-only rate (0.62x with XLA's layer). It is the trainer's default on
-one GPU (`ppo.uses_pallas`).
+one GPU for observations of at most N floats (`ppo.uses_pallas`).
 
 Lowered with Pallas's Triton backend on a GPU; elsewhere run by Pallas's interpreter (correct
 but slow: for the tests). The batch's sums for the parameter cotangents are written per

@@ -27,7 +27,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 from mhsa_clppo import config as config_lib, envs
-from mhsa_clppo.training import acting, curriculum as cl, losses, networks
+from mhsa_clppo.training import acting, curriculum as cl, losses, networks, pallas_attention
 
 ALGOS = ("ppo", "mhsa-ppo", "cl-ppo", "mhsa-cl-ppo")
 
@@ -183,11 +183,16 @@ class Agent:
     return int(self.env.privileged_size) if self.cfg.get("asymmetric_critic", False) else 0
 
 
-def uses_pallas(cfg: ml_collections.ConfigDict, mesh: Any = None) -> bool:
-  """Whether the actor's MHSA core runs as Pallas kernels: asked for (`mhsa_pallas`) and on one
-  GPU. Elsewhere the XLA layer, for the same values: on a CPU Pallas would run its interpreter
-  (correct, far slower), and XLA cannot split a Pallas call over the devices of a mesh."""
-  return bool(cfg.get("mhsa_pallas", False)) and mesh is None and jax.default_backend() == "gpu"
+def uses_pallas(cfg: ml_collections.ConfigDict, obs_size: int, mesh: Any = None) -> bool:
+  """Whether the actor's MHSA core runs as Pallas kernels: asked for (`mhsa_pallas`), on one
+  GPU and over at most pallas_attention.N tokens (obs_size floats). Elsewhere the XLA layer, for
+  the same values: on a CPU Pallas would run its interpreter (correct, far slower), and XLA
+  cannot split a Pallas call over the devices of a mesh. A longer observation (the env's
+  obs_history) gets the XLA layer too, rather than kernels padded to 64 or more tokens: their
+  layout and timings were chosen for 27 tokens in 32, and at 64 each program's [N, BLOCK] rows
+  double the registers it holds, which no GPU run has measured."""
+  return (bool(cfg.get("mhsa_pallas", False)) and mesh is None and jax.default_backend() == "gpu"
+          and obs_size <= pallas_attention.N)
 
 
 def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any = None) -> Agent:
@@ -199,7 +204,7 @@ def make_agent(cfg: ml_collections.ConfigDict, env: Env | None = None, mesh: Any
                          num_heads=cfg.num_heads, head_dim=cfg.head_dim, init_std=cfg.init_std,
                          max_std=float(cfg.get("max_std", 0.0)),
                          mhsa_fused_grad=bool(cfg.get("mhsa_fused_grad", True)),
-                         mhsa_pallas=uses_pallas(cfg, mesh))
+                         mhsa_pallas=uses_pallas(cfg, base.observation_size, mesh))
   tx = lambda lr: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
   if cfg.get("asymmetric_critic", False) and not hasattr(base, "privileged_size"):
     raise ValueError(f"asymmetric_critic needs an env that reports privileged state "
@@ -231,7 +236,7 @@ def _init_state(agent: Agent, key: jax.Array) -> LearnerState:
 
 
 def make_policy(agent: Agent, params, deterministic: bool = False) -> acting.Policy:
-  """policy(obs [B, 27], key) -> (action [B, 12], extras) of `params` (a LearnerState or a
+  """policy(obs [B, n_obs], key) -> (action [B, 12], extras) of `params` (a LearnerState or a
   networks.PolicyParams: anything with actor_params and normalizer).
 
   Stochastic: a = mu + sigma * xi, extras {"log_prob": [B]}; deterministic: the Gaussian's
@@ -247,7 +252,7 @@ def make_policy(agent: Agent, params, deterministic: bool = False) -> acting.Pol
 
 
 def critic_input(obs_n: jax.Array, privileged_normalizer, privileged) -> jax.Array:
-  """What the critic reads: the normalised observation obs_n [..., 27], and under
+  """What the critic reads: the normalised observation obs_n [..., n_obs], and under
   asymmetric_critic (a privileged_normalizer) the normalised privileged state [..., P] after it."""
   if privileged_normalizer is None:
     return obs_n
