@@ -71,8 +71,8 @@ def run(loaded, episodes: int, seed: int = 0, log: Optional[Callable[[str], None
       longest_hold[i] = max(longest_hold[i], int(eps[i].hold[0]))
       if done:
         running[i] = False
-        outcome[i] = ("success" if info["success"] else "dropped" if info["dropped"] else
-                      "unstable")
+        outcome[i] = runners.OUTCOME_NAMES[int(runners.outcome_code(
+            info["success"], info["dropped"], info["unstable"], xp=np))]
     if log is not None and (t + 1) % max(length // 5, 1) == 0:
       log(f"step {t + 1}/{length}: {int(running.sum())} of {episodes} episodes still running")
   timeouts = np.flatnonzero(outcome == "timeout")
