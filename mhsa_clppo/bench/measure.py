@@ -363,7 +363,7 @@ def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, physics: Optio
               fused_grad: bool = True, pallas: Optional[bool] = None) -> Dict[str, Any]:
   """ppo.update's SGD phase (K epochs x M minibatches) compiled ahead of time on a random batch of
   one update's size [num_envs * 32, ...], warmed up once. Returns {"call": a no-argument function
-  running it once more (carry donated and kept), "cfg", "steps" (env steps of one update),
+  running it once more (carry donated and kept), "cfg", "agent", "steps" (env steps of one update),
   "physics", "xla_compile_s", "xla_bytes", "t_start", "t_first"}. No physics runs here."""
   from mhsa_clppo.training import ppo
   cfg = _ours_cfg(algo, num_envs, env_name, physics)
@@ -399,7 +399,7 @@ def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, physics: Optio
     box["k"] += 1
     return mt
 
-  return {"call": call, "cfg": cfg, "steps": n, "physics": env.physics,
+  return {"call": call, "cfg": cfg, "agent": agent, "steps": n, "physics": env.physics,
           "xla_compile_s": xla_compile_s, "xla_bytes": xla_bytes(compiled), "t_start": t_start,
           "t_first": t_first}
 
@@ -420,7 +420,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   row = {"kind": "sgd", "impl": "ours", "algo": algo, "num_envs": num_envs,
          "physics": ph["physics"], "num_minibatches": m,
          "num_epochs": cfg.num_epochs, "minibatch_size": n // m, "mhsa_fused_grad": fused_grad,
-         **_pallas_fields(agent), "sgd_s_per_update": statistics.median(times),
+         **_pallas_fields(ph["agent"]), "sgd_s_per_update": statistics.median(times),
          "xla_compile_s": ph["xla_compile_s"], "xla_bytes": ph["xla_bytes"]}
   # steps_per_s here = env steps of one update / SGD seconds (what SGD alone would allow).
   return _finish(row, ph["t_start"], ph["t_first"], times, n)
