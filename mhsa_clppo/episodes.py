@@ -371,17 +371,35 @@ def _run_stays_mujoco(loaded: Loaded, sim, act_fn, params, won, batch: int, step
     obs = np.stack([w[1] for w in won])
     keys = jnp.asarray(pad(np.stack([np.asarray(w[2]) for w in won])))
     t0 = pad(np.array([w[3] for w in won], np.int32))
-    hold = [env.hold_action(ep.data.qpos[env.qadr], xp=np) for ep in eps]
+    if not use_policy:
+      out[False] = hold_still(sim, eps, steps)
+      continue
     bad = np.zeros(K, bool)
     for k in range(steps):
-      if use_policy:
-        act = np.asarray(act_fn(params, jnp.asarray(pad(obs), jnp.float32), keys, jnp.asarray(t0 + k)))
+      act = np.asarray(act_fn(params, jnp.asarray(pad(obs), jnp.float32), keys, jnp.asarray(t0 + k)))
       for i, ep in enumerate(eps):
-        obs[i], _, _, f = sim.step(ep, act[i] if use_policy else hold[i])
+        obs[i], _, _, f = sim.step(ep, act[i])
         bad[i] |= bool(f["dropped"] or f["unstable"])
-    out[use_policy] = ~bad & np.array([bool(env.flipped_at_rest(ep.data.qpos, ep.data.qvel, xp=np))
-                                       for ep in eps], bool)
+    out[True] = ~bad & flipped_at_rest(env, eps)
   return out[False], out[True]
+
+
+def flipped_at_rest(env, eps) -> np.ndarray:
+  """[K] bool: each plain-MuJoCo episode's cube lies E up at rest on the hand now."""
+  return np.array([bool(env.flipped_at_rest(ep.data.qpos, ep.data.qvel, xp=np)) for ep in eps], bool)
+
+
+def hold_still(sim, eps, steps: int = STAYS_STEPS) -> np.ndarray:
+  """[K] bool: plain-MuJoCo episodes eps (stepped in place) still lie E up at rest on the hand
+  after `steps` control steps with the hand commanded to stay where it is, never dropped."""
+  env = sim.env
+  hold = [env.hold_action(ep.data.qpos[env.qadr], xp=np) for ep in eps]
+  bad = np.zeros(len(eps), bool)
+  for _ in range(steps):
+    for i, ep in enumerate(eps):
+      _, _, _, f = sim.step(ep, hold[i])
+      bad[i] |= bool(f["dropped"] or f["unstable"])
+  return ~bad & flipped_at_rest(env, eps)
 
 
 def start_fns(env):

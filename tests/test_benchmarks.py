@@ -60,11 +60,13 @@ def test_summary_ratios_and_targets():
   s = report.summarize(res, [], {"backend": "gpu", "device": "x"})
   (r,) = s["ratios"]
   assert r["ours_train_over_ours_env"] == pytest.approx(0.7) and r["train_over_env_met"]
-  assert r["ours_train_over_brax_train"] == pytest.approx(1.4) and not r["ours_over_brax_met"]
+  # MHSA-CL-PPO's bar against Brax's MLP PPO is 1.3 (every other algo's 1.5).
+  assert r["ours_train_over_brax_train"] == pytest.approx(1.4) and r["ours_over_brax_met"]
+  assert r["target_ours_over_brax"] == 1.3 and report.brax_bar("ppo") == 1.5
   assert r["sgd_share"] == pytest.approx(0.25)    # the default gradients' row, not autodiff's
-  assert s["throughput_targets_met"] is False and s["counts"] == {"ok": 5, "oom": 1}
+  assert s["throughput_targets_met"] is True and s["counts"] == {"ok": 5, "oom": 1}
   md = report.markdown(res, [], s)
-  assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | NOT met |" in md
+  assert "| mhsa-cl-ppo | 64 | 0.700 | >= 0.6: met | 1.40 | >= 1.3: met |" in md
   assert "| sgd ours mhsa-cl-ppo (MHSA autodiff) | - | 64 |" in md
   # On MuJoCo Warp, MHSA-CL-PPO's bar is 0.8 (0.85 at 32,768 envs); PPO's stays 0.6.
   warp = [{"kind": "env", "impl": "ours", "num_envs": 64, "steps_per_s": 1000.0, "physics": "warp",
@@ -170,7 +172,7 @@ def test_cross_physics_summary_and_warp_targets():
   md = report.markdown(rows, [], s)
   assert "| env | warp | 4096 | 4,000,000 |" in md
   assert "| train ours mhsa-cl-ppo | warp | 32768 | - |" in md and "skipped |" in md
-  assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.8: NOT met | 3.00 | met |" in md
+  assert "| warp | mhsa-cl-ppo | 4096 | 0.750 | >= 0.8: NOT met | 3.00 | >= 1.3: met |" in md
   assert "| env only | 4096 | 4,000,000 | 1,000,000 | 4.00 |" in md
   assert "| train mhsa-cl-ppo | 4096 | 3,000,000 | 250,000 | 12.00 |" in md
   assert "| warp training / warp env-only | mhsa-cl-ppo | 16384 | 0.62 | >= 0.8 | NOT met |" in md

@@ -33,6 +33,10 @@ BAD_INPUT = [
     ("scripts/start_map.py --checkpoint {tmp} --episodes 0", "--episodes must be positive"),
     ("scripts/task_report.py --results {tmp}/none", "no results folder {tmp}/none"),
     ("scripts/robustness.py --checkpoint {tmp} --episodes 0", "--episodes must be positive"),
+    ("scripts/feasibility.py --episodes 0", "--episodes must be positive"),
+    ("scripts/feasibility.py --elites 9 --population 8", "--elites must be at most --population"),
+    ("scripts/feasibility.py --resume", "--resume needs --out"),
+    ("scripts/feasibility.py --unsolved-in {tmp}/none.json", "not a feasibility result"),
 ]
 
 # Runs each command line of argv (JSON) as `python <script> ...` would, in this one process (one

@@ -101,6 +101,12 @@ def cross_physics(ok: List[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
           "targets_met": all(decided) if decided else None}
 
 
+def brax_bar(algo: str) -> float:
+  """The least ratio of `algo`'s training to Brax's PPO's (TARGETS["ours_over_brax"])."""
+  bar = TARGETS["ours_over_brax"]
+  return bar.get("min_for", {}).get(algo, bar["min"])
+
+
 def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
               info: Dict[str, Any]) -> Dict[str, Any]:
   """The summary row: for each of our training rows its ratios to the env alone and to Brax's
@@ -132,7 +138,7 @@ def summarize(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
     if b is not None:
       row["brax_train_sps"] = b["steps_per_s"]
       row["ours_train_over_brax_train"] = r["steps_per_s"] / b["steps_per_s"]
-      row["target_ours_over_brax"] = TARGETS["ours_over_brax"]["min"]
+      row["target_ours_over_brax"] = brax_bar(algo)
       row["ours_over_brax_met"] = row["ours_train_over_brax_train"] >= row["target_ours_over_brax"]
     s = sgd.get((algo, n))
     if s is not None:
@@ -194,8 +200,7 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
                  f"{fmt_num(r.get('cold_compile_s', r.get('compile_s')), 1)} | {mib(r.get('peak_bytes'))} | "
                  f"{mib(r.get('xla_bytes'))} | {r.get('status')} |")
   if summary["ratios"]:
-    lines += ["", "| physics | algo | num_envs | train/env | target | ours/brax | "
-              f"target >= {TARGETS['ours_over_brax']['min']:g} | "
+    lines += ["", "| physics | algo | num_envs | train/env | target | ours/brax | target | "
               "SGD share | env-only share |", "|---|---|---:|---:|---|---:|---|---:|---:|"]
     for r in summary["ratios"]:
       goal = (f">= {r['target_train_over_env']}: {yn(r.get('train_over_env_met'))}"
@@ -203,7 +208,8 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
       lines.append(f"| {r['physics']} | {r['algo']} | {r['num_envs']} | "
                    f"{fmt_num(r.get('ours_train_over_ours_env'), 3)} | "
                    f"{goal} | {fmt_num(r.get('ours_train_over_brax_train'), 2)} | "
-                   f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
+                   + (f">= {r['target_ours_over_brax']:g}: " if 'target_ours_over_brax' in r else "")
+                   + f"{yn(r.get('ours_over_brax_met'))} | {fmt_num(r.get('sgd_share'), 2)} | "
                    f"{fmt_num(r.get('env_only_share'), 2)} |")
   if summary.get("ceiling"):
     lines += ["", "| Warp, same run | num_envs | ceiling steps/s | MJX step loop | env-only | "

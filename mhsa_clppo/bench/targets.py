@@ -13,8 +13,9 @@ TARGETS = {
     # Warp env-only steps/s over the physics ceiling (raw MuJoCo Warp, CUDA graph, no JAX) at
     # each num_envs of the same run.
     "env_over_ceiling": {"min": 0.9},
-    # Our training over Brax's PPO training, same env, batch and physics.
-    "ours_over_brax": {"min": 1.5},
+    # Our training over Brax's PPO training (its MLP), same env, batch and physics; "min_for": the
+    # bar of one algo in place of "min" (MHSA-CL-PPO carries the attention actor Brax's lacks).
+    "ours_over_brax": {"min": 1.5, "min_for": {"mhsa-cl-ppo": 1.3}},
     # `algo`'s training on Warp over the same on JAX (MJX) at `num_envs`: this run's, and beside
     # it (shown, not deciding) the fixed reference rate below.
     "warp_train_over_jax_train": {

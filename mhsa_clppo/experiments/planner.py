@@ -1,0 +1,288 @@
+"""Can a start be flipped and held at all? An open-loop planner on plain MuJoCo.
+
+A policy's held success says what it learned, not what the task allows. This searches, start by
+start, for an action sequence [T, 12] that makes the env's held success happen, with the
+cross-entropy method (CEM) on plain MuJoCo:
+
+  * a candidate is `base + noise`, the noise piecewise constant over `knot_steps` control steps
+    and clipped to [-1, 1]; `base` is the hand holding its start pose (`env.hold_action`) or, with
+    a checkpoint, the policy's own deterministic actions from that start (so the search repairs
+    the policy's episode);
+  * the actuation chain (latency queue, slew) turns actions into ctrl with the env's `actuate`;
+    `mujoco.rollout` runs the population's substeps in C threads; each control step's outcome
+    (delta_align, drop, the hold counters) is the env's own `outcome`, in JAX (float32: it only
+    ranks candidates);
+  * a candidate scores 3 + (T - t) / T if it succeeds at step t; else the best over its steps
+    before any drop of delta_align + 0.5 hold / hold_steps + 0.25 [delta_align > target]
+    exp(-spin), minus 1 if it drops or blows up (a search heuristic, not the task's reward);
+  * after each iteration the best plan so far is replayed through the twin's own step
+    (`HandCubeMujoco.step`: actuation, every rule, MuJoCo's blow-up resets), which alone decides
+    whether the start is solved; a solved start stops its search.
+
+A solved start proves that it admits a held flip in this simulator with this actuation (and the
+plan's `stays` says whether the cube still lies E up at rest 1 s later with the hand held). An
+unsolved one proves nothing: the search may have missed a plan. So the solved share is a lower
+bound on the best success rate any policy could reach on these starts (a policy must also find
+the plan from the observation alone, without the exact start). `python scripts/feasibility.py`
+is its command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable, Dict, List, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from mhsa_clppo import episodes as runners
+from mhsa_clppo.envs import hand_cube
+from mhsa_clppo.envs.hand_cube_mujoco import Episode, HandCubeMujoco
+
+STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS   # time, qpos, qvel, act, ... (rollout's state)
+
+
+@dataclasses.dataclass(frozen=True)
+class CEM:
+  """The search's settings: population, elites, iterations, the noise's first spread and floor,
+  how far the mean moves to the elites' each iteration, control steps per noise knot."""
+  population: int = 64
+  elites: int = 8
+  iterations: int = 12
+  init_std: float = 0.5
+  min_std: float = 0.05
+  step_size: float = 0.7
+  knot_steps: int = 5
+
+
+def scorer(env: hand_cube.HandCubeFlip):
+  """A jitted fn(qpos [P, T, nq], qvel [P, T, nv]) of each candidate's post-step states to
+  (score [P], success step [P] (-1: none), failed [P] (dropped or blew up before success)), by
+  the env's `outcome` and `is_unstable` at its final criterion (float32; the replay through the
+  twin, float64, decides)."""
+  target, H = env.final_target, max(env.hold_steps, 1)
+
+  def one(qpos, qvel):   # [T, nq], [T, nv]
+    def body(carry, x):
+      hold, over, best, won, t, failed = carry
+      q, v = x
+      bad = env.is_unstable(q, v)
+      out = env.outcome(q, v, target, bad, hold)
+      spin = jnp.linalg.norm(v[env.cube_dadr + 3:env.cube_dadr + 6])
+      shaped = (out["align"] + 0.5 * out["hold"][1] / H
+                + 0.25 * (out["align"] > target) * jnp.exp(-spin))
+      live = ~over
+      best = jnp.where(live, jnp.maximum(best, shaped), best)
+      won = jnp.where(live & out["final_success"] & (won < 0), t, won)
+      ended = over | out["final_success"] | out["dropped"] | bad
+      fail = live & (out["dropped"] | bad) & ~out["final_success"]
+      return (out["hold"], ended, best, won, t + 1, failed | fail), None
+
+    init = (jnp.zeros(2, jnp.int32), jnp.asarray(False), jnp.asarray(-jnp.inf, qpos.dtype),
+            jnp.asarray(-1), jnp.asarray(0), jnp.asarray(False))
+    (_, _, best, won, _, failed), _ = jax.lax.scan(body, init, (qpos, qvel))
+    T = qpos.shape[0]
+    score = jnp.where(won >= 0, 3.0 + (T - won) / T, best - 1.0 * failed)
+    return score, won, failed
+
+  return jax.jit(jax.vmap(one))
+
+
+class Planner:
+  """CEM plans on one simulator (`sim`, a HandCubeMujoco) for episodes of `length` steps."""
+
+  def __init__(self, sim: HandCubeMujoco, length: int, cem: CEM = CEM(), threads: int = 2):
+    self.sim, self.env, self.length, self.cem = sim, sim.env, int(length), cem
+    self.threads = threads
+    self.score = scorer(self.env)
+
+  def ctrl(self, ep: Episode, actions: np.ndarray) -> np.ndarray:
+    """The ctrl [P, T, nu] that the env's actuation chain makes of actions [P, T, 12] from ep."""
+    env, lat = self.env, int(ep.dr["latency"])
+    out = np.empty(actions.shape[:2] + (self.sim.model.nu,))
+    for p in range(actions.shape[0]):
+      q, c = ep.queue.copy(), ep.data.ctrl.copy()
+      for t in range(actions.shape[1]):
+        q, c = env.actuate(q, c, actions[p, t], lat, xp=np)
+        out[p, t] = c
+    return out
+
+  def rollouts(self, ep: Episode, actions: np.ndarray):
+    """(qpos [P, T, nq], qvel [P, T, nv]) after each control step of actions [P, T, 12] from
+    ep, stepped by mujoco.rollout (each control step's ctrl held for env.n_substeps)."""
+    m, n = ep.model, self.env.n_substeps
+    s0 = np.zeros(mujoco.mj_stateSize(m, STATE_SPEC))
+    mujoco.mj_getState(m, ep.data, s0, STATE_SPEC)
+    ctrl = np.repeat(self.ctrl(ep, actions), n, axis=1)
+    datas = [mujoco.MjData(m) for _ in range(self.threads)]
+    state, _ = rollout.rollout(m, datas, np.repeat(s0[None], len(actions), 0), ctrl)
+    state = state[:, n - 1::n]
+    return state[..., 1:1 + m.nq], state[..., 1 + m.nq:1 + m.nq + m.nv]
+
+  def replay(self, ep: Episode, plan: np.ndarray,
+             stays_steps: int = runners.STAYS_STEPS) -> Dict[str, Any]:
+    """The plan [T, 12] through the twin's own step from a copy of ep: outcome ("success",
+    "dropped", "unstable", "timeout"), steps, and for a success whether the cube still lies E
+    up at rest after stays_steps more steps with the hand held (`stays`)."""
+    e = ep.copy()
+    for t in range(len(plan)):
+      _, _, done, info = self.sim.step(e, plan[t])
+      if done:
+        code = int(runners.outcome_code(info["success"], info["dropped"], info["unstable"], xp=np))
+        res = {"outcome": runners.OUTCOME_NAMES[code], "steps": t + 1}
+        if code == runners.SUCCESS:
+          res["stays"] = bool(runners.hold_still(self.sim, [e], stays_steps)[0])
+        return res
+    return {"outcome": "timeout", "steps": len(plan)}
+
+  def plan(self, ep: Episode, base: Optional[np.ndarray] = None,
+           rng: Optional[np.random.Generator] = None) -> Dict[str, Any]:
+    """Searches a plan for ep with the noise of rng; base [T, 12] (default: the hand held at its
+    start pose). Returns the replayed result of the best plan, its score, the iterations and
+    rollouts run."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    c, env, T = self.cem, self.env, self.length
+    if base is None:
+      base = np.broadcast_to(env.hold_action(ep.data.qpos[env.qadr], xp=np), (T, 12))
+    knots = -(-T // c.knot_steps)
+    mean = np.zeros((knots, 12))
+    std = np.full((knots, 12), c.init_std)
+    expand = lambda z: np.repeat(z, c.knot_steps, axis=-2)[..., :T, :]
+    best_noise, best_score = np.zeros((knots, 12)), -np.inf
+    best = np.clip(base, -1.0, 1.0)
+    res = self.replay(ep, best)
+    it = 0
+    while res["outcome"] != "success" and it < c.iterations:
+      noise = mean + std * rng.standard_normal((c.population, knots, 12))
+      noise[0], noise[1] = mean, best_noise   # the mean and the best so far are candidates
+      cand = np.clip(base + expand(noise), -1.0, 1.0)
+      score, _, _ = jax.device_get(self.score(*self.rollouts(ep, cand)))
+      order = np.argsort(-score)
+      if score[order[0]] > best_score:
+        best_noise, best_score = noise[order[0]].copy(), float(score[order[0]])
+        best = cand[order[0]].copy()
+      elite = noise[order[:c.elites]]
+      mean = (1 - c.step_size) * mean + c.step_size * elite.mean(0)
+      std = np.maximum((1 - c.step_size) * std + c.step_size * elite.std(0), c.min_std)
+      it += 1
+      res = self.replay(ep, best)
+    return dict(res, score=best_score, iterations=it, rollouts=it * c.population)
+
+
+def policy_actions(loaded, sim: HandCubeMujoco, eps: List[Episode], obs: np.ndarray, keys,
+                   length: int) -> np.ndarray:
+  """The deterministic policy's actions [B, T, 12] on copies of eps (its own episodes in the
+  twin; after an episode ends its last action repeats)."""
+  act = jax.jit(lambda o, t: runners.actions(loaded, True, loaded.params, o, keys, t))
+  eps = [e.copy() for e in eps]
+  obs = np.asarray(obs, np.float32).copy()
+  out = np.zeros((len(eps), length, 12))
+  running = np.ones(len(eps), bool)
+  for t in range(length):
+    a = np.asarray(act(jnp.asarray(obs), t), np.float64)
+    out[:, t] = np.where(running[:, None], a, out[:, max(t - 1, 0)])
+    for i in np.flatnonzero(running):
+      obs[i], _, done, _ = sim.step(eps[i], a[i])
+      running[i] = not done
+  return out
+
+
+def run(env: hand_cube.HandCubeFlip, env_name: str, episodes: int, seed: int = 0, loaded=None,
+        cem: CEM = CEM(), threads: int = 2, log: Optional[Callable[[str], None]] = None,
+        done: Optional[Dict[int, Dict[str, Any]]] = None,
+        save: Optional[Callable[[Dict[int, Dict[str, Any]]], None]] = None,
+        only: Optional[List[int]] = None) -> Dict[str, Any]:
+  """Plans episodes 0..N-1 of evaluation `seed` (evaluate's starts, `episodes.evaluation_starts`)
+  one by one, or only those in `only`; with `loaded` (a checkpoint) each search starts from its
+  policy's actions and the policy's own outcome is recorded beside. done: per-episode results
+  already found (skipped); save(per_episode) is called after each episode. Returns the summary
+  and every episode's row."""
+  sim = HandCubeMujoco(env)
+  length = int(env.config.episode_length)
+  per = dict(done or {})
+  idx = np.array(sorted(only) if only is not None else range(episodes), np.int32)
+  todo = [k for k, i in enumerate(idx) if int(i) not in per]
+  eps, obs, keys = (runners.evaluation_starts(sim, seed, idx[todo]) if todo else ([], None, None))
+  base = None
+  if loaded is not None and todo:
+    base = policy_actions(loaded, sim, eps, obs, keys, length)
+  planner = Planner(sim, length, cem, threads)
+  for j, k in enumerate(todo):
+    i = int(idx[k])
+    t1 = time.time()
+    # Each start's search draws from its own (seed, index) stream: a start's result does not
+    # depend on which starts ran before it (or on a resume).
+    row = planner.plan(eps[j], None if base is None else base[j],
+                       np.random.default_rng([seed, i, 1]))
+    if base is not None:
+      row["policy_outcome"] = planner.replay(eps[j], base[j])["outcome"]
+    row["wall_s"] = time.time() - t1
+    per[i] = row
+    if save is not None:
+      save(per)
+    if log is not None:
+      solved = sum(r["outcome"] == "success" for r in per.values())
+      log(f"start {i} ({len(per)}/{len(idx)}): {row['outcome']} after {row['iterations']} "
+          f"iterations ({row['wall_s']:.0f} s); solved {solved} of {len(per)}")
+  return summarize(env, env_name, per, seed, cem, loaded)
+
+
+def unsolved(res: Dict[str, Any]) -> List[int]:
+  """The starts a result (run's or its JSON) left unsolved."""
+  return sorted(int(k) for k, r in res["per_episode"].items() if r["outcome"] != "success")
+
+
+def summarize(env, env_name: str, per: Dict[int, Dict[str, Any]], seed: int, cem: CEM,
+              loaded) -> Dict[str, Any]:
+  """The solved share (Wilson 95% interval), how many stay flipped, and the policy's own rate on
+  the same starts; wall_s sums the starts' searches (across resumes)."""
+  from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
+  rows = [per[k] for k in sorted(per)]
+  n = len(rows)
+  won = [r for r in rows if r["outcome"] == "success"]
+  out = {"env": env_name, "success_rule": env.success_rule,
+         "episodes": n, "seed": seed, "backend": "mujoco (evaluate's starts)",
+         "planner": dataclasses.asdict(cem), "search_from": "policy" if loaded is not None else "hold",
+         "checkpoint": None if loaded is None else str(loaded.step_dir),
+         "solved": len(won), "solved_rate": len(won) / max(n, 1),
+         "solved_ci95": list(wilson_interval(len(won), n)) if n else None,
+         "solved_stays_rate": (sum(bool(r.get("stays")) for r in won) / len(won)) if won else None,
+         "outcomes": {k: sum(r["outcome"] == k for r in rows)
+                      for k in ("success", "dropped", "unstable", "timeout")},
+         "rollouts": int(sum(r["rollouts"] for r in rows)),
+         "wall_s": float(sum(r["wall_s"] for r in rows)),
+         "per_episode": {str(k): per[k] for k in sorted(per)}}
+  if loaded is not None:
+    pol = sum(r.get("policy_outcome") == "success" for r in rows)
+    out["policy_success_rate"] = pol / max(n, 1)
+    out["policy_success_ci95"] = list(wilson_interval(pol, n)) if n else None
+    out["solved_where_policy_failed"] = sum(r["outcome"] == "success" and
+                                            r.get("policy_outcome") != "success" for r in rows)
+  return out
+
+
+def table_lines(res: Dict[str, Any]) -> List[str]:
+  """The result as a few markdown lines."""
+  lo, hi = res["solved_ci95"] or (0.0, 0.0)
+  which = f" ({res['starts']})" if res.get("starts") else ""
+  lines = [f"{res['env']}, {res['episodes']:,} of evaluate's starts{which} (seed {res['seed']}), plain "
+           f"MuJoCo, CEM from {res['search_from']} ({res['planner']['population']} x at most "
+           f"{res['planner']['iterations']} iterations): {res['rollouts']:,} rollouts, "
+           f"{res['wall_s']:.0f} s", "",
+           "| | starts | share (95% CI) |", "|---|---:|---:|",
+           f"| solved by a plan (held success) | {res['solved']} | {res['solved_rate']:.1%} "
+           f"({lo:.1%}-{hi:.1%}) |"]
+  if res["solved"]:
+    lines.append(f"| of those, E up at rest 1 s later, hand held | "
+                 f"{round(res['solved_stays_rate'] * res['solved'])} | {res['solved_stays_rate']:.1%} |")
+  if "policy_success_rate" in res:
+    plo, phi = res["policy_success_ci95"]
+    lines += [f"| the policy itself (held success) | {round(res['policy_success_rate'] * res['episodes'])} "
+              f"| {res['policy_success_rate']:.1%} ({plo:.1%}-{phi:.1%}) |",
+              f"| solved where the policy failed | {res['solved_where_policy_failed']} | "
+              f"{res['solved_where_policy_failed'] / max(res['episodes'], 1):.1%} |"]
+  return lines
