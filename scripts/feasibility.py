@@ -50,6 +50,9 @@ def main(argv=None) -> int:
   p.add_argument("--unsolved-in", default=None, metavar="JSON",
                  help="plan only the starts this earlier result left unsolved (its seed and env; "
                       "--episodes is ignored) and print how many either search solved")
+  p.add_argument("--plot", default=None, metavar="PNG",
+                 help="draw the starts by what solved them (yaw against x; with --unsolved-in, "
+                      "both searches)")
   p.add_argument("--threads", type=int, default=2, help="mujoco.rollout threads")
   p.add_argument("--out", default=None, help="the result JSON (rewritten after every start)")
   p.add_argument("--resume", action="store_true",
@@ -65,10 +68,11 @@ def main(argv=None) -> int:
   if args.resume and not args.out:
     print("error: --resume needs --out", file=sys.stderr)
     return 2
-  reason = utils.unwritable(pathlib.Path(args.out).parent) if args.out else None
-  if reason:
-    print(f"error: --out {args.out}: {reason}", file=sys.stderr)
-    return 2
+  for flag, path in (("--out", args.out), ("--plot", args.plot)):
+    reason = utils.unwritable(pathlib.Path(path).parent) if path else None
+    if reason:
+      print(f"error: {flag} {path}: {reason}", file=sys.stderr)
+      return 2
   first = None
   if args.unsolved_in:
     try:
@@ -82,7 +86,8 @@ def main(argv=None) -> int:
       print(f"error: --unsolved-in {args.unsolved_in} planned seed {first['seed']}, not "
             f"--seed {args.seed}", file=sys.stderr)
       return 2
-    args.episodes = first["episodes"]
+    from mhsa_clppo.experiments import planner  # pylint: disable=import-outside-toplevel
+    args.episodes = planner.chain(args.unsolved_in)[-1]["episodes"]   # the first search's
   settings = {k: getattr(args, k) for k in SETTINGS}
   done = {}
   if args.out and pathlib.Path(args.out).is_file():
@@ -133,11 +138,15 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 74
   print("\n".join(planner.table_lines(dict(res, **note))))
-  if first is not None:
-    n, both = first["episodes"], first["solved"] + res["solved"]
-    lo, hi = ev.wilson_interval(both, n)
-    print(f"\nwith {args.unsolved_in}: {both} of {n} starts solved by either search, "
-          f"{both / n:.1%} ({lo:.1%}-{hi:.1%})")
+  searches = [res] + (planner.chain(args.unsolved_in) if first is not None else [])
+  if args.plot:
+    planner.plot(env, searches, args.plot)
+  if first is not None:   # the first search planned every start; each later one what was left
+    n, solved = searches[-1]["episodes"], sum(r["solved"] for r in searches)
+    lo, hi = ev.wilson_interval(solved, n)
+    print(f"\nwith the {len(searches) - 1} search(es) before it ({args.unsolved_in}, ...): "
+          f"{solved} of {n} starts solved by one of them, {solved / n:.1%} ({lo:.1%}-{hi:.1%})")
+    print("\n" + "\n".join(planner.unsolved_by_region(env, searches)))
   return 0
 
 

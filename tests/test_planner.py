@@ -88,3 +88,23 @@ def test_feasibility_cli_resumes_only_the_same_settings(tmp_path, capsys):
   assert main(["--out", str(out), "--resume"]) == 2
   err = capsys.readouterr().err
   assert "other settings (" in err and err.count("\n") == 1
+
+
+def test_chain_and_regions_of_searches(tmp_path, bench):
+  env = bench[0]
+  rows = lambda ok: {str(i): {"outcome": "success" if i in ok else "timeout"} for i in range(4)}
+  first = {"seed": 0, "episodes": 4, "solved": 2, "per_episode": rows({0, 1}),
+           "settings": {"unsolved_in": None}}
+  (tmp_path / "a.json").write_text(json.dumps(first))
+  second = {"seed": 0, "episodes": 2, "solved": 1, "per_episode": {"2": {"outcome": "success"},
+                                                                  "3": {"outcome": "timeout"}},
+            "settings": {"unsolved_in": str(tmp_path / "a.json")}}
+  (tmp_path / "b.json").write_text(json.dumps(second))
+  got = planner.chain(tmp_path / "b.json")
+  assert [r["episodes"] for r in got] == [2, 4] and planner.unsolved(first) == [2, 3]
+  lines = planner.unsolved_by_region(env, got)
+  counts = [line.split(" | ")[1:3] for line in lines[2:]]
+  sides = [c for line, c in zip(lines[2:], counts) if "yaw <" in line or "yaw >" in line]
+  assert sum(int(n) for n, _ in sides) == 4     # every start, on one side or the other
+  left = sum(int(n) * float(share.rstrip("% |")) / 100 for n, share in sides)
+  assert left == pytest.approx(1.0, abs=0.01)   # start 3 alone is left unsolved (shares rounded)

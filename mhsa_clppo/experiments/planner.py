@@ -30,6 +30,8 @@ is its command line.
 from __future__ import annotations
 
 import dataclasses
+import json
+import pathlib
 import time
 from typing import Any, Callable, Dict, List, Optional
 
@@ -42,6 +44,7 @@ from mujoco import rollout
 from mhsa_clppo import episodes as runners
 from mhsa_clppo.envs import hand_cube
 from mhsa_clppo.envs.hand_cube_mujoco import Episode, HandCubeMujoco
+from mhsa_clppo.experiments import start_map
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS   # time, qpos, qvel, act, ... (rollout's state)
 
@@ -231,6 +234,17 @@ def run(env: hand_cube.HandCubeFlip, env_name: str, episodes: int, seed: int = 0
   return summarize(env, env_name, per, seed, cem, loaded)
 
 
+def chain(path) -> List[Dict[str, Any]]:
+  """The result JSON at path and those it searched the unsolved starts of (its settings'
+  "unsolved_in", recursively), latest first: the last one planned every start."""
+  out, seen = [], set()
+  while path and str(path) not in seen:
+    seen.add(str(path))
+    out.append(json.loads(pathlib.Path(path).read_text()))
+    path = out[-1].get("settings", {}).get("unsolved_in")
+  return out
+
+
 def unsolved(res: Dict[str, Any]) -> List[int]:
   """The starts a result (run's or its JSON) left unsolved."""
   return sorted(int(k) for k, r in res["per_episode"].items() if r["outcome"] != "success")
@@ -251,6 +265,9 @@ def summarize(env, env_name: str, per: Dict[int, Dict[str, Any]], seed: int, cem
          "solved": len(won), "solved_rate": len(won) / max(n, 1),
          "solved_ci95": list(wilson_interval(len(won), n)) if n else None,
          "solved_stays_rate": (sum(bool(r.get("stays")) for r in won) / len(won)) if won else None,
+         "solved_steps_median": float(np.median([r["steps"] for r in won])) if won else None,
+         "solved_iterations": {str(k): sum(r["iterations"] == k for r in won)
+                               for k in sorted({r["iterations"] for r in won})},
          "outcomes": {k: sum(r["outcome"] == k for r in rows)
                       for k in ("success", "dropped", "unstable", "timeout")},
          "rollouts": int(sum(r["rollouts"] for r in rows)),
@@ -286,3 +303,63 @@ def table_lines(res: Dict[str, Any]) -> List[str]:
               f"| solved where the policy failed | {res['solved_where_policy_failed']} | "
               f"{res['solved_where_policy_failed'] / max(res['episodes'], 1):.1%} |"]
   return lines
+
+
+def _merged(env, results: List[Dict[str, Any]]):
+  """The starts of searches `results` of the same starts (evaluate's, recovered from their seed),
+  each start's best row: (index [N], x_mm, y_mm, yaw [N], rows {index: row})."""
+  rows: Dict[int, Dict[str, Any]] = {}
+  for res in results:
+    for k, r in res["per_episode"].items():
+      old = rows.get(int(k))
+      if old is None or (old["outcome"] != "success" and r["outcome"] == "success"):
+        rows[int(k)] = dict(r, policy_outcome=r.get("policy_outcome", (old or {}).get("policy_outcome")))
+  idx = np.array(sorted(rows), np.int32)
+  keys, reset = runners.start_fns(env)
+  s = reset(keys(jax.random.PRNGKey(int(results[0]["seed"])), jnp.asarray(idx))[0])
+  x, y, yaw = start_map.start_coords(env, np.asarray(s.pipeline_state.qpos))
+  return idx, x, y, yaw, rows
+
+
+def unsolved_by_region(env, results: List[Dict[str, Any]]) -> List[str]:
+  """Markdown lines: the share of starts no search of `results` solved, by |yaw| and by x."""
+  idx, x, _, yaw, rows = _merged(env, results)
+  left = np.array([rows[i]["outcome"] != "success" for i in idx])
+  lines = ["| starts | count | unsolved by every search |", "|---|---:|---:|"]
+  for name, v, edges in (("\\|yaw\\| (rad)", np.abs(yaw), (0.8, 1.2, 1.6, 2.0, 2.4)),
+                         ("x (mm)", x, (36.0, 40.0, 44.0, 48.0, 52.0))):
+    for lo, hi in zip(edges[:-1], edges[1:]):
+      m = (v >= lo) & (v < hi)
+      if m.any():
+        lines.append(f"| {name} {lo:g}-{hi:g} | {m.sum()} | {left[m].mean():.1%} |")
+  for name, m in (("yaw < 0", yaw < 0), ("yaw > 0", yaw > 0)):
+    lines.append(f"| {name} | {m.sum()} | {left[m].mean():.1%} |")
+  return lines
+
+
+def plot(env, results: List[Dict[str, Any]], path) -> None:
+  """The planned starts (evaluate's, recovered from their seed) by what solved them, yaw against
+  x: the policy itself, a plan (any of `results`, searches of the same starts), or nothing."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  idx, x, _, yaw, rows = _merged(env, results)
+  kind = np.array([0 if rows[i].get("policy_outcome") == "success" else
+                   1 if rows[i]["outcome"] == "success" else 2 for i in idx])
+  fig, ax = plt.subplots(figsize=(7.5, 4.8))
+  for k, name, colour, size in ((2, "unsolved", "lightgray", 14), (1, "solved by a plan", "tab:blue", 14),
+                                (0, "the policy's own held success", "tab:green", 22)):
+    m = kind == k
+    if m.any():
+      ax.scatter(yaw[m], x[m], s=size, c=colour, label=f"{name} ({m.sum()})")
+  ax.set_xlabel("start yaw (rad)")
+  ax.set_ylabel("cube centre x (mm; palm edge at 20, knuckles at 28.5)")
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=8, loc="center")   # the benchmark leaves headings near 0 out: room there
+  solved = int((kind < 2).sum())
+  ax.set_title(f"{results[0]['env']}: {solved} of {len(idx)} starts flipped and held "
+               f"by the policy or a plan", fontsize=10)
+  fig.tight_layout()
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+

@@ -28,11 +28,17 @@ def measure(loaded, episodes: int, seed: int) -> dict:
   idx = jnp.asarray(res["per_episode"]["index"], jnp.int32)
   reset_keys, act_keys = jax.jit(runners.episode_keys)(jax.random.PRNGKey(seed), idx)
   starts = jax.jit(jax.vmap(env.reset))(reset_keys)
-  q = np.asarray(starts.pipeline_state.qpos[:, env.cube_qadr:env.cube_qadr + 7])
-  return {"eval": res, "x_mm": 1e3 * q[:, 0], "y_mm": 1e3 * q[:, 1],
-          "yaw": np.angle(np.exp(2j * np.arctan2(q[:, 6], q[:, 3]))),   # wrapped to [-pi, pi]
+  x_mm, y_mm, yaw = start_coords(env, np.asarray(starts.pipeline_state.qpos))
+  return {"eval": res, "x_mm": x_mm, "y_mm": y_mm, "yaw": yaw,
           "outcome": np.asarray(res["per_episode"]["outcome"]), "starts": starts,
           "act_keys": act_keys}
+
+
+def start_coords(env, qpos: np.ndarray):
+  """(x_mm, y_mm, yaw) [N] of start states qpos [N, nq]: the cube centre in the palm frame and
+  its heading, wrapped to [-pi, pi]."""
+  q = np.asarray(qpos)[:, env.cube_qadr:env.cube_qadr + 7]
+  return 1e3 * q[:, 0], 1e3 * q[:, 1], np.angle(np.exp(2j * np.arctan2(q[:, 6], q[:, 3])))
 
 
 def record(loaded, smap: dict, seed: int) -> dict:
