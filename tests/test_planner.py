@@ -72,6 +72,15 @@ def test_a_solved_plan_succeeds_in_the_twin():
   assert any("solved by a plan" in line for line in planner.table_lines(res))
 
 
+def test_policy_episode_does_not_depend_on_the_other_starts(bench):
+  env, sim, eps = bench
+  loaded = loading.load(ROOT / "checkpoints" / "benchmark-held262m")
+  _, obs, keys = episodes.evaluation_starts(sim, 0, np.arange(2, dtype=np.int32))
+  both = planner.policy_actions(loaded, sim, eps, obs, keys, 20)
+  alone = planner.policy_actions(loaded, sim, eps[1:], obs[1:], keys[1:], 20)
+  np.testing.assert_array_equal(both[1:], alone)
+
+
 def test_hold_still_keeps_a_cube_at_rest_flipped(bench):
   env, sim, eps = bench
   qpos, qvel = _state(env, _about_y(-90))

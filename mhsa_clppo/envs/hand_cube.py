@@ -677,7 +677,8 @@ class HandCubeFlip(Env):
     return xp.concatenate([q_tgt, a[..., 6:] * self.vel_limit], axis=-1)
 
   def actuate(self, queue, ctrl_prev, action, latency, xp=jnp):
-    """One control step of the actuation chain: (queue [L, 12], ctrl [12]) after `action`.
+    """One control step of the actuation chain: (queue [L, ..., 12], ctrl [..., 12]) after
+    `action` [..., 12] (the batch dims after the queue's time axis, e.g. a planner's population).
 
     The new command enters the back of the latency queue; the actuators get the one `latency`
     steps older; with `slew`, their position target moves towards it by at most
@@ -685,11 +686,11 @@ class HandCubeFlip(Env):
     """
     queue = xp.concatenate([queue[1:], self.command(action, xp)[None]], axis=0)
     cmd = queue[queue.shape[0] - 1 - latency]
-    q_tgt = cmd[:6]
+    q_tgt = cmd[..., :6]
     if self._config.slew:
       step = self.vel_limit * self._config.ctrl_dt
-      q_tgt = ctrl_prev[:6] + xp.clip(q_tgt - ctrl_prev[:6], -step, step)
-    return queue, xp.concatenate([q_tgt, cmd[6:]])
+      q_tgt = ctrl_prev[..., :6] + xp.clip(q_tgt - ctrl_prev[..., :6], -step, step)
+    return queue, xp.concatenate([q_tgt, cmd[..., 6:]], axis=-1)
 
   def cube_quat(self, qpos):
     return qpos[..., self.cube_qadr + 3:self.cube_qadr + 7]

@@ -42,6 +42,7 @@ import numpy as np
 from mujoco import rollout
 
 from mhsa_clppo import episodes as runners
+from mhsa_clppo.evaluate import wilson_interval
 from mhsa_clppo.envs import hand_cube
 from mhsa_clppo.envs.hand_cube_mujoco import Episode, HandCubeMujoco
 from mhsa_clppo.experiments import start_map
@@ -105,13 +106,13 @@ class Planner:
 
   def ctrl(self, ep: Episode, actions: np.ndarray) -> np.ndarray:
     """The ctrl [P, T, nu] that the env's actuation chain makes of actions [P, T, 12] from ep."""
-    env, lat = self.env, int(ep.dr["latency"])
-    out = np.empty(actions.shape[:2] + (self.sim.model.nu,))
-    for p in range(actions.shape[0]):
-      q, c = ep.queue.copy(), ep.data.ctrl.copy()
-      for t in range(actions.shape[1]):
-        q, c = env.actuate(q, c, actions[p, t], lat, xp=np)
-        out[p, t] = c
+    P, T = actions.shape[:2]
+    q = np.repeat(ep.queue[:, None], P, axis=1)            # [L, P, 12]: the whole population
+    c = np.repeat(ep.data.ctrl[None], P, axis=0)
+    out = np.empty((P, T, c.shape[-1]))
+    for t in range(T):
+      q, c = self.env.actuate(q, c, actions[:, t], int(ep.dr["latency"]), xp=np)
+      out[:, t] = c
     return out
 
   def rollouts(self, ep: Episode, actions: np.ndarray):
@@ -176,21 +177,31 @@ class Planner:
     return dict(res, score=best_score, iterations=it, rollouts=it * c.population)
 
 
+# The policy runs on this many episodes per call (padded): XLA's float rounding, and with it a
+# chaotic episode, then does not depend on how many starts a run plans or where it resumed.
+POLICY_BATCH = 100
+
+
 def policy_actions(loaded, sim: HandCubeMujoco, eps: List[Episode], obs: np.ndarray, keys,
                    length: int) -> np.ndarray:
   """The deterministic policy's actions [B, T, 12] on copies of eps (its own episodes in the
-  twin; after an episode ends its last action repeats)."""
-  act = jax.jit(lambda o, t: runners.actions(loaded, True, loaded.params, o, keys, t))
-  eps = [e.copy() for e in eps]
-  obs = np.asarray(obs, np.float32).copy()
+  twin, POLICY_BATCH at a time; after an episode ends its last action repeats)."""
+  act = jax.jit(lambda o, k, t: runners.actions(loaded, True, loaded.params, o, k, t))
+  keys = np.asarray(keys)
   out = np.zeros((len(eps), length, 12))
-  running = np.ones(len(eps), bool)
-  for t in range(length):
-    a = np.asarray(act(jnp.asarray(obs), t), np.float64)
-    out[:, t] = np.where(running[:, None], a, out[:, max(t - 1, 0)])
-    for i in np.flatnonzero(running):
-      obs[i], _, done, _ = sim.step(eps[i], a[i])
-      running[i] = not done
+  for lo in range(0, len(eps), POLICY_BATCH):
+    part = [e.copy() for e in eps[lo:lo + POLICY_BATCH]]
+    n = len(part)
+    pad = lambda x: np.concatenate([x, np.repeat(x[:1], POLICY_BATCH - n, 0)])
+    o = pad(np.asarray(obs[lo:lo + n], np.float32))
+    k = jnp.asarray(pad(keys[lo:lo + n]))
+    running = np.ones(n, bool)
+    for t in range(length):
+      a = np.asarray(act(jnp.asarray(o), k, t), np.float64)[:n]
+      out[lo:lo + n, t] = np.where(running[:, None], a, out[lo:lo + n, max(t - 1, 0)])
+      for i in np.flatnonzero(running):
+        o[i], _, done, _ = sim.step(part[i], a[i])
+        running[i] = not done
   return out
 
 
@@ -254,7 +265,6 @@ def summarize(env, env_name: str, per: Dict[int, Dict[str, Any]], seed: int, cem
               loaded) -> Dict[str, Any]:
   """The solved share (Wilson 95% interval), how many stay flipped, and the policy's own rate on
   the same starts; wall_s sums the starts' searches (across resumes)."""
-  from mhsa_clppo.evaluate import wilson_interval  # pylint: disable=import-outside-toplevel
   rows = [per[k] for k in sorted(per)]
   n = len(rows)
   won = [r for r in rows if r["outcome"] == "success"]
