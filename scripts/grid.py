@@ -35,7 +35,7 @@ def cmd_run(args) -> int:
     done = grid.run(args.algos, seeds=args.seeds, seed=args.seed, total_steps=args.total_steps,
                     num_envs=args.num_envs, episodes=args.episodes, out=args.out,
                     results=args.results, sets=args.set, env_sets=args.env_set, env=args.env,
-                    resume=args.resume)
+                    resume=args.resume, init_from=args.init_from)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -88,6 +88,10 @@ def main(argv=None) -> int:
   r.add_argument("--resume", action="store_true",
                  help="continue each algo's runs from their latest checkpoints (where they have "
                       "one) up to --total-steps, e.g. over several short GPU jobs")
+  r.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                 help="warm-start every new run from this checkpoint (train.py --init-from: "
+                      "networks, optimisers, normaliser, curriculum phase) and train "
+                      "--total-steps more; a --resume keeps the source it started from")
   g = sub.add_parser("report", help="docs/results.md + docs/results_curves.png from the results JSON")
   g.add_argument("--results", nargs="+", default=None, metavar="FOLDER",
                  help="results folders, one per env-step budget (default: every folder under "

@@ -26,7 +26,7 @@ ENV_NAME = "UnderactuatedHandCubeFlipLegacy"   # the first hand: these tests pin
 B = 16                     # batch size of every compiled call below
 CUBE_Q = slice(-7, None)   # the cube's free joint is the last joint in qpos
 CUBE_POS, CUBE_QUAT = slice(-7, -4), slice(-4, None)
-TERMS = ("align", "potential", "success", "drop", "hold")
+TERMS = ("align", "potential", "success", "drop", "hold", "hold_final")
 
 
 # --- shared compiled functions --------------------------------------------------------------
@@ -264,7 +264,7 @@ def test_hold_counter_rules_on_hand_made_states():
     o = out(qpos, qvel, hold)
     hold = o["hold"]
     assert list(hold) == [t, t] and bool(o["success"]) == (t == env.hold_steps)
-    assert bool(o["held"])                        # the hold reward term's flag
+    assert bool(o["held"]) and bool(o["held_final"])   # the hold reward terms' flags
   assert env.at_rest_on_hand(qpos, qvel, xp=np)
   spin = qvel.copy()
   spin[env.cube_dadr + 3] = 1.01 * c.max_ang_speed
@@ -282,10 +282,12 @@ def test_hold_counter_rules_on_hand_made_states():
   tilt[env.cube_qadr + 3:env.cube_qadr + 7] = [np.cos(half), 0.0, np.sin(half), 0.0]
   o = out(tilt, qvel, np.array([3, 3], np.int32))
   assert float(o["align"]) == pytest.approx(0.85, abs=1e-6) and list(o["hold"]) == [4, 0]
+  assert bool(o["held"]) and not bool(o["held_final"])   # resting tilted: only the target's
   # hold_steps 0: the paper's instantaneous rule, no rest needed.
   paper = envs.load(ENV_NAME, config_overrides={"hold_steps": 0})
   o = paper.outcome(qpos, spin, 0.9, np.bool_(False), np.zeros(2, np.int32), xp=np)
   assert bool(o["success"]) and bool(o["final_success"]) and not bool(o["held"])
+  assert not bool(o["held_final"])
   assert "one control step" in paper.success_rule and "10 consecutive" in env.success_rule
 
 
@@ -326,9 +328,9 @@ def test_reward_terms_on_hand_made_values(sim):
   env = sim.env
   f = lambda x: jnp.asarray(x, jnp.float32)
 
-  def terms(align, prev, success=False, dropped=False, held=False):
+  def terms(align, prev, success=False, dropped=False, held=False, held_final=False):
     t = env.reward_terms(f(align), f(prev), jnp.asarray(success), jnp.asarray(dropped),
-                         jnp.asarray(held))
+                         jnp.asarray(held), jnp.asarray(held_final))
     assert set(t) == set(TERMS)
     return {k: float(v) for k, v in t.items()}
 
@@ -343,6 +345,7 @@ def test_reward_terms_on_hand_made_values(sim):
   assert terms(0.5, 0.5, dropped=True)["drop"] == -10.0
   assert terms(0.5, 0.5, dropped=False)["drop"] == 0.0
   assert terms(0.95, 0.95, held=True)["hold"] == 0.0          # the paper's reward: scale 0
+  assert terms(0.95, 0.95, held_final=True)["hold_final"] == 0.0
   every = terms(0.95, 0.85, success=True)
   assert sum(every.values()) == pytest.approx(0.05 * 0.95 + 8.0 * 0.1 + 70.0, rel=1e-5)
   # Batched, and the scales come from the config.
@@ -358,6 +361,12 @@ def test_reward_terms_on_hand_made_values(sim):
   t = shaped.reward_terms(f([0.9, 0.9]), f([0.9, 0.9]), jnp.array([False, False]),
                           jnp.array([False, False]), jnp.array([True, False]))
   np.testing.assert_allclose(np.asarray(t["hold"]), [1.5, 0.0])
+  shaped = envs.load(ENV_NAME, config_overrides={"reward_config.scales.hold_final": 2.0})
+  t = shaped.reward_terms(f([0.9, 0.9]), f([0.9, 0.9]), jnp.array([False, False]),
+                          jnp.array([False, False]), jnp.array([True, True]),
+                          jnp.array([False, True]))
+  np.testing.assert_allclose(np.asarray(t["hold"]), [0.0, 0.0])
+  np.testing.assert_allclose(np.asarray(t["hold_final"]), [0.0, 2.0])
 
 
 def test_drop_ends_the_episode_with_penalty(sim, state0, joint_range):

@@ -234,6 +234,10 @@ def legacy_config() -> ml_collections.ConfigDict:
   # above the target with the cube at rest on the hand), so that stopping the cube once it is
   # flipped earns something before the +70 arrives hold_steps later (docs/task.md, "Reward").
   c.reward_config.scales.hold = 0.0
+  # Not in the paper (0 = off): the same, against the final criterion (success_align) whatever the
+  # curriculum's target, so that a cube brought to rest face E up earns more than one left resting
+  # tilted between the target and the final criterion (docs/task.md, "Reward").
+  c.reward_config.scales.hold_final = 0.0
   return c
 
 
@@ -724,7 +728,8 @@ class HandCubeFlip(Env):
     hold: int32 [2], the consecutive steps so far that delta_align exceeded (target,
     success_align) with the cube at rest on the hand (at_rest_on_hand), before this step.
     dropped: cube centre below drop.min_z or farther than drop.max_dist from the palm centre;
-    held: this step advanced the counter against target (always False with hold_steps 0);
+    held, held_final: this step advanced the counter against target, against success_align
+    (always False with hold_steps 0);
     success: the counter against target reaches hold_steps (with hold_steps 0, the paper's
     instantaneous rule: delta_align > target and not dropped); final_success: the same at
     success_align; aligned: delta_align > success_align and not dropped at this step (the
@@ -738,12 +743,13 @@ class HandCubeFlip(Env):
     above = xp.stack([align > target, align > c.success_align]) & ok
     if not c.hold_steps:
       return dict(align=align, dropped=dropped, success=above[0], final_success=above[1],
-                  aligned=above[1], hold=hold, held=xp.zeros_like(above[0]))
+                  aligned=above[1], hold=hold, held=xp.zeros_like(above[0]),
+                  held_final=xp.zeros_like(above[0]))
     held = above & self.at_rest_on_hand(qpos, qvel, xp)
     hold = xp.where(held, hold + 1, 0).astype(xp.int32)
     done = hold >= c.hold_steps
     return dict(align=align, dropped=dropped, success=done[0], final_success=done[1],
-                aligned=above[1], hold=hold, held=held[0])
+                aligned=above[1], hold=hold, held=held[0], held_final=held[1])
 
   def flipped_at_rest(self, qpos, qvel, xp=jnp):
     """Face E up past the final criterion with the cube at rest on the hand, at one instant
@@ -758,10 +764,11 @@ class HandCubeFlip(Env):
     a = xp.clip(2.0 * (q - self.jnt_lo) / (self.jnt_hi - self.jnt_lo) - 1.0, -1.0, 1.0)
     return xp.concatenate([a, 0.0 * a], axis=-1).astype(q.dtype)
 
-  def reward_terms(self, align, align_prev, success, dropped, held=False, xp=jnp) -> Dict[str, Any]:
-    """The paper's reward terms (section 2.2) and the optional hold term, each times its scale
+  def reward_terms(self, align, align_prev, success, dropped, held=False, held_final=False,
+                   xp=jnp) -> Dict[str, Any]:
+    """The paper's reward terms (section 2.2) and the optional hold terms, each times its scale
     from config; sum = reward. success is the held success (config.hold_steps), so the +70 is
-    paid once the flip holds; held is outcome's "held" (the hold counter advanced)."""
+    paid once the flip holds; held, held_final are outcome's (a hold counter advanced)."""
     flt = lambda x: xp.asarray(x, real_dtype(xp))
     terms = {
         "align": xp.where(align > self._config.align_min, align, 0.0),
@@ -769,6 +776,7 @@ class HandCubeFlip(Env):
         "success": flt(success),   # not bool * 1.0: a weak-typed float would retrace the step
         "drop": flt(dropped),
         "hold": flt(held) + 0.0 * align,   # + 0 * align: the batch shape of the other terms
+        "hold_final": flt(held_final) + 0.0 * align,
     }
     return {k: v * self._config.reward_config.scales[k] for k, v in terms.items()}
 
@@ -873,7 +881,8 @@ class HandCubeFlip(Env):
     # align_prev from the pre-step physics state rather than from info, so that it is right
     # after any auto-reset wrapper (Brax's swaps pipeline_state but keeps the old info).
     align_prev = delta_align_quat(self.cube_quat(data0.qpos))
-    scaled = self.reward_terms(out["align"], align_prev, out["success"], out["dropped"], out["held"])
+    scaled = self.reward_terms(out["align"], align_prev, out["success"], out["dropped"], out["held"],
+                               out["held_final"])
     scaled = {k: jnp.where(unstable, 0.0, v) for k, v in scaled.items()}
     reward = sum(scaled.values())
     done = (out["success"] | out["dropped"] | unstable).astype(real_dtype())

@@ -120,7 +120,7 @@ class HandCubeMujoco:
     out = env.outcome(d.qpos, d.qvel, target, unstable, ep.hold, xp=np)
     ep.hold = out["hold"]
     terms = env.reward_terms(out["align"], align_prev, out["success"], out["dropped"], out["held"],
-                             xp=np)
+                             out["held_final"], xp=np)
     reward = 0.0 if unstable else float(sum(terms.values()))
     info = dict(align=float(out["align"]), align_prev=float(align_prev),
                 success=float(out["success"]), final_success=float(out["final_success"]),

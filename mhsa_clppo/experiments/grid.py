@@ -46,13 +46,15 @@ def config(algo: str, backend: str, total_steps: int, seed: int, num_envs: Optio
 
 def run(algos: Sequence[str], *, seeds: int, seed: int, total_steps: int, num_envs: Optional[int],
         episodes: int, out: str, results: str, sets=None, env_sets=None, env: Optional[str] = None,
-        resume: bool = False, log: Callable[[str], None] = utils.print_now) -> bool:
+        resume: bool = False, init_from: Optional[str] = None,
+        log: Callable[[str], None] = utils.print_now) -> bool:
   """Trains, evaluates and records each of `algos` in turn: `seeds` seeds from `seed`, each to
   `total_steps` env steps in <out>/<algo> (`config`), evaluated on `episodes` episodes,
   recorded in <results>/<algo>.json; a bad setting raises ValueError before anything is
   trained or written. With `resume`, runs that have a checkpoint continue from
-  it. False where SIGINT / SIGTERM stopped training (the runs are saved; nothing half-trained
-  is evaluated)."""
+  it. With `init_from` (a checkpoint), each new run warm-starts from it (train.py --init-from)
+  and trains `total_steps` more. False where SIGINT / SIGTERM stopped training (the runs are
+  saved; nothing half-trained is evaluated)."""
   import jax  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import cli  # pylint: disable=import-outside-toplevel
 
@@ -65,13 +67,13 @@ def run(algos: Sequence[str], *, seeds: int, seed: int, total_steps: int, num_en
   with cli.stop_signals() as should_stop:
     for cfg in cfgs:
       if not _run_algo(cfg, seeds, episodes, pathlib.Path(out) / str(cfg.algo), results, resume,
-                       should_stop, log):
+                       should_stop, log, init_from):
         return False
   return True
 
 
 def _run_algo(cfg, seeds: int, episodes: int, out: pathlib.Path, results: pathlib.Path,
-              resume: bool, should_stop, log) -> bool:
+              resume: bool, should_stop, log, init_from: Optional[str] = None) -> bool:
   """One algo of `run`: trains its seeds, evaluates them and writes <results>/<algo>.json."""
   import jax  # pylint: disable=import-outside-toplevel
   from mhsa_clppo import config as config_lib, evaluate as ev  # pylint: disable=import-outside-toplevel
@@ -90,15 +92,16 @@ def _run_algo(cfg, seeds: int, episodes: int, out: pathlib.Path, results: pathli
     done = []
     for k, d in enumerate(runner.seed_dirs(out, seeds)):
       seed_cfg = config_lib.apply_overrides(cfg, {"seed": cfg.seed + k}, what="trainer config")
-      done.append(runner.train(seed_cfg, d, resume=resume and checkpoint.latest(d) is not None,
-                               plot=True, should_stop=should_stop))
+      again = resume and checkpoint.latest(d) is not None   # a resume carries its init_from
+      done.append(runner.train(seed_cfg, d, resume=again, plot=True, should_stop=should_stop,
+                               init_from=None if again else init_from))
       if done[-1]["interrupted"]:
         break
     res, stopped = done[0], done[-1]["interrupted"]
   else:
-    first = runner.seed_dirs(out, seeds)[0]
+    again = resume and checkpoint.latest(runner.seed_dirs(out, seeds)[0]) is not None
     res = runner.train(cfg, out, num_seeds=seeds, plot=True, should_stop=should_stop,
-                       resume=resume and checkpoint.latest(first) is not None)
+                       resume=again, init_from=None if again else init_from)
     stopped = res["interrupted"]
   if stopped:   # SIGINT / SIGTERM: the runs are saved; no evaluation of half-trained policies
     log(f"interrupted: {algo} saved in {out}; continue with `scripts/grid.py run --resume` "
@@ -125,7 +128,7 @@ def _run_algo(cfg, seeds: int, episodes: int, out: pathlib.Path, results: pathli
             "resumed_at_env_steps": res["resumed_at_env_steps"],
             "train_steps_per_second": trained / max(train_wall, 1e-9),
             "device": jax.devices()[0].device_kind, "physics": physics,
-            "episodes": episodes,
+            "episodes": episodes, "init_from": init_from,
             "config": cfg.to_dict()}
   (results / f"{algo}.json").write_text(json.dumps(record, indent=1))
   log(f"wrote {results / f'{algo}.json'}")
