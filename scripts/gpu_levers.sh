@@ -13,8 +13,13 @@
 #        PHYSICS (default warp), RUNS (runs/levers), RESULTS (results/held/levers),
 #        LIMIT_S (SIGTERM every process after this many seconds: each saves and exits),
 #        MEM_FRACTION (each process's share of GPU memory, default 0.9 / number of recipes).
-#   With $OUT set (the device tool's return folder): $OUT/levers.tgz holds $RESULTS, the logs and
-#   every run's metrics and run.json (not the checkpoints).
+#   With $OUT set (the device tool's return folder): $OUT/levers.tgz holds $RESULTS, the logs,
+#   every run's metrics and run.json, and a slim export (~1 MB) of each run's latest checkpoint
+#   (not the checkpoints themselves: 100 MB of env batch at 4,096 envs).
+#   RESTORE=levers.tgz (an earlier call's, carried to a fresh machine, e.g. under .dev/): each run
+#   that has no checkpoint here starts from that call's export of it, and --resume trains on
+#   from there (the learner is kept, the env batch starts afresh), so a machine taken back
+#   between calls loses at most the call it was taken in.
 set -u
 [ $# -ge 2 ] || { echo "usage: bash scripts/gpu_levers.sh TOTAL_STEPS NAME=\"ARGS\" ..." >&2; exit 2; }
 steps=$1; shift
@@ -27,6 +32,27 @@ export PYTHONUNBUFFERED=1
 limit=()
 [ -n "${LIMIT_S:-}" ] && limit=(timeout -k 60 "$LIMIT_S")
 mkdir -p "$runs" "$results"
+export_dir=$runs/_export   # <recipe>/<run path under the recipe>: one slim export per run
+if [ -n "${RESTORE:-}" ]; then
+  [ -f "$RESTORE" ] || { echo "gpu_levers: RESTORE=$RESTORE: no such file" >&2; exit 2; }
+  tmp=$(mktemp -d)
+  tar xzf "$RESTORE" -C "$tmp"
+  old=$(find "$tmp" -type d -name _export | head -n 1)
+  [ -n "$old" ] || { echo "gpu_levers: RESTORE=$RESTORE holds no exports" >&2; exit 2; }
+  while IFS= read -r runjson; do   # every exported run: <old>/<recipe>/<path>/run.json
+    rel=${runjson#"$old"/}; rel=${rel%/run.json}
+    if [ -z "$(ls -A "$runs/$rel/checkpoints" 2>/dev/null)" ]; then
+      mkdir -p "$runs/$rel" && cp -r "$(dirname "$runjson")"/. "$runs/$rel"/
+      for f in metrics.jsonl curve.jsonl; do   # the curve so far (resume trims it to the export)
+        [ -f "$(dirname "$old")/$rel/$f" ] && cp "$(dirname "$old")/$rel/$f" "$runs/$rel/"
+      done
+      echo "restored $runs/$rel from $RESTORE"
+    fi
+  done < <(find "$old" -name run.json)
+  # Recipes finished there (their JSON) stay finished here (same RESULTS).
+  [ -d "$tmp/${results#/}" ] && cp -rn "$tmp/${results#/}"/. "$results"/
+  rm -rf "$tmp"
+fi
 pids=()
 for recipe in "$@"; do
   name=${recipe%%=*}
@@ -44,7 +70,17 @@ rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=1; done
 grep -h -v warp "$runs"/*.log | grep -E "===|seed [0-9]|wrote|interrupted|rror" || true
 if [ -n "${OUT:-}" ]; then   # one file: the device tool returns at most 8
-  tar czf "$OUT/levers.tgz" "$results" "$runs"/*.log \
-      $(find "$runs" -maxdepth 4 \( -name metrics.jsonl -o -name run.json -o -name curve.jsonl \) 2>/dev/null)
+  rm -rf "$export_dir"
+  for recipe in "$@"; do   # each run of each recipe: its latest checkpoint, slim
+    name=${recipe%%=*}
+    find "$runs/$name" -mindepth 1 -type d -name checkpoints 2>/dev/null | while IFS= read -r c; do
+      run=$(dirname "$c")
+      python3 scripts/grid.py export --run "$run" --out "$export_dir/${run#"$runs"/}" \
+          >> "$runs/$name.log" 2>&1 || echo "gpu_levers: no export of $run (see $runs/$name.log)"
+    done &
+  done
+  wait
+  tar czf "$OUT/levers.tgz" "$results" "$runs"/*.log $([ -d "$export_dir" ] && echo "$export_dir") \
+      $(find "$runs" -maxdepth 4 -path "$export_dir" -prune -o \( -name metrics.jsonl -o -name run.json -o -name curve.jsonl \) -print 2>/dev/null)
 fi
 exit $rc
