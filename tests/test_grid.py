@@ -208,6 +208,17 @@ def test_grid_run_trains_warp_seeds_one_by_one_and_resumes(tmp_path, monkeypatch
   for k in (0, 1):
     rows = [json.loads(l) for l in (runs / "ppo" / f"seed{k}" / "metrics.jsonl").read_text().splitlines()]
     assert [r["update"] for r in rows] == [1, 2]
+  # Warm-started rows: each seed's run names its source; a resume keeps it (no second warm start).
+  src = str(runs / "ppo" / "seed0")
+  warm = dict(tiny, out=str(tmp_path / "warm"), results=str(tmp_path / "warm_res"))
+  assert grid.run(["ppo"], total_steps=64, init_from=src, **warm)
+  assert json.loads((tmp_path / "warm_res" / "ppo.json").read_text())["init_from"] == src
+  assert grid.run(["ppo"], total_steps=128, init_from=src, resume=True, **warm)
+  for k in (0, 1):
+    d = tmp_path / "warm" / "ppo" / f"seed{k}"
+    assert manifest.read(d)[1]["init_from"]["env_steps_trained"] == 128   # the source's 2 updates
+    rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
+    assert [r["update"] for r in rows] == [1, 2]
 
 
 def test_report_robustness_table_from_json(tmp_path):
