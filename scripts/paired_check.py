@@ -67,8 +67,10 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
   try:
     loaded = ev.loading.load_with_env_set(args.checkpoint, args.env_set)
-    res = (checks.paired_onnx(loaded, args.onnx, args.episodes, args.seed) if args.onnx else
-           checks.paired(loaded, args.episodes, args.seed, args.against, args.other_num_envs))
+    log = lambda m: print(m, file=sys.stderr, flush=True)   # progress; stdout keeps the JSON
+    res = (checks.paired_onnx(loaded, args.onnx, args.episodes, args.seed, log=log) if args.onnx
+           else checks.paired(loaded, args.episodes, args.seed, args.against, args.other_num_envs,
+                              log=log))
   except ev.ERRORS + (ev.EvaluationError, onnx_runner.RunnerError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import collections
 import copy
-from typing import Optional, Sequence, Tuple
+from typing import Callable, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -27,12 +27,14 @@ from mhsa_clppo.envs import hand_cube_mujoco
 
 
 def paired(loaded, episodes: int, seed: int, against: str = "mujoco",
-           other_num_envs: int = 250) -> dict:
+           other_num_envs: int = 250, log: Optional[Callable[[str], None]] = None) -> dict:
   """The deterministic policy of `loaded` on episodes 0..N-1 of `seed` in MJX, and again in
   plain MuJoCo (`against` "mujoco") or in MJX with `other_num_envs` episodes at once
   ("mjx-batch": the same physics, sums in another order); both success rates and the share of
-  episodes with the same outcome. Raises evaluate.ERRORS / EvaluationError."""
-  run = lambda **kw: ev.evaluate(loaded, episodes=episodes, seed=seed, return_episodes=True, **kw)
+  episodes with the same outcome; log (e.g. print): each run's line and progress. Raises
+  evaluate.ERRORS / EvaluationError."""
+  run = lambda **kw: ev.evaluate(loaded, episodes=episodes, seed=seed, return_episodes=True,
+                                 log=log, **kw)
   runs = {"mjx": run(backend="mjx")}
   runs["other"] = (run(backend="mujoco") if against == "mujoco" else
                    run(backend="mjx", num_envs=other_num_envs))
@@ -57,18 +59,20 @@ def paired(loaded, episodes: int, seed: int, against: str = "mujoco",
           **({"start": runs["mjx"]["start"]} if "start" in runs["mjx"] else {})}
 
 
-def paired_onnx(loaded, onnx_path: str, episodes: int, seed: int) -> dict:
+def paired_onnx(loaded, onnx_path: str, episodes: int, seed: int,
+                log: Optional[Callable[[str], None]] = None) -> dict:
   """The ONNX export of `loaded` at onnx_path on episodes 0..N-1 of `seed` in plain MuJoCo
   (onnx_runner with evaluate's starts), against the deterministic JAX policy there (evaluate's
   mujoco backend) and in MJX: success rates with 95% CIs, the episodes ending the same way
   (outcome; outcome and length) per pair, and the ONNX / MuJoCo episodes that differ. Raises
-  evaluate.ERRORS / EvaluationError / onnx_runner.RunnerError."""
+  evaluate.ERRORS / EvaluationError / onnx_runner.RunnerError. log: the JAX runs' lines and
+  progress."""
   from mhsa_clppo import onnx_runner  # pylint: disable=import-outside-toplevel
   runs = {"onnx": onnx_runner.run(onnx_path, episodes, seed, same_starts=True,
                                   return_episodes=True)}
   for backend in ("mujoco", "mjx"):
     runs[backend] = ev.evaluate(loaded, episodes=episodes, seed=seed, backend=backend,
-                                return_episodes=True, stays_steps=0)   # outcomes alone
+                                return_episodes=True, stays_steps=0, log=log)   # outcomes alone
   per = {k: r.pop("per_episode") for k, r in runs.items()}
   outcome = {k: np.array([p if isinstance(p, str) else ev.OUTCOME_NAMES[p] for p in v["outcome"]])
              for k, v in per.items()}
