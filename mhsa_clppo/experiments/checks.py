@@ -34,7 +34,7 @@ def paired(loaded, episodes: int, seed: int, against: str = "mujoco",
   episodes with the same outcome; log (e.g. print): each run's line and progress. Raises
   evaluate.ERRORS / EvaluationError."""
   run = lambda **kw: ev.evaluate(loaded, episodes=episodes, seed=seed, return_episodes=True,
-                                 log=log, **kw)
+                                 stays_steps=0, log=log, **kw)   # outcomes alone
   runs = {"mjx": run(backend="mjx")}
   runs["other"] = (run(backend="mujoco") if against == "mujoco" else
                    run(backend="mjx", num_envs=other_num_envs))
