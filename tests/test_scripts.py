@@ -245,3 +245,44 @@ def test_gpu_grid_seeds_sets_the_seed_count_and_a_smaller_row_is_not_done(tmp_pa
     assert all(line.endswith("--resume") == ("mhsa-cl-ppo" in line) for line in lines)
   assert ran["1"] == {"mhsa-cl-ppo"}               # 1- and 3-seed rows both count for SEEDS=1
   assert ran["3"] == {"ppo", "mhsa-cl-ppo"}        # the 1-seed PPO row is not a 3-seed row
+
+
+def _levers(tmp_path, *recipes, **env):
+  env = dict(os.environ, RUNS=str(tmp_path / "runs"), RESULTS=str(tmp_path / "results"),
+             **{k: str(v) for k, v in env.items()})
+  env.pop("OUT", None)
+  return subprocess.run(["bash", "scripts/gpu_levers.sh", "64", *recipes], cwd=ROOT, env=env,
+                        capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.skipif(shutil.which("tar") is None, reason="needs tar")
+def test_gpu_levers_restores_an_earlier_calls_exports(tmp_path):
+  """RESTORE=<an earlier call's tarball> on a fresh machine: each exported run without a
+  checkpoint here gets the export and its curve, finished recipes stay finished (skipped, so
+  nothing trains in this test), and a missing tarball is one line."""
+  old = tmp_path / "old"   # the earlier machine's folders, same RUNS / RESULTS paths as here
+  run = old / "runs" / "_export" / "a" / "mhsa-cl-ppo"
+  (run / "checkpoints" / "8").mkdir(parents=True)
+  (run / "run.json").write_text("{}")
+  (run / "checkpoints" / "8" / "state").write_text("learner")
+  (old / "runs" / "a" / "mhsa-cl-ppo").mkdir(parents=True)
+  (old / "runs" / "a" / "mhsa-cl-ppo" / "curve.jsonl").write_text('{"update": 8}\n')
+  (old / "results" / "b").mkdir(parents=True)
+  (old / "results" / "b" / "mhsa-cl-ppo.json").write_text("{}")
+  tgz = tmp_path / "levers.tgz"   # laid out as the device returns it: absolute paths, "/" cut
+  root = tmp_path.parent.anchor
+  names = [str((tmp_path / d).relative_to(root)) for d in ("runs", "results")]
+  for d in ("runs", "results"):
+    shutil.copytree(old / d, tmp_path / d)
+  subprocess.run(["tar", "czf", str(tgz), "-C", root, *names], check=True)
+  for d in ("runs", "results"):
+    shutil.rmtree(tmp_path / d)
+  r = _levers(tmp_path, "b=", RESTORE=tgz)
+  assert r.returncode == 0, r.stderr
+  here = tmp_path / "runs" / "a" / "mhsa-cl-ppo"
+  assert (here / "checkpoints" / "8" / "state").read_text() == "learner"
+  assert (here / "run.json").exists() and (here / "curve.jsonl").read_text() == '{"update": 8}\n'
+  assert "restored" in r.stdout and "b: " in r.stdout and "skipped" in r.stdout
+  assert (tmp_path / "results" / "b" / "mhsa-cl-ppo.json").exists()
+  r = _levers(tmp_path, "b=", RESTORE=tmp_path / "nothing.tgz")
+  assert r.returncode == 2 and "no such file" in r.stderr
