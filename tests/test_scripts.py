@@ -260,20 +260,18 @@ def test_gpu_levers_restores_an_earlier_calls_exports(tmp_path):
   """RESTORE=<an earlier call's tarball> on a fresh machine: each exported run without a
   checkpoint here gets the export and its curve, finished recipes stay finished (skipped, so
   nothing trains in this test), and a missing tarball is one line."""
-  old = tmp_path / "old"   # the earlier machine's folders, same RUNS / RESULTS paths as here
-  run = old / "runs" / "_export" / "a" / "mhsa-cl-ppo"
+  # The earlier machine's folders, at the same RUNS / RESULTS paths as here, then removed.
+  run = tmp_path / "runs" / "_export" / "a" / "mhsa-cl-ppo"
   (run / "checkpoints" / "8").mkdir(parents=True)
   (run / "run.json").write_text("{}")
   (run / "checkpoints" / "8" / "state").write_text("learner")
-  (old / "runs" / "a" / "mhsa-cl-ppo").mkdir(parents=True)
-  (old / "runs" / "a" / "mhsa-cl-ppo" / "curve.jsonl").write_text('{"update": 8}\n')
-  (old / "results" / "b").mkdir(parents=True)
-  (old / "results" / "b" / "mhsa-cl-ppo.json").write_text("{}")
+  (tmp_path / "runs" / "a" / "mhsa-cl-ppo").mkdir(parents=True)
+  (tmp_path / "runs" / "a" / "mhsa-cl-ppo" / "curve.jsonl").write_text('{"update": 8}\n')
+  (tmp_path / "results" / "b").mkdir(parents=True)
+  (tmp_path / "results" / "b" / "mhsa-cl-ppo.json").write_text("{}")
   tgz = tmp_path / "levers.tgz"   # laid out as the device returns it: absolute paths, "/" cut
-  root = tmp_path.parent.anchor
+  root = tmp_path.anchor
   names = [str((tmp_path / d).relative_to(root)) for d in ("runs", "results")]
-  for d in ("runs", "results"):
-    shutil.copytree(old / d, tmp_path / d)
   subprocess.run(["tar", "czf", str(tgz), "-C", root, *names], check=True)
   for d in ("runs", "results"):
     shutil.rmtree(tmp_path / d)
