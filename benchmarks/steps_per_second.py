@@ -19,7 +19,7 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
   mjx_step (Warp physics only) the env's physics call alone in JAX: vmapped mjx.step substeps on
          the env's own batched Data in one jitted scan, no env logic; ceiling -> mjx_step prices
          the JAX/FFI path, mjx_step -> env the env's JAX logic (queue, slew, reward, resets)
-  startup  `python train.py` (default args, fresh --out) from launch to its first log line,
+  startup  `python train.py` (default args, --env-set, fresh --out) to its first log line,
          cold (empty compile cache) and warm (the cache the cold run wrote)
 
 Physics (--physics jax warp auto, default auto): the env config's `physics`; every env and
@@ -36,6 +36,13 @@ MHSA-CL-PPO training at 4,096 envs (this run's, and beside it a fixed reference 
 steps/s measured earlier on an H200). On Warp the summary's "ceiling" block gives, per num_envs,
 env-only / ceiling (target >= 0.9) and the step loop's share; the targets live in
 mhsa_clppo/bench/targets.py.
+
+Env config (--env-set KEY=VALUE, repeatable): dotted overrides of the env config, applied to every
+env the run builds (env-only, the physics ceiling's buffer sizes, the MJX step loop, our trainers'
+cfg.env, Brax's env and train.py's start-up) and recorded in every row as env_set; e.g.
+`--env-set warp_graph_mode=jax` times MJX's Warp calls captured into XLA's command buffer instead
+of Warp's own CUDA graphs (the ceiling, no JAX, has no graph mode). A bad key or value stops the
+run with one line before anything compiles.
 
 Per-update settings are train.py's GPU_DEFAULTS: unroll 32, 16 minibatches, 8 epochs; with fewer
 than 16 envs the minibatch count is gcd(16, num_envs) so that Brax's batch_size stays whole.
@@ -69,6 +76,8 @@ Examples:
       --sgd-autodiff --out benchmarks/results/gpu_mhsa_vjp.json    # MHSA VJP vs autodiff, GPU
   python benchmarks/steps_per_second.py --physics jax warp --num-envs 4096 16384 32768 \
       --train-num-envs 4096 16384 32768 --out benchmarks/results/gpu_physics.json  # Warp targets
+  python benchmarks/steps_per_second.py --physics warp --num-envs 4096 --train-num-envs 4096 \
+      --skip-brax --skip-ppo --env-set warp_graph_mode=jax   # against the default (warp) on a GPU
 """
 
 from __future__ import annotations
@@ -77,6 +86,7 @@ import argparse
 import sys
 
 from mhsa_clppo.bench import measure, plan
+from mhsa_clppo.config import ConfigError
 
 PHYSICS = ("jax", "warp", "auto")   # the env config's physics backend (--physics)
 
@@ -106,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                       "once per backend in this run (default: auto = MuJoCo Warp on a CUDA GPU when "
                       "warp-lang imports, else JAX); choices that resolve to the same backend run "
                       "once")
+  p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override an env config key by dotted name for every env of the run, e.g. "
+                      "--env-set warp_graph_mode=jax (repeatable; rows record env_set)")
   p.add_argument("--skip-brax", action="store_true", help="leave out Brax's PPO trainer")
   p.add_argument("--skip-ppo", action="store_true", help="leave out our plain PPO")
   p.add_argument("--no-env", action="store_true", help="no env-only sweep")
@@ -154,6 +167,11 @@ def main(argv=None) -> int:
     if any(n <= 0 for n in getattr(args, name) or []):
       print(f"error: --{name.replace('_', '-')} must be positive", file=sys.stderr)
       return 2
+  try:
+    measure.check_env_set(args.env, args.env_set)
+  except (ConfigError, ValueError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   return plan.run(args)
 
 

@@ -127,6 +127,55 @@ def test_physics_degrades_for_an_env_without_physics_setting():
   r = bench_plan.run_in_process({"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4,
                           "steps": 5, "repeats": 1, "physics": "warp"})
   assert r["status"] == "ok" and r["physics"] == "n/a" and "env_impl" not in r
+  assert r["env_set"] == []
+
+
+BAD_ENV_SET = [
+    (["--env-set", "nosuchkey=1"], "unknown env config key 'nosuchkey'"),
+    (["--env-set", "warp_graph_mod=jax"], "did you mean 'warp_graph_mode'?"),
+    (["--env-set", "warp_graph_mode=fast"], "warp_graph_mode must be one of auto, jax, warp, "
+                                            "warp_staged, warp_staged_ex, none, got 'fast'"),
+    (["--env-set", "naconmax"], "--env-set expects KEY=VALUE"),
+    (["--env-set", "physics=warp"], "choose the backends with --physics"),
+    (["--env", "ToyReach", "--env-set", "tolerance=x"], "tolerance"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", BAD_ENV_SET, ids=[" ".join(a) for a, _ in BAD_ENV_SET])
+def test_bad_env_set_is_one_line_before_anything_runs(argv, needle, capsys, monkeypatch):
+  monkeypatch.setattr(bench_plan, "run", lambda args: pytest.fail("the benchmark started"))
+  assert cli.main(argv) == 2
+  err = [l for l in capsys.readouterr().err.splitlines() if l.strip() and "Failed to import warp" not in l]
+  assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+
+
+def test_env_set_reaches_every_env_and_every_row():
+  """--env-set: in every spec of the plan (specs that differ only in it are kept apart), in the
+  env and the trainer config a measurement builds (config only: nothing compiles but the toy's
+  env-only program), in its row and in the markdown's first line."""
+  args = cli.build_parser().parse_args(["--physics", "warp", "--num-envs", "4096", "--train-num-envs",
+                                        "4096", "--env-set", "warp_graph_mode=jax", "--env-set",
+                                        "naconmax=24"])
+  plan = bench_plan.build_plan(args, gpu=True, backends=["warp"])
+  assert {tuple(s["env_set"]) for s in plan} == {("warp_graph_mode=jax", "naconmax=24")}
+  base = bench_plan.build_plan(cli.build_parser().parse_args(["--num-envs", "4096", "--train-num-envs",
+                                                              "4096"]), gpu=True, backends=["warp"])
+  assert [s["env_set"] for s in base] == [[]] * len(base)
+  keys = {bench_plan.spec_key(s) for s in plan + base}
+  assert len(keys) == len(plan) + len(base)
+  assert json.loads(json.dumps(plan)) == plan   # what a worker process gets
+  cfg = measure._ours_cfg("mhsa-cl-ppo", 8, measure.ENV_NAME, "warp", args.env_set)
+  assert (cfg.env.physics, cfg.env.warp_graph_mode, cfg.env.naconmax) == ("warp", "jax", 24)
+  assert measure._ours_cfg("ppo", 8, measure.ENV_NAME, "jax").env.warp_graph_mode == "auto"
+  spec = {"kind": "env", "impl": "ours", "env": "ToyReach", "num_envs": 4, "steps": 5, "repeats": 1,
+          "physics": "n/a", "env_set": ["tolerance=0.3"]}
+  r = bench_plan.run_in_process(spec)
+  assert r["status"] == "ok" and r["env_set"] == ["tolerance=0.3"], r
+  assert measure._env("ToyReach", "n/a", ("tolerance=0.3",)).config.tolerance == 0.3
+  assert measure._env("ToyReach", "n/a").config.tolerance == toy_config().tolerance
+  assert measure._ours_cfg("ppo", 4, "ToyReach", None, ["tolerance=0.3"]).env.tolerance == 0.3
+  md = report.markdown([r], [], report.summarize([r], [], {"backend": "cpu", "device": "cpu"}))
+  assert md.splitlines()[0].endswith("; env config --env-set tolerance=0.3"), md.splitlines()[0]
 
 
 def _cross_physics_rows():
@@ -272,7 +321,7 @@ def test_warp_env_only_on_cpu_two_envs():
 
 @pytest.mark.slow
 def test_every_measurement_runs_on_the_toy_env(tmp_path):
-  common = {"env": "ToyReach", "num_envs": 8, "repeats": 1}
+  common = {"env": "ToyReach", "num_envs": 8, "repeats": 1, "env_set": ["tolerance=0.2"]}
   specs = [dict(common, kind="env", impl="ours", steps=10),
            dict(common, kind="train", impl="ours", algo="ppo", updates=2),
            dict(common, kind="train", impl="brax", algo="brax-ppo", updates=2),
@@ -282,6 +331,7 @@ def test_every_measurement_runs_on_the_toy_env(tmp_path):
   for r in results:
     assert r["status"] == "ok", r
     assert r["steps_per_s"] > 0 and r["compile_s"] >= 0
+    assert r["env_set"] == ["tolerance=0.2"]
   assert [r["mhsa_fused_grad"] for r in results[3:]] == [True, False]
   brax = results[2]
   assert brax["steps_per_call"] == 2 * 8 * measure.UNROLL and brax["num_minibatches"] == 8
@@ -315,15 +365,18 @@ def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):
   calls = []
 
   def fake(label, workdir, extra_env, timeout_s, extra_args=None):
-    calls.append((label, dict(extra_env)))
+    calls.append((label, dict(extra_env), extra_args))
     return {"kind": "startup", "label": label, "first_log_s": 1.0, "status": "ok",
             "target_s": startup.target_s(label)}
 
   monkeypatch.setattr(startup, "train_py_first_update", fake)
-  args = argparse.Namespace(startup_ab=True, startup_strict_cold=True, startup_timeout=5)
+  args = argparse.Namespace(startup_ab=True, startup_strict_cold=True, startup_timeout=5,
+                            env_set=["warp_graph_mode=jax"])
   rows = startup.run_startup(args)
   assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-no-cache", "cold", "warm"]
-  env = dict(calls)
+  assert [a for _, _, a in calls] == [["--env-set", "warp_graph_mode=jax"]] * 4   # train.py's own flag
+  assert all(r["env_set"] == ["warp_graph_mode=jax"] for r in rows)
+  env = {label: e for label, e, _ in calls}
   assert env["cold-no-prebuild"]["MHSA_CLPPO_WARP_PREBUILD"] == "0"
   assert "MHSA_CLPPO_WARP_PREBUILD" not in env["cold"]
   # every cold row starts from its own empty Warp kernel cache; warm reads the cold row's

@@ -87,6 +87,8 @@ BAD = [
     (["--algo", "a2c"], "unknown --algo"),
     (["--env", "Nope"], "unknown env 'Nope'"),
     (["--env-set", "impl=jax"], "env has no 'impl': the key is now 'physics'"),
+    (["--env-set", "warp_graph_mode=fast"], "warp_graph_mode must be one of auto, jax, warp, "
+                                            "warp_staged, warp_staged_ex, none, got 'fast'"),
 ]
 
 

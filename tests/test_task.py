@@ -356,3 +356,34 @@ def test_physics_backend_choice(monkeypatch):
     hand_cube.resolve_physics("wrap")
   with pytest.raises(ValueError, match="the key is now 'physics'"):
     envs.load("UnderactuatedHandCubeFlip", config_overrides={"impl": "jax"})
+
+
+def test_warp_graph_mode_is_checked_and_reaches_mjx():
+  """warp_graph_mode: every registered env has it ("auto"); a name outside the list is refused in
+  one line naming the key, the value and the choices; with physics "warp" it becomes MJX's
+  graph_mode ("auto": MJX's own, JAX on a CPU), with "jax" it changes nothing. Building a Warp
+  env compiles nothing."""
+  for name in envs.ALL_ENVS:
+    assert envs.get_default_config(name).warp_graph_mode == "auto", name
+  c = hand_cube.default_config()
+  for mode in hand_cube.WARP_GRAPH_MODES:
+    c.warp_graph_mode = mode
+    hand_cube.validate_config(c)
+  c.warp_graph_mode = "fast"
+  with pytest.raises(ValueError) as e:
+    hand_cube.validate_config(c)
+  assert str(e.value) == ("warp_graph_mode must be one of auto, jax, warp, warp_staged, "
+                          "warp_staged_ex, none, got 'fast'")
+  jax_env = envs.load("UnderactuatedHandCubeFlip", config_overrides={"physics": "jax",
+                                                                     "warp_graph_mode": "warp"})
+  assert jax_env.physics == "jax"
+  pytest.importorskip("warp")
+  from mujoco.mjx.warp import types as mjxw_types  # pylint: disable=import-outside-toplevel
+  mode = mjxw_types.GraphMode
+  auto = mode.JAX if jax.default_backend() == "cpu" else mode.WARP
+  for name, want in (("jax", mode.JAX), ("none", mode.NONE), ("warp_staged", mode.WARP_STAGED),
+                     ("auto", auto)):
+    env = envs.load("UnderactuatedHandCubeFlip",
+                    config_overrides={"physics": "warp", "warp_graph_mode": name})
+    assert env.physics == "warp"
+    assert env.mjx_model.opt._impl.graph_mode is want, name  # pylint: disable=protected-access

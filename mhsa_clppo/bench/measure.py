@@ -3,9 +3,9 @@ SGD phase, each from one spec (a dict: kind, impl, algo, num_envs, ...) to one r
 
 A measurement compiles (ahead of time where we own the function), runs one warm-up call (its
 first result), then `repeats` timed calls; steps_per_s = env steps per call / median call time.
-A row names what it measured (kind, impl, algo, num_envs, physics, ...) and adds the timings,
-device memory and status "ok"; with compile_only the programs are compiled into the XLA cache
-and not run (status "compiled").
+A row names what it measured (kind, impl, algo, num_envs, physics, env_set: the --env-set
+overrides of its env, ...) and adds the timings, device memory and status "ok"; with compile_only
+the programs are compiled into the XLA cache and not run (status "compiled").
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import os
 import pathlib
 import statistics
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -65,16 +65,40 @@ def resolve_physics(requested, name: str = ENV_NAME) -> List[Optional[str]]:
   return out
 
 
-def _env(name: str = ENV_NAME, physics: Optional[str] = None):
-  """The env `name` on `physics` (None, or an env without the setting: its default config),
-  built once per pair."""
-  key = (name, physics)
+def env_overrides(name: str = ENV_NAME, physics: Optional[str] = None,
+                  env_set: Sequence[str] = ()) -> Dict[str, Any]:
+  """The env config overrides of a measurement: `physics` (None, or an env without the setting:
+  the config's own), then the --env-set 'KEY=VALUE' strings."""
+  from mhsa_clppo import config as config_lib
+  out: Dict[str, Any] = {}
+  if physics is not None and env_has_physics(name):
+    out["physics"] = physics
+  out.update(config_lib.parse_sets(env_set, "--env-set"))
+  return out
+
+
+def check_env_set(name: str, env_set: Sequence[str]) -> None:
+  """Refuses, with one line (ConfigError / ValueError), --env-set strings that every measurement
+  would fail on: a bad KEY=VALUE, an unknown key, a value of the wrong type or one the env's
+  validate_config refuses. Builds nothing, so that it can run before the first compile."""
+  from mhsa_clppo import config as config_lib
+  from mhsa_clppo import envs
+  sets = config_lib.parse_sets(env_set, "--env-set")
+  if "physics" in sets:   # it would turn every --physics backend into the same one
+    raise config_lib.ConfigError("--env-set physics: choose the backends with --physics")
+  cfg = config_lib.apply_overrides(envs.get_default_config(name), sets, what="env config")
+  if env_has_physics(name):   # the hand's config (test envs have their own rules, or none)
+    from mhsa_clppo.envs import hand_cube
+    hand_cube.validate_config(cfg)
+
+
+def _env(name: str = ENV_NAME, physics: Optional[str] = None, env_set: Sequence[str] = ()):
+  """The env `name` on `physics` with the --env-set overrides (env_overrides), built once per
+  setting."""
+  key = (name, physics, tuple(env_set))
   if key not in _ENVS:
     from mhsa_clppo import envs
-    if physics is None or not env_has_physics(name):
-      _ENVS[key] = envs.load(name)
-    else:
-      _ENVS[key] = envs.load(name, config_overrides={"physics": physics})
+    _ENVS[key] = envs.load(name, config_overrides=env_overrides(name, physics, env_set))
   return _ENVS[key]
 
 
@@ -129,7 +153,7 @@ def _finish(row: Dict[str, Any], t_start: float, t_first: float, times: List[flo
 
 def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform",
                 env_name: str = ENV_NAME, compile_only: bool = False,
-                physics: Optional[str] = None) -> Dict[str, Any]:
+                physics: Optional[str] = None, env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """(a) Env-only: `steps` env steps of `num_envs` envs per call, random actions, auto-reset.
 
   actions: "uniform" in [-1, 1] (the default), or "gaussian": N(0, 0.6) like our untrained
@@ -140,7 +164,7 @@ def measure_env(num_envs: int, steps: int, repeats: int, actions: str = "uniform
   (overflow_frac: a rate measured with dropped contacts is not the real one).
   """
   from mhsa_clppo.training import acting
-  env = _env(env_name, physics)
+  env = _env(env_name, physics, env_set)
   # The batch size matters to Warp: its contact buffers are shared by the batch's worlds.
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
   count_overflow = env.physics == "warp"   # the JAX program stays as it was
@@ -204,8 +228,8 @@ def _constant_ctrl(mj_model, num_envs: int) -> np.ndarray:
   return np.random.default_rng(0).uniform(lo, hi, (num_envs, mj_model.nu)).astype(np.float32)
 
 
-def measure_ceiling(num_envs: int, steps: int, repeats: int,
-                    env_name: str = ENV_NAME) -> Dict[str, Any]:
+def measure_ceiling(num_envs: int, steps: int, repeats: int, env_name: str = ENV_NAME,
+                    env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """(c) The physics ceiling: MuJoCo Warp alone, no JAX and no env logic, on the env's own
   MjModel and buffers (naconmax * num_envs contacts, njmax rows per world), from the model's
   qpos0 with constant random commands. One env step (n_substeps mjw.step calls) is captured once
@@ -215,7 +239,7 @@ def measure_ceiling(num_envs: int, steps: int, repeats: int,
   os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
   import warp as wp  # pylint: disable=import-outside-toplevel
   from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
-  env = _env(env_name, "warp")
+  env = _env(env_name, "warp", env_set)   # its buffer sizes; no JAX, so no graph mode
   mjm, c = env.mj_model, env.config
   t_start = time.perf_counter()
   m = mjw.put_model(mjm)
@@ -262,14 +286,14 @@ def _warp_bytes(d) -> int:
 
 
 def measure_mjx_step(num_envs: int, steps: int, repeats: int, env_name: str = ENV_NAME,
-                     physics: Optional[str] = None) -> Dict[str, Any]:
+                     physics: Optional[str] = None, env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """(d) The env's physics call alone, in JAX: n_substeps vmapped mjx.step per env step on the
   env's own batched Data (its reset, its buffers), constant random commands, one jitted scan; no
   env logic (latency queue, slew, observation, reward, resets). Between the ceiling and env-only:
   ceiling -> this row prices the JAX/FFI path, this row -> env-only the env's JAX logic."""
   from mujoco import mjx  # pylint: disable=import-outside-toplevel
   from mhsa_clppo.training import acting
-  env = _env(env_name, physics)
+  env = _env(env_name, physics, env_set)
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
   model = env.mjx_model
   t_start = time.perf_counter()
@@ -299,11 +323,15 @@ def measure_mjx_step(num_envs: int, steps: int, repeats: int, env_name: str = EN
   return _finish(row, t_start, t_first, times, num_envs * steps)
 
 
-def _ours_cfg(algo: str, num_envs: int, env_name: str, physics: Optional[str] = None):
+def _ours_cfg(algo: str, num_envs: int, env_name: str, physics: Optional[str] = None,
+              env_set: Sequence[str] = ()):
+  from mhsa_clppo import config as config_lib
   from mhsa_clppo.training import ppo
   cfg = ppo.default_config(algo, env_name)
-  if physics is not None and "physics" in cfg.env:  # the trainer config holds the env's config
-    cfg.env.physics = physics
+  # The trainer config holds the env's config: the same overrides as the env it is given.
+  cfg = config_lib.apply_overrides(
+      cfg, {f"env.{k}": v for k, v in env_overrides(env_name, physics, env_set).items()},
+      what="trainer config")
   cfg.num_envs = num_envs
   cfg.unroll_length = UNROLL
   cfg.num_minibatches = num_minibatches(num_envs)
@@ -326,11 +354,11 @@ def _pallas_fields(agent) -> Dict[str, Any]:
 
 def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
                        env_name: str = ENV_NAME, compile_only: bool = False,
-                       physics: Optional[str] = None) -> Dict[str, Any]:
+                       physics: Optional[str] = None, env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """(b) Our trainer: `updates` whole updates per ppo.train_chunk call."""
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name, physics)
-  env = _env(env_name, physics)
+  cfg = _ours_cfg(algo, num_envs, env_name, physics, env_set)
+  env = _env(env_name, physics, env_set)
   agent = ppo.make_agent(cfg, env=env)   # wraps the env for cfg.num_envs (Warp's batch size)
   if compile_only:
     t0 = time.perf_counter()
@@ -360,17 +388,18 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
 
 
 def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, physics: Optional[str] = None,
-              fused_grad: bool = True, pallas: Optional[bool] = None) -> Dict[str, Any]:
+              fused_grad: bool = True, pallas: Optional[bool] = None,
+              env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """ppo.update's SGD phase (K epochs x M minibatches) compiled ahead of time on a random batch of
   one update's size [num_envs * 32, ...], warmed up once. Returns {"call": a no-argument function
   running it once more (carry donated and kept), "cfg", "agent", "steps" (env steps of one update),
   "physics", "xla_compile_s", "xla_bytes", "t_start", "t_first"}. No physics runs here."""
   from mhsa_clppo.training import ppo
-  cfg = _ours_cfg(algo, num_envs, env_name, physics)
+  cfg = _ours_cfg(algo, num_envs, env_name, physics, env_set)
   cfg.mhsa_fused_grad = fused_grad
   if pallas is not None:
     cfg.mhsa_pallas = pallas
-  env = _env(env_name, physics)
+  env = _env(env_name, physics, env_set)
   agent = ppo.make_agent(cfg, env=env)
   n = agent.steps_per_update
   obs_size, act_size = agent.env.observation_size, agent.env.action_size
@@ -405,7 +434,8 @@ def sgd_phase(algo: str, num_envs: int, env_name: str = ENV_NAME, physics: Optio
 
 
 def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME,
-                physics: Optional[str] = None, fused_grad: bool = True) -> Dict[str, Any]:
+                physics: Optional[str] = None, fused_grad: bool = True,
+                env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """The SGD phase of one update (as in ppo.update) on a random batch of the same size.
 
   No physics runs here: one measurement serves every backend of the same (algo, num_envs).
@@ -413,7 +443,7 @@ def measure_sgd(algo: str, num_envs: int, repeats: int, env_name: str = ENV_NAME
   """
   # Plain autodiff is an XLA layer: the Pallas core (which takes precedence) is off for it.
   ph = sgd_phase(algo, num_envs, env_name, physics, fused_grad,
-                 pallas=None if fused_grad else False)
+                 pallas=None if fused_grad else False, env_set=env_set)
   cfg, n = ph["cfg"], ph["steps"]
   m = cfg.num_minibatches
   times = _timed_calls(ph["call"], repeats)
@@ -487,7 +517,7 @@ def brax_batch_axis_wrap_fn(batch_size: int):
 
 def measure_train_brax(num_envs: int, updates: int, repeats: int,
                        env_name: str = ENV_NAME, compile_only: bool = False,
-                       physics: Optional[str] = None) -> Dict[str, Any]:
+                       physics: Optional[str] = None, env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """(c) Brax's PPO trainer on our env; one epoch = `updates` training steps = our updates.
 
   On MuJoCo Warp physics Brax gets brax_batch_axis_wrap_fn as its wrap_env_fn; on JAX physics
@@ -496,7 +526,7 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
   shims = install_brax_shims()
   from brax.training.agents.ppo import networks as brax_networks
   from brax.training.agents.ppo import train as brax_ppo_train
-  env = _env(env_name, physics)
+  env = _env(env_name, physics, env_set)
   extra = {"wrap_env_fn": brax_batch_axis_wrap_fn(num_envs)} if env.physics == "warp" else {}
   m = num_minibatches(num_envs)
   per_step = num_envs * UNROLL
@@ -545,13 +575,14 @@ def measure_train_brax(num_envs: int, updates: int, repeats: int,
   return out
 
 
-def warm_warp_kernels(env_name: str = ENV_NAME, num_envs: int = 2) -> Dict[str, Any]:
+def warm_warp_kernels(env_name: str = ENV_NAME, num_envs: int = 2,
+                      env_set: Sequence[str] = ()) -> Dict[str, Any]:
   """Runs one reset and one step on Warp physics (2 envs), so that Warp builds its kernels into
   its disk cache (~/.cache/warp): an XLA compile alone does not build them, and they do not
   depend on the batch size. In the precompile phase, beside the XLA compiles."""
   from mhsa_clppo.training import acting
   t0 = time.perf_counter()
-  env = _env(env_name, "warp")
+  env = _env(env_name, "warp", env_set)
   wrapped = acting.wrap_env(env, env.config.episode_length, num_envs)
   state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), num_envs))
   _block(jax.jit(wrapped.step)(state, jnp.zeros((num_envs, env.action_size))))
@@ -573,27 +604,32 @@ def run(spec: Dict[str, Any]) -> Dict[str, Any]:
     set_compile_cache(spec["cache_dir"])
   only = bool(spec.get("compile_only"))
   physics = spec.get("physics")   # the backend asked for; "n/a": an env without the setting
+  # --env-set 'KEY=VALUE' strings, applied to every env this spec builds, and recorded in its row.
+  env_set = list(spec.get("env_set") or [])
   if kind == "env":
     r = measure_env(spec["num_envs"], spec["steps"], spec["repeats"], spec.get("actions", "uniform"),
-                    name, compile_only=only, physics=physics)
+                    name, compile_only=only, physics=physics, env_set=env_set)
   elif kind == "train" and spec["impl"] == "ours":
     r = measure_train_ours(spec["algo"], spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only, physics=physics)
+                           compile_only=only, physics=physics, env_set=env_set)
   elif kind == "train" and spec["impl"] == "brax":
     r = measure_train_brax(spec["num_envs"], spec["updates"], spec["repeats"], name,
-                           compile_only=only, physics=physics)
+                           compile_only=only, physics=physics, env_set=env_set)
   elif kind == "sgd":
     r = measure_sgd(spec["algo"], spec["num_envs"], spec["repeats"], name, physics=physics,
-                    fused_grad=spec.get("mhsa_fused_grad", True))
+                    fused_grad=spec.get("mhsa_fused_grad", True), env_set=env_set)
   elif kind == "ceiling":
-    r = measure_ceiling(spec["num_envs"], spec["steps"], spec["repeats"], name)
+    r = measure_ceiling(spec["num_envs"], spec["steps"], spec["repeats"], name, env_set)
   elif kind == "mjx_step":
-    r = measure_mjx_step(spec["num_envs"], spec["steps"], spec["repeats"], name, physics=physics)
+    r = measure_mjx_step(spec["num_envs"], spec["steps"], spec["repeats"], name, physics=physics,
+                         env_set=env_set)
   elif kind == "warp_kernels":
-    r = warm_warp_kernels(name, spec.get("num_envs", 2))
+    r = warm_warp_kernels(name, spec.get("num_envs", 2), env_set)
   elif kind == "probe":
     r = {"kind": "probe", "status": "ok"}
   else:
     raise ValueError(f"unknown measurement {spec}")
+  if kind != "probe":
+    r["env_set"] = env_set
   r.update(device_info(), env=name)
   return r

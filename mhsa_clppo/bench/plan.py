@@ -81,7 +81,8 @@ def run_isolated(spec: Dict[str, Any], timeout_s: float, env: Dict[str, str]) ->
 
 def spec_key(spec: Dict[str, Any]) -> tuple:
   return (spec["kind"], spec.get("impl"), spec.get("algo"), spec["num_envs"], spec.get("steps"),
-          spec.get("updates"), spec.get("physics"), spec.get("mhsa_fused_grad"))
+          spec.get("updates"), spec.get("physics"), spec.get("mhsa_fused_grad"),
+          tuple(spec.get("env_set") or ()))
 
 
 def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: Dict[str, str],
@@ -101,7 +102,8 @@ def precompile(plan: List[Dict[str, Any]], parallel: int, cache_dir: str, env: D
   warp = [s for s in todo if s.get("physics") == "warp"]
   if warp:  # Warp's own kernels, first: beside the XLA compiles, not in the first measurement
     todo.insert(0, {"kind": "warp_kernels", "impl": "ours", "num_envs": 2, "env": warp[0]["env"],
-                    "physics": "warp", "cache_dir": cache_dir})
+                    "physics": "warp", "env_set": warp[0].get("env_set", []),
+                    "cache_dir": cache_dir})
   running: List[Worker] = []
   out: Dict[tuple, Dict[str, Any]] = {}
   while todo or running:
@@ -143,7 +145,8 @@ def run_plan(plan: List[Dict[str, Any]], runner, budget: float, t0: float,
   results: List[Dict[str, Any]] = []
   stopped: Dict[tuple, tuple] = {}   # (kind, impl, algo) -> (num_envs, why)
   for spec in plan:
-    series = (spec["kind"], spec["impl"], spec.get("algo"), spec.get("physics"))
+    series = (spec["kind"], spec["impl"], spec.get("algo"), spec.get("physics"),
+              tuple(spec.get("env_set") or ()))
     p = pre.get(spec_key(spec))
     if p is not None and p.get("status") != "compiled":
       p = None  # the precompile failed (perhaps only beside the others): compile alone
@@ -260,6 +263,7 @@ def build_plan(args, gpu: bool, backends: Optional[List[Optional[str]]] = None) 
     plan += train_specs(n, with_env)
   for spec in plan:
     spec["env"] = args.env
+    spec["env_set"] = list(getattr(args, "env_set", None) or [])   # 'KEY=VALUE' strings
   return plan
 
 
@@ -298,6 +302,7 @@ def run(args) -> int:
     args.repeats = 2 if args.quick else 3
   if args.isolate is None:
     args.isolate = not args.quick
+  args.env_set = list(getattr(args, "env_set", None) or [])
   t_begin = time.perf_counter()
   worker_env = measure.repo_on_path(dict(os.environ))
   # The start-up first, while this process holds no accelerator memory.
@@ -314,10 +319,11 @@ def run(args) -> int:
                     measure.resolve_physics([req], args.env)[0]) or "n/a" for req in args.physics}
   print(f"physics: {', '.join(f'{k} -> {v}' for k, v in resolved.items())} on {info['device']} "
         f"({info['backend']})" + ("" if measure.env_has_physics(args.env)
-                                  else f"; {args.env} has no physics setting"),
+                                  else f"; {args.env} has no physics setting")
+        + "".join(f"; --env-set {s}" for s in args.env_set),
         file=sys.stderr, flush=True)
   plan = build_plan(args, gpu, backends)
-  print(json.dumps({"physics": resolved,
+  print(json.dumps({"physics": resolved, "env_set": args.env_set,
                     "plan": [{k: v for k, v in s.items() if k != "repeats"} for s in plan],
                     "isolate": args.isolate, "time_budget_s": budget or None, **info}), flush=True)
 
@@ -353,7 +359,8 @@ def run(args) -> int:
   if args.out:
     meta = {**info, "argv": [report.portable(a) for a in sys.argv[1:]], "isolate": args.isolate,
             "compile_cache": args.compile_cache,
-            "physics": [b or "n/a" for b in backends], "physics_requested": resolved}
+            "physics": [b or "n/a" for b in backends], "physics_requested": resolved,
+            "env_set": args.env_set}
     # The ahead-of-time compiles too: their cold times (Warp's kernels among them) are a cost a
     # fresh machine pays once, which the measurements, loading them from the cache, do not show.
     precompiled = [{k: v for k, v in r.items() if k != "cache_dir"} for r in pre.values()]

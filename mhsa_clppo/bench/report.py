@@ -187,7 +187,9 @@ def markdown(results: List[Dict[str, Any]], startup: List[Dict[str, Any]],
   rows = sorted(results, key=lambda r: (order.get(r["kind"], 9), r.get("algo") or "", r["num_envs"],
                                         r["physics"]))
   yn = lambda v: "-" if v is None else ("met" if v else "NOT met")
-  lines = [f"Device: {summary.get('device')} ({summary.get('backend')}), jax {summary.get('jax')}", "",
+  env_set = sorted({s for r in results for s in r.get("env_set") or ()})
+  lines = [f"Device: {summary.get('device')} ({summary.get('backend')}), jax {summary.get('jax')}"
+           + (f"; env config --env-set {', '.join(env_set)}" if env_set else ""), "",
            "| measurement | physics | num_envs | env steps/s | compile s | peak MiB | XLA MiB | status |",
            "|---|---|---:|---:|---:|---:|---:|---|"]
   for r in rows:

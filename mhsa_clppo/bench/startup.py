@@ -1,5 +1,5 @@
-"""`python train.py` (default args, a fresh --out) from launch to its first update line: cold
-(an empty XLA cache folder) and warm (the cache the cold run wrote)."""
+"""`python train.py` (default args and the benchmark's --env-set, a fresh --out) from launch to
+its first update line: cold (an empty XLA cache folder) and warm (the cache the cold run wrote)."""
 
 from __future__ import annotations
 
@@ -112,8 +112,11 @@ def run_startup(args) -> List[Dict[str, Any]]:
     caches = {"MHSA_CLPPO_CACHE": str(tmp / "xla-cache"), "WARP_CACHE_PATH": str(tmp / "warp-cache")}
     plan.append(("cold", caches))
     plan.append(("warm", caches))
+    env_set = list(getattr(args, "env_set", None) or [])   # the run's env overrides, as train.py's
     for label, extra in plan:
-      r = train_py_first_update(label, tmp, extra, args.startup_timeout)
+      r = train_py_first_update(label, tmp, extra, args.startup_timeout,
+                                [a for s in env_set for a in ("--env-set", s)])
+      r["env_set"] = env_set
       rows.append(r)
       emit(r)
   return rows

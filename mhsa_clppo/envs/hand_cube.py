@@ -126,6 +126,9 @@ REST_REGION = {"x": (-0.06, 0.10), "y": (-0.05, 0.05), "z": (-0.008, 0.03)}
 OBS_QUATS = ("hemisphere", "raw")
 FINAL_TARGET = 0.9   # the paper's final criterion: delta_align > 0.9 (config.success_align)
 PHYSICS = ("auto", "jax", "warp")
+# config.warp_graph_mode: "auto" (MJX's choice for the device) or a mujoco.mjx.warp.types.GraphMode
+# member, lower case.
+WARP_GRAPH_MODES = ("auto", "jax", "warp", "warp_staged", "warp_staged_ex", "none")
 # MuJoCo Warp's per-world overflow bits (mujoco_warp OverflowType) that mean lost contacts or
 # constraint rows: NEFC 1, NJMAX_NNZ 2, BROADPHASE 4, NARROWPHASE 8, CCD 16, NVMAX 128. Bits
 # 512/1024 (solver/linesearch iteration limit) are normal with iterations=4 and not counted.
@@ -224,6 +227,9 @@ def legacy_config() -> ml_collections.ConfigDict:
   # rows per env. Measured maxima: docs/task_design_notes.md; these leave headroom.
   c.naconmax = 32     # this hand: 12 cube-hand pairs, up to 30 contacts
   c.njmax = 160
+  # MJX's CUDA-graph mode (physics "warp" only), a setting so that both can be timed: under "warp"
+  # a Python FFI handler runs on every mjx.step, under "jax" XLA's command buffer holds the kernels.
+  c.warp_graph_mode = "auto"
   c.reward_config = ml_collections.ConfigDict()
   c.reward_config.scales = ml_collections.ConfigDict()
   c.reward_config.scales.align = 0.05     # r_align = 0.05 * delta_align if delta_align > 0.5
@@ -337,12 +343,25 @@ def resolve_physics(physics: str) -> str:
   return "warp"
 
 
+def warp_graph_mode(name: str):
+  """mjx.put_model's graph_mode for a config's warp_graph_mode: None for "auto" (MJX's choice:
+  JAX on a CPU, WARP on a GPU), else that GraphMode member (validate_config checks the name).
+  Needs warp-lang."""
+  if name == "auto":
+    return None
+  from mujoco.mjx.warp import types as mjxw_types  # pylint: disable=import-outside-toplevel
+  return getattr(mjxw_types.GraphMode, name.upper())
+
+
 def validate_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError (one line) for settings that make no sense."""
   if c.physics not in PHYSICS:
     raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {c.physics!r}")
   if int(c.naconmax) <= 0 or int(c.njmax) <= 0:
     raise ValueError(f"naconmax and njmax must be positive, got {c.naconmax}, {c.njmax}")
+  if c.warp_graph_mode not in WARP_GRAPH_MODES:
+    raise ValueError(f"warp_graph_mode must be one of {', '.join(WARP_GRAPH_MODES)}, "
+                     f"got {c.warp_graph_mode!r}")
   n_sub = round(c.ctrl_dt / c.sim_dt)
   if c.sim_dt <= 0 or n_sub < 1 or abs(n_sub * c.sim_dt - c.ctrl_dt) > 1e-9:
     raise ValueError(f"ctrl_dt {c.ctrl_dt} must be a positive whole multiple of sim_dt {c.sim_dt}")
@@ -433,7 +452,9 @@ class HandCubeFlip(Env):
     self.physics = resolve_physics(c.physics)   # contract: the resolved backend
     # This process's first device: MJX's default, jax.devices()[0], is process 0's in a
     # multi-process run, out of reach of the others.
-    self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=jax.local_devices()[0])
+    graph_mode = warp_graph_mode(c.warp_graph_mode) if self.physics == "warp" else None
+    self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=jax.local_devices()[0],
+                                   graph_mode=graph_mode)
     if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
