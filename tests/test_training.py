@@ -400,6 +400,34 @@ def test_parallel_episodes_all_count():
   assert float(a.n_epi) == 64 and float(cl.success_rate(a)) == pytest.approx(0.25)
 
 
+def test_train_chunk_count_runs_that_many_updates_in_one_program():
+  """train_chunk's count is traced: one compiled program runs 1 update (train.py's first call,
+  so its first log line comes after one update) and n; the update is traced once."""
+  traces = []
+
+  class Agent:   # static, hashable, as the trainers' agents are
+    __hash__ = lambda self: 1
+    __eq__ = lambda self, other: isinstance(other, Agent)
+
+  def update(agent, s):
+    traces.append(1)
+    return s * 2.0, {"x": s.sum()}
+
+  _, chunk, _, chunk_seeds = acting.jit_entry_points(lambda agent, key: jnp.ones(3), update)
+  s, m = chunk(Agent(), jnp.ones(3), 4, 1)
+  np.testing.assert_array_equal(s, 2.0 * np.ones(3))
+  np.testing.assert_array_equal(m["x"], [3.0, 0.0, 0.0, 0.0])   # rows past count are zeros
+  s, m = chunk(Agent(), s, 4, 3)
+  np.testing.assert_array_equal(s, 16.0 * np.ones(3))              # 1 + 3 updates = 2^4
+  np.testing.assert_array_equal(m["x"], [6.0, 12.0, 24.0, 0.0])
+  assert chunk._cache_size() == 1 and len(traces) == 1
+  s, m = chunk(Agent(), s, 4, 9)                                   # at most n
+  np.testing.assert_array_equal(m["x"], [48.0, 96.0, 192.0, 384.0])
+  ss, m = chunk_seeds(Agent(), jnp.ones((2, 3)), 4, 2)             # vmapped seeds, same count
+  np.testing.assert_array_equal(ss, 4.0 * np.ones((2, 3)))
+  np.testing.assert_array_equal(m["x"], [[3.0, 6.0, 0.0, 0.0]] * 2)
+
+
 # --- the trainer on the known-answer problem ----------------------------------------------------
 @pytest.fixture(scope="module")
 def toy_agent():
@@ -524,7 +552,8 @@ def test_resume_equals_uninterrupted(tmp_path):
   for x, y in zip(jax.tree.leaves(full["final_state"]), jax.tree.leaves(resumed["final_state"])):
     np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
   rows = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
-  assert [r["update"] for r in rows] == [10, 20]
+  # Each process's first call is one update (its first log line), then to the next multiple of 10.
+  assert [r["update"] for r in rows] == [1, 10, 11, 20]
   assert resumed["resumed_at_env_steps"] == resumed["trained_env_steps"] == 10 * 32 * 8
   # The learning curve has one point per update (two chunks of 10 here), the same either way.
   curve = lambda d: [json.loads(l) for l in (tmp_path / d / run.CURVE_FILE).read_text().splitlines()]

@@ -31,8 +31,8 @@ def digest(state) -> str:
 def record_digests(path: str) -> None:
   chunk = ppo.train_chunk
 
-  def recorded(agent, state, n):
-    state, metrics = chunk(agent, state, n)
+  def recorded(agent, state, n, count=None):
+    state, metrics = chunk(agent, state, n, count)
     with open(f"{path}.{jax.process_index()}", "a", encoding="ascii") as f:
       f.write(digest(state) + "\n")
     return state, metrics

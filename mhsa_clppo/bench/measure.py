@@ -335,20 +335,21 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
   if compile_only:
     t0 = time.perf_counter()
     state = jax.eval_shape(lambda k: ppo.init_state(agent, k), jax.random.PRNGKey(0))
-    ppo.train_chunk.lower(agent, state, updates).compile()
+    ppo.train_chunk.lower(agent, state, updates, np.int32(updates)).compile()
     return {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
             "physics": env.physics, "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
   t_start = time.perf_counter()
   state = _block(ppo.init_state(agent, jax.random.PRNGKey(0)))
   t0 = time.perf_counter()
-  compiled = ppo.train_chunk.lower(agent, state, updates).compile()
+  # The count traced, as run.train calls it: the program train.py runs.
+  compiled = ppo.train_chunk.lower(agent, state, updates, np.int32(updates)).compile()
   xla_compile_s = time.perf_counter() - t0
-  state, _ = _block(compiled(state))
+  state, _ = _block(compiled(state, np.int32(updates)))
   t_first = time.perf_counter()
   box = {"s": state}
 
   def call():
-    box["s"], m = compiled(box["s"])
+    box["s"], m = compiled(box["s"], np.int32(updates))
     return m
 
   times = _timed_calls(call, repeats)

@@ -9,7 +9,8 @@ A trainer module provides (`TrainerModule`):
                                                  agent has steps_per_update and final_target
   init_state(agent, key) -> state                jitted; a flax.struct learner state with at
                                                  least actor_params, normalizer, update
-  train_chunk(agent, state, n) -> (state, m)     jitted; n whole updates in one lax.scan
+  train_chunk(agent, state, n, count=None)       jitted; `count` (traced, <= n; None: n) whole
+    -> (state, m [n])                            updates in one on-device loop
   init_state_seeds / train_chunk_seeds           the same for S seeds vmapped
   make_policy(agent, params, deterministic)      policy(obs, key) -> (action, extras), params
                                                  a learner state or networks.PolicyParams

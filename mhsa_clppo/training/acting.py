@@ -97,18 +97,32 @@ def place(state: Any, mesh: Any, batch: int) -> Any:
 def jit_entry_points(init_fn: Callable, update_fn: Callable) -> Tuple[Callable, ...]:
   """The jitted functions every trainer module exposes, from its init and update functions.
 
-  init_state(agent, key) and train_chunk(agent, state, n): n whole updates in one lax.scan
-  (metrics stacked [n]); init_state_seeds(agent, keys [S, 2]) and train_chunk_seeds(agent,
-  state [S, ...], n): the same for S seeds vmapped. The agent and n are static; the state is
-  donated.
+  init_state(agent, key) and train_chunk(agent, state, n, count=None): `count` whole updates
+  (a traced int32, at most n; None: n) in one on-device loop, metrics stacked [n] (rows from
+  `count` on are zeros); init_state_seeds(agent, keys [S, 2]) and train_chunk_seeds(agent,
+  state [S, ...], n, count=None): the same for S seeds vmapped. The agent and n are static; the
+  state is donated. Because `count` is traced, one compiled program runs a short first call
+  (train.py logs its first update after one update, not after n) and every full call after it.
   """
-  def chunk(agent, state, n):
-    return jax.lax.scan(lambda s, _: update_fn(agent, s), state, None, length=n)
+  # Jitted on its own so that the metrics' shapes (eval_shape) and the loop body share one
+  # trace of the update: the update is traced once, as with a plain scan.
+  update = jax.jit(update_fn, static_argnums=(0,))
+
+  def chunk(agent, state, n, count=None):
+    count = jnp.minimum(jnp.asarray(n if count is None else count, jnp.int32), n)
+    shapes = jax.eval_shape(update, agent, state)[1]
+    rows = jax.tree.map(lambda a: jnp.zeros((n,) + a.shape, a.dtype), shapes)
+
+    def body(i, carry):
+      s, rows = carry
+      s, m = update(agent, s)
+      return s, jax.tree.map(lambda r, x: r.at[i].set(x), rows, m)
+    return jax.lax.fori_loop(0, count, body, (state, rows))
   return (jax.jit(init_fn, static_argnums=(0,)),
           jax.jit(chunk, static_argnums=(0, 2), donate_argnums=(1,)),
           jax.jit(lambda agent, keys: jax.vmap(lambda k: init_fn(agent, k))(keys),
                   static_argnums=(0,)),
-          jax.jit(lambda agent, state, n: jax.vmap(lambda s: chunk(agent, s, n))(state),
+          jax.jit(lambda agent, state, n, count=None: jax.vmap(lambda s: chunk(agent, s, n, count))(state),
                   static_argnums=(0, 2), donate_argnums=(1,)))
 
 

@@ -2,8 +2,8 @@
 
 One update = rollout (lax.scan over T env steps of B envs) -> observation-normaliser update ->
 GAE -> K epochs x M minibatches of PPO-Clip (actor) and Smooth-L1 (critic) with separate Adam
-optimisers -> curriculum already advanced step by step inside the rollout. `train_chunk` scans
-several updates inside one jit, so the host only sees the device between log intervals.
+optimisers -> curriculum already advanced step by step inside the rollout. `train_chunk` loops
+over several updates inside one jit, so the host only sees the device between log intervals.
 
 Mapping of the paper's Table 3 onto thousands of envs: the paper's minibatch size B = 32 is a
 choice for a single-env PyTorch loop; here a batch has num_envs x unroll_length samples and it is
@@ -371,7 +371,7 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   return new_state, metrics
 
 
-# init_state(agent, key), train_chunk(agent, state, n) and their vmapped-seeds versions.
+# init_state(agent, key), train_chunk(agent, state, n, count=None) and their vmapped-seeds versions.
 init_state, train_chunk, init_state_seeds, train_chunk_seeds = acting.jit_entry_points(
     _init_state, update)
 

@@ -26,7 +26,8 @@ from mhsa_clppo.envs import warp_build
 from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_config,
                                  distributed, manifest, trainer_module)
 
-# One row per update (the console and metrics.jsonl have one per `updates_per_call` chunk): the
+# One row per update (the console and metrics.jsonl have one per call: the first after one
+# update, then every `updates_per_call`): the
 # learning curves of the grid, fine enough to show the first 10% of a run.
 CURVE_FILE = "curve.jsonl"
 CURVE_KEYS = ("episode_reward", "success_rate", "final_success_rate", "timeout_rate", "dropped_rate")
@@ -294,8 +295,8 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
   newest intact one continued; without it, a damaged latest checkpoint is an error that names
   the intact one (`_intact_step`).
 
-  should_stop: polled after every call of `updates_per_call` updates; True saves that update
-  and returns early (`interrupted`), as train.py's SIGINT/SIGTERM handler asks. A
+  should_stop: polled after every call (one update first, then `updates_per_call`); True saves
+  that update and returns early (`interrupted`), as train.py's SIGINT/SIGTERM handler asks. A
   KeyboardInterrupt mid-call saves the last whole update where it still can."""
   mod = trainer_module(cfg.algo)
   out = pathlib.Path(out)
@@ -436,7 +437,9 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
             "no checkpoint was completed")
     return utils.WriteError(f"{e}; training stopped at update {u}; {kept}")
 
-  run_chunk = lambda st: chunk(agent, st, per_call)
+  # The first call runs one update (the same compiled program: the count is traced), so the
+  # first log line, with the start-up's split, comes after one update rather than per_call.
+  run_chunk = lambda st, count: chunk(agent, st, per_call, count)
   try:
     # MuJoCo Warp's kernels build in a thread while XLA compiles the update, which must not run
     # before they are built (warp_build): with the first env batch made (nothing of Warp's runs
@@ -444,32 +447,37 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
     jax.block_until_ready(state)
     t0 = time.time()   # the first call's time counts its compile, whichever way it is compiled
     if warp_build.start(agent.env) is not None:
-      run_chunk = chunk.lower(agent, state, per_call).compile()
+      run_chunk = chunk.lower(agent, state, per_call, np.int32(1)).compile()
       warp_build.wait()
     while u < total_updates:
       if first_update_s is not None:
         t0 = time.time()
-      state, metrics = run_chunk(state)
+      # One update first; then up to the next multiple of per_call, so that log rows and
+      # checkpoints keep their cadence; then per_call at a time.
+      count = min(1 if first_update_s is None else per_call - (u - update0) % per_call,
+                  max(total_updates - u, 1))
+      state, metrics = run_chunk(state, np.int32(count))
       metrics = jax.device_get(metrics)
+      metrics = jax.tree.map(lambda x: x[:count] if num_seeds == 1 else x[:, :count], metrics)
       dt = time.time() - t0
       if first_update_s is None:
         first_update_s = time.time() - t_start
         startup = dict(CompileClock.totals(), first_update_s=first_update_s)
-        log(startup_line(first_update_s, per_call))
-      u += per_call
+        log(startup_line(first_update_s, count))
+      u += count
       for k in range(num_seeds):
         m = metrics if num_seeds == 1 else jax.tree.map(lambda x: x[k], metrics)
         row = {"update": u, "env_steps": u * agent.steps_per_update,
-               "steps_per_second": num_seeds * per_call * agent.steps_per_update / dt,
+               "steps_per_second": num_seeds * count * agent.steps_per_update / dt,
                "wall_s": time.time() - t_start, **mod.summarize(m)}
         rows[k].append(row)
         if not lead:
           continue
         loggers[k].write(row)
         utils.append(dirs[k] / CURVE_FILE, "".join(
-            json.dumps(curve_row(u - per_call + j + 1, agent.steps_per_update,
+            json.dumps(curve_row(u - count + j + 1, agent.steps_per_update,
                                  jax.tree.map(lambda x: x[j], m), mod.summarize)) + "\n"
-            for j in range(per_call)))
+            for j in range(count)))
       log(format_line(rows[0][-1], total_updates, agent.final_target))
       if rows[0][-1].get("overflow_steps", 0) > 0:
         for mgr in mgrs:
