@@ -387,3 +387,18 @@ def test_warp_graph_mode_is_checked_and_reaches_mjx():
                     config_overrides={"physics": "warp", "warp_graph_mode": name})
     assert env.physics == "warp"
     assert env.mjx_model.opt._impl.graph_mode is want, name  # pylint: disable=protected-access
+
+
+def test_graph_mode_jax_on_a_gpu_runs_the_solver_without_its_conditional_loop():
+  """Under warp_graph_mode "jax" on a GPU, MuJoCo Warp's solver loop must not be a conditional
+  graph node (CUDA cannot nest one in XLA's command buffer); elsewhere the model is MJX's own."""
+  assert hand_cube.graph_mode_options("jax", "gpu") == {"opt._impl.graph_conditional": False}
+  for name, platform in (("jax", "cpu"), ("auto", "gpu"), ("warp", "gpu"), ("none", "gpu")):
+    assert hand_cube.graph_mode_options(name, platform) == {}, (name, platform)
+  pytest.importorskip("warp")
+  env = envs.load("UnderactuatedHandCubeFlip",
+                  config_overrides={"physics": "warp", "warp_graph_mode": "jax"})
+  model = env.mjx_model.tree_replace(hand_cube.graph_mode_options("jax", "gpu"))
+  assert not model.opt._impl.graph_conditional  # pylint: disable=protected-access
+  # On this CPU the model stays as MJX made it.
+  assert env.mjx_model.opt._impl.graph_conditional  # pylint: disable=protected-access

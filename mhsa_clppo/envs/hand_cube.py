@@ -353,6 +353,17 @@ def warp_graph_mode(name: str):
   return getattr(mjxw_types.GraphMode, name.upper())
 
 
+def graph_mode_options(name: str, platform: str) -> Dict[str, Any]:
+  """The MJX model options (for mjx.Model.tree_replace) a config's warp_graph_mode needs on a
+  device platform ("gpu", "cpu"). Under "jax" on a GPU, XLA records MuJoCo Warp's kernels as a
+  child graph of its own command buffer, and CUDA cannot nest the conditional node that ends the
+  solver's loop early (measured on an H200: CUDA_ERROR_NOT_SUPPORTED at the first step); so the
+  solver runs its `iterations` in full there, as MuJoCo Warp does on a CPU."""
+  if name == "jax" and platform == "gpu":
+    return {"opt._impl.graph_conditional": False}
+  return {}
+
+
 def validate_config(c: ml_collections.ConfigDict) -> None:
   """Raises ValueError (one line) for settings that make no sense."""
   if c.physics not in PHYSICS:
@@ -457,7 +468,9 @@ class HandCubeFlip(Env):
                                    graph_mode=graph_mode)
     if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
-      self.mjx_model = self.mjx_model.tree_replace({"opt._impl.warn_overflow": w})
+      self.mjx_model = self.mjx_model.tree_replace(
+          {"opt._impl.warn_overflow": w,
+           **graph_mode_options(c.warp_graph_mode, jax.local_devices()[0].platform)})
     self.obs_history = int(c.obs_history)
     self._batch_size = 1
     self._data_cache: Dict[int, Any] = {}
