@@ -869,11 +869,12 @@ def test_asymmetric_critic_trains_on_the_randomised_hand_without_nan():
 
 def test_compiling_the_update_ahead_trains_the_same(tmp_path, monkeypatch):
   """With MuJoCo Warp on a GPU, run.train compiles the update ahead and waits for the kernel
-  build before running it (envs/warp_build.py): the same program, the same metrics."""
+  build before running it (envs/warp_build.py): the same program, the same metrics, with calls
+  of 1, 1 and 2 updates (2 per call: the first call runs one)."""
   from mhsa_clppo.envs import warp_build
   from mhsa_clppo.training import cli
   from tests.toy_env import STEPS_PER_UPDATE, TRAIN_FLAGS
-  flags = ["--total-steps", str(3 * STEPS_PER_UPDATE), *TRAIN_FLAGS]
+  flags = ["--total-steps", str(4 * STEPS_PER_UPDATE), *TRAIN_FLAGS, "--updates-per-call", "2"]
   assert cli.main(["--out", str(tmp_path / "jit"), *flags]) == 0
   waited = []
   monkeypatch.setattr(warp_build, "start", lambda env: object())
@@ -883,4 +884,4 @@ def test_compiling_the_update_ahead_trains_the_same(tmp_path, monkeypatch):
   rows = [[{k: v for k, v in json.loads(line).items() if k not in ("steps_per_second", "wall_s")}
            for line in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
           for d in ("jit", "ahead")]
-  assert len(rows[0]) == 3 and rows[0] == rows[1]
+  assert [r["update"] for r in rows[0]] == [1, 2, 4] and rows[0] == rows[1]
