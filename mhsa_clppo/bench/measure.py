@@ -360,24 +360,24 @@ def measure_train_ours(algo: str, num_envs: int, updates: int, repeats: int,
   cfg = _ours_cfg(algo, num_envs, env_name, physics, env_set)
   env = _env(env_name, physics, env_set)
   agent = ppo.make_agent(cfg, env=env)   # wraps the env for cfg.num_envs (Warp's batch size)
+  count = np.int32(updates)   # traced, as run.train passes it: the program train.py runs
   if compile_only:
     t0 = time.perf_counter()
     state = jax.eval_shape(lambda k: ppo.init_state(agent, k), jax.random.PRNGKey(0))
-    ppo.train_chunk.lower(agent, state, updates, np.int32(updates)).compile()
+    ppo.train_chunk.lower(agent, state, updates, count).compile()
     return {"kind": "train", "impl": "ours", "algo": algo, "num_envs": num_envs, "updates": updates,
             "physics": env.physics, "status": "compiled", "cold_compile_s": time.perf_counter() - t0}
   t_start = time.perf_counter()
   state = _block(ppo.init_state(agent, jax.random.PRNGKey(0)))
   t0 = time.perf_counter()
-  # The count traced, as run.train calls it: the program train.py runs.
-  compiled = ppo.train_chunk.lower(agent, state, updates, np.int32(updates)).compile()
+  compiled = ppo.train_chunk.lower(agent, state, updates, count).compile()
   xla_compile_s = time.perf_counter() - t0
-  state, _ = _block(compiled(state, np.int32(updates)))
+  state, _ = _block(compiled(state, count))
   t_first = time.perf_counter()
   box = {"s": state}
 
   def call():
-    box["s"], m = compiled(box["s"], np.int32(updates))
+    box["s"], m = compiled(box["s"], count)
     return m
 
   times = _timed_calls(call, repeats)

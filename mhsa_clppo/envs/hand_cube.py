@@ -463,14 +463,15 @@ class HandCubeFlip(Env):
     self.physics = resolve_physics(c.physics)   # contract: the resolved backend
     # This process's first device: MJX's default, jax.devices()[0], is process 0's in a
     # multi-process run, out of reach of the others.
+    device = jax.local_devices()[0]
     graph_mode = warp_graph_mode(c.warp_graph_mode) if self.physics == "warp" else None
-    self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=jax.local_devices()[0],
+    self.mjx_model = mjx.put_model(self.mj_model, impl=self.physics, device=device,
                                    graph_mode=graph_mode)
     if self.physics == "warp":  # keep Warp's capacity warnings, drop the per-step iteration-limit ones
       w = self.mjx_model.opt._impl.warn_overflow & ~WARP_ITERATION_WARNINGS  # pylint: disable=protected-access
       self.mjx_model = self.mjx_model.tree_replace(
           {"opt._impl.warn_overflow": w,
-           **graph_mode_options(c.warp_graph_mode, jax.local_devices()[0].platform)})
+           **graph_mode_options(c.warp_graph_mode, device.platform)})
     self.obs_history = int(c.obs_history)
     self._batch_size = 1
     self._data_cache: Dict[int, Any] = {}

@@ -27,8 +27,8 @@ from mhsa_clppo.training import (acting, checkpoint, curriculum as cl, default_c
                                  distributed, manifest, trainer_module)
 
 # One row per update (the console and metrics.jsonl have one per call: the first after one
-# update, then every `updates_per_call`): the
-# learning curves of the grid, fine enough to show the first 10% of a run.
+# update, then every `updates_per_call`): the learning curves of the grid, fine enough to show
+# the first 10% of a run.
 CURVE_FILE = "curve.jsonl"
 CURVE_KEYS = ("episode_reward", "success_rate", "final_success_rate", "timeout_rate", "dropped_rate")
 
@@ -455,7 +455,7 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       # One update first; then up to the next multiple of per_call, so that log rows and
       # checkpoints keep their cadence; then per_call at a time.
       count = min(1 if first_update_s is None else per_call - (u - update0) % per_call,
-                  max(total_updates - u, 1))
+                  total_updates - u)
       state, metrics = run_chunk(state, np.int32(count))
       metrics = jax.device_get(metrics)
       metrics = jax.tree.map(lambda x: x[:count] if num_seeds == 1 else x[:, :count], metrics)
