@@ -616,6 +616,7 @@ def test_warm_start_takes_what_was_learned_and_starts_the_rest_fresh(tmp_path):
   out = run.train(toy_cfg(seed=3, total_steps=32 * 8 * 2, updates_per_call=1), tmp_path / "ft",
                   init_from=tmp_path / "src", log=lines.append, plot=False)
   assert out["update"] == 2 and any(l.startswith("warm start from") for l in lines)
+  assert any("its networks, optimisers, normaliser" in l for l in lines if l.startswith("warm start"))
   assert manifest.read(tmp_path / "ft")[1]["init_from"] == record
   created = manifest.read(tmp_path / "ft")[1]["created"]
   run.train(toy_cfg(seed=3, total_steps=32 * 8 * 3, updates_per_call=1), tmp_path / "ft",
@@ -844,6 +845,11 @@ def test_asymmetric_critic_is_saved_and_a_warm_start_from_the_paper_critic_start
                   ("privileged_normalizer", fresh)):
     for x, y in zip(jax.tree.leaves(getattr(got, f)), jax.tree.leaves(getattr(like, f))):
       np.testing.assert_array_equal(x, y)
+  lines = []   # and train.py's log says what started afresh
+  run.train(cfg(asymmetric_critic=True, seed=3, total_steps=32 * 8, updates_per_call=1),
+            tmp_path / "ft", init_from=tmp_path / "paper", log=lines.append, plot=False)
+  line = next(l for l in lines if l.startswith("warm start from"))
+  assert "its actor and its optimiser" in line and line.endswith("critic (it reads other inputs here)")
 
 
 @pytest.mark.slow

@@ -375,9 +375,11 @@ def train(cfg: ml_collections.ConfigDict, out: str | pathlib.Path, resume: bool 
       for p in provs:
         p["init_from"] = source
       steps = source["env_steps_trained"]
+      kept, fresh = ("networks, optimisers", "") if not source.get("fresh_critic") else (
+          "actor and its optimiser", " and critic (it reads other inputs here)")
       log(f"warm start from {source['checkpoint']} ({source['env_name']}"
-          f"{'' if steps is None else f', {steps:,} env steps'}): its networks, optimisers, "
-          f"normaliser and curriculum; fresh update counter, RNG and env batch")
+          f"{'' if steps is None else f', {steps:,} env steps'}): its {kept}, "
+          f"normaliser and curriculum; fresh update counter, RNG, env batch{fresh}")
   # After the resume (which may have set a damaged step aside): the managers list the steps.
   mgrs = [checkpoint.manager(d) for d in dirs]
   update0 = int(jnp.ravel(state.update)[0])
