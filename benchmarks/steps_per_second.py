@@ -20,7 +20,8 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
          the env's own batched Data in one jitted scan, no env logic; ceiling -> mjx_step prices
          the JAX/FFI path, mjx_step -> env the env's JAX logic (queue, slew, reward, resets)
   startup  `python train.py` (default args, --env-set, fresh --out) to its first log line,
-         cold (empty compile cache) and warm (the cache the cold run wrote)
+         cold (empty XLA, Warp kernel and CUDA driver caches) and warm (the caches the cold run
+         wrote); every row records warp_cuda_output
 
 Physics (--physics jax warp auto, default auto): the env config's `physics`; every env and
 training row is measured once per backend, one after the other at each size, in the same run on
@@ -140,9 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
                  help="also a cold start with MHSA_CLPPO_NO_CACHE=1 (the default cold run uses an "
                       "empty cache folder)")
   p.add_argument("--startup-ab", action="store_true",
-                 help="also a cold start with MuJoCo Warp's kernels built inside the jitted step "
-                      "(MHSA_CLPPO_WARP_PREBUILD=0), against the default thread that builds them "
-                      "beside JAX's compiling")
+                 help="also two cold starts against the default: MuJoCo Warp's kernels built "
+                      "inside the jitted step (MHSA_CLPPO_WARP_PREBUILD=0) instead of the thread "
+                      "that builds them beside JAX's compiling, and Warp compiling straight to "
+                      "the card's code (MHSA_CLPPO_WARP_CUDA_OUTPUT=cubin) instead of PTX for "
+                      "the driver to translate")
   p.add_argument("--startup-timeout", type=float, default=600.0)
   p.add_argument("--isolate", dest="isolate", action="store_true", default=None,
                  help="each measurement in its own process: own peak memory, OOM-safe "

@@ -355,8 +355,10 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
                   "print('update     5/295 | steps 10,240 |   195 sps | ep_reward 1', flush=True)\n"
                   "time.sleep(60)\n")
   monkeypatch.setattr(measure, "REPO", tmp_path)
+  monkeypatch.delenv("MHSA_CLPPO_WARP_CUDA_OUTPUT", raising=False)
   r = startup.train_py_first_update("t", tmp_path, {}, timeout_s=30)
   assert r["status"] == "ok" and r["first_log_s"] < 20 and r["target_met"]
+  assert r["warp_cuda_output"] == "auto"   # the row says how Warp compiled
   assert r["in_process"] == {"first_update_s": 12.5, "trace_s": 0.0, "compile_s": 0.0,
                              "programs": 0, "rest_s": 12.5, "warp_build_s": 25.7}
 
@@ -373,15 +375,22 @@ def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):
   args = argparse.Namespace(startup_ab=True, startup_strict_cold=True, startup_timeout=5,
                             env_set=["warp_graph_mode=jax"])
   rows = startup.run_startup(args)
-  assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-no-cache", "cold", "warm"]
-  assert [a for _, _, a in calls] == [["--env-set", "warp_graph_mode=jax"]] * 4   # train.py's own flag
+  assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-cubin", "cold-no-cache", "cold",
+                                        "warm"]
+  assert [a for _, _, a in calls] == [["--env-set", "warp_graph_mode=jax"]] * 5   # train.py's own flag
   assert all(r["env_set"] == ["warp_graph_mode=jax"] for r in rows)
   env = {label: e for label, e, _ in calls}
   assert env["cold-no-prebuild"]["MHSA_CLPPO_WARP_PREBUILD"] == "0"
   assert "MHSA_CLPPO_WARP_PREBUILD" not in env["cold"]
-  # every cold row starts from its own empty Warp kernel cache; warm reads the cold row's
-  warps = [env[k]["WARP_CACHE_PATH"] for k in ("cold-no-prebuild", "cold-no-cache", "cold")]
-  assert len(set(warps)) == 3 and env["warm"] == env["cold"]
+  assert env["cold-cubin"]["MHSA_CLPPO_WARP_CUDA_OUTPUT"] == "cubin"
+  assert not any("MHSA_CLPPO_WARP_CUDA_OUTPUT" in env[k] for k in ("cold-no-prebuild", "cold", "warm"))
+  # every cold row starts from its own empty Warp kernel cache and CUDA driver cache (what a
+  # fresh machine has); warm reads the cold row's; XLA's cache is off in cold-no-cache only
+  cold = ("cold-no-prebuild", "cold-cubin", "cold-no-cache", "cold")
+  for var in ("WARP_CACHE_PATH", "CUDA_CACHE_PATH"):
+    assert len({env[k][var] for k in cold}) == 4, var
+  assert env["warm"] == env["cold"]
+  assert "MHSA_CLPPO_CACHE" not in env["cold-no-cache"] and env["cold-no-cache"]["MHSA_CLPPO_NO_CACHE"] == "1"
   assert startup.target_s("warm") == 10.0 and startup.target_s("cold-no-prebuild") == 40.0
   s = report.summarize([], rows, {})
   assert s["startup_cold_met"] and s["startup_warm_met"]

@@ -341,6 +341,18 @@ def test_contact_check_compares_the_two_engines_per_geom_pair():
   assert sum(l == "palm_caps-cube (capsule-box)" for l in labels) == 1   # one row for all capsules
 
 
+def test_warp_cuda_output_reaches_warps_config(monkeypatch):
+  """MHSA_CLPPO_WARP_CUDA_OUTPUT=cubin makes Warp compile straight to the card's code (a start-up
+  lever on a fresh GPU machine); unset, Warp chooses (None)."""
+  warp = pytest.importorskip("warp")
+  monkeypatch.setattr(warp.config, "cuda_output", None)    # restored after the test
+  monkeypatch.setattr(warp.config, "log_level", warp.config.log_level)
+  monkeypatch.setenv("MHSA_CLPPO_WARP_CUDA_OUTPUT", "cubin")
+  assert hand_cube.resolve_physics("warp") == "warp" and warp.config.cuda_output == "cubin"
+  monkeypatch.delenv("MHSA_CLPPO_WARP_CUDA_OUTPUT")
+  assert hand_cube.resolve_physics("warp") == "warp" and warp.config.cuda_output is None
+
+
 def test_physics_backend_choice(monkeypatch):
   """physics "auto" keeps MJX-JAX on a CPU; "warp" named without warp-lang stops with the install
   line (not MJX's traceback from deep inside the first step); a typo is refused; the env
@@ -354,6 +366,9 @@ def test_physics_backend_choice(monkeypatch):
     hand_cube.resolve_physics("warp")
   with pytest.raises(ValueError, match="physics must be one of"):
     hand_cube.resolve_physics("wrap")
+  monkeypatch.setenv("MHSA_CLPPO_WARP_CUDA_OUTPUT", "sass")   # refused on any backend
+  with pytest.raises(ValueError, match="MHSA_CLPPO_WARP_CUDA_OUTPUT must be auto, ptx or cubin, got 'sass'"):
+    hand_cube.resolve_physics("jax")
   with pytest.raises(ValueError, match="the key is now 'physics'"):
     envs.load("UnderactuatedHandCubeFlip", config_overrides={"impl": "jax"})
 

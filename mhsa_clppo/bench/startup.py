@@ -17,6 +17,7 @@ from typing import Any, Dict, List, Optional
 from mhsa_clppo.bench import measure
 from mhsa_clppo.bench.report import emit, portable
 from mhsa_clppo.bench.targets import TARGETS
+from mhsa_clppo.envs import hand_cube
 
 FIRST_LOG = re.compile(r"^\s*update\s+\d+/\d+\s*\|")
 FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after start")
@@ -33,7 +34,8 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
   cmd = [sys.executable, str(measure.REPO / "train.py"), "--out", str(out)] + list(extra_args or [])
   env = measure.repo_on_path(dict(os.environ, PYTHONUNBUFFERED="1", **extra_env))
   row = {"kind": "startup", "label": label, "cmd": portable(" ".join(cmd[1:])),
-         "env": {k: portable(v) for k, v in extra_env.items()}, "status": "error"}
+         "env": {k: portable(v) for k, v in extra_env.items()}, "status": "error",
+         "warp_cuda_output": env.get(hand_cube.WARP_CUDA_OUTPUT_VAR, "auto")}
   t0 = time.perf_counter()
   proc = subprocess.Popen(cmd, cwd=measure.REPO, env=env, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -91,25 +93,34 @@ def target_s(label: str) -> float:
 
 
 def run_startup(args) -> List[Dict[str, Any]]:
-  """The start-up rows, each printed as it comes: `cold` (an empty XLA cache folder and an empty
-  Warp kernel cache, WARP_CACHE_PATH: what a fresh machine has) and `warm` (both as the cold run
-  left them); with --startup-ab first `cold-no-prebuild` (the same, MuJoCo Warp's kernels built
-  on their first launch inside the jitted step, MHSA_CLPPO_WARP_PREBUILD=0); with
-  --startup-strict-cold also `cold-no-cache` (XLA's cache off, MHSA_CLPPO_NO_CACHE=1)."""
+  """The start-up rows, each printed as it comes: `cold` (empty cache folders for XLA, for Warp's
+  kernels, WARP_CACHE_PATH, and for the CUDA driver's compiled PTX, CUDA_CACHE_PATH: what a fresh
+  machine has) and `warm` (all three as the cold run left them); with --startup-ab first
+  `cold-no-prebuild` (the same, MuJoCo Warp's kernels built on their first launch inside the
+  jitted step, MHSA_CLPPO_WARP_PREBUILD=0) and `cold-cubin` (Warp compiling straight to the
+  card's code, MHSA_CLPPO_WARP_CUDA_OUTPUT=cubin); with --startup-strict-cold also
+  `cold-no-cache` (XLA's cache off, MHSA_CLPPO_NO_CACHE=1)."""
   rows = []
   with tempfile.TemporaryDirectory(prefix="sps-startup-") as tmp:
     tmp = pathlib.Path(tmp)
+
+    def empty(name: str) -> Dict[str, str]:
+      """Cache folders of a cold row, its own. The driver's cache matters only where Warp emits
+      PTX: a machine that has run Warp before keeps the card's code there, ~/.nv/ComputeCache."""
+      return {"MHSA_CLPPO_CACHE": str(tmp / f"xla-{name}"), "WARP_CACHE_PATH": str(tmp / f"warp-{name}"),
+              "CUDA_CACHE_PATH": str(tmp / f"cuda-{name}")}
+
     plan = []
     if getattr(args, "startup_ab", False):
-      plan.append(("cold-no-prebuild", {"MHSA_CLPPO_CACHE": str(tmp / "xla-ab"),
-                                        "WARP_CACHE_PATH": str(tmp / "warp-ab"),
-                                        "MHSA_CLPPO_WARP_PREBUILD": "0"}))
+      plan.append(("cold-no-prebuild", {**empty("ab"), "MHSA_CLPPO_WARP_PREBUILD": "0"}))
+      plan.append(("cold-cubin", {**empty("cubin"), hand_cube.WARP_CUDA_OUTPUT_VAR: "cubin"}))
     if args.startup_strict_cold:
-      plan.append(("cold-no-cache", {"MHSA_CLPPO_NO_CACHE": "1",
-                                     "WARP_CACHE_PATH": str(tmp / "warp-strict")}))
+      strict = empty("strict")
+      del strict["MHSA_CLPPO_CACHE"]
+      plan.append(("cold-no-cache", {**strict, "MHSA_CLPPO_NO_CACHE": "1"}))
     # Empty cache folders are a cold start (nothing to load); the cold run fills them for the
     # warm one.
-    caches = {"MHSA_CLPPO_CACHE": str(tmp / "xla-cache"), "WARP_CACHE_PATH": str(tmp / "warp-cache")}
+    caches = empty("cache")
     plan.append(("cold", caches))
     plan.append(("warm", caches))
     env_set = list(getattr(args, "env_set", None) or [])   # the run's env overrides, as train.py's

@@ -48,7 +48,8 @@ it in one line.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Tuple
+import os
+from typing import Any, Dict, List, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -329,6 +330,7 @@ def resolve_physics(physics: str) -> str:
   """"jax" or "warp" for a config's physics ("auto": Warp on a CUDA GPU when warp-lang imports)."""
   if physics not in PHYSICS:
     raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {physics!r}")
+  cuda_output = warp_cuda_output()   # checked on every backend: a typo is refused anywhere
   if physics == "jax" or (physics == "auto" and jax.default_backend() != "gpu"):
     return "jax"
   try:
@@ -340,7 +342,23 @@ def resolve_physics(physics: str) -> str:
   # No init banner and no per-module load lines (one per kernel, ~40 a run), whether Warp was
   # asked for by name or picked by "auto".
   warp.config.log_level = warp.LOG_WARNING
+  warp.config.cuda_output = cuda_output
   return "warp"
+
+
+WARP_CUDA_OUTPUT_VAR = "MHSA_CLPPO_WARP_CUDA_OUTPUT"
+
+
+def warp_cuda_output() -> Optional[str]:
+  """warp.config.cuda_output from $MHSA_CLPPO_WARP_CUDA_OUTPUT: None for "auto" or unset (Warp's
+  choice: PTX where the driver is at least as new as Warp's NVRTC, which the CUDA driver then
+  turns into the card's code on first load, caching it in its own compute cache), "ptx", or
+  "cubin" (NVRTC compiles straight to the card's code: nothing left for the driver). A start-up
+  lever for a fresh machine (docs/benchmark.md); the kernels compute the same either way."""
+  v = os.environ.get(WARP_CUDA_OUTPUT_VAR, "auto")
+  if v not in ("auto", "ptx", "cubin"):
+    raise ValueError(f"{WARP_CUDA_OUTPUT_VAR} must be auto, ptx or cubin, got {v!r}")
+  return None if v == "auto" else v
 
 
 def warp_graph_mode(name: str):
