@@ -15,7 +15,9 @@
 #        MEM_FRACTION (each process's share of GPU memory, default 0.9 / number of recipes).
 #   With $OUT set (the device tool's return folder): $OUT/levers.tgz holds $RESULTS, the logs,
 #   every run's metrics and run.json, and a slim export (~1 MB) of each run's latest checkpoint
-#   (not the checkpoints themselves: 100 MB of env batch at 4,096 envs).
+#   (not the checkpoints themselves: 100 MB of env batch at 4,096 envs). The exports run after
+#   LIMIT_S, one process per run (each imports JAX): with three runs they and the tarball took
+#   over 60 s on an H100, so leave ~90 s of the call's own limit past LIMIT_S.
 #   RESTORE=levers.tgz (an earlier call's, carried to a fresh machine, e.g. under .dev/): each run
 #   that has no checkpoint here starts from that call's export of it, and --resume trains on
 #   from there (the learner is kept, the env batch starts afresh), so a machine taken back
