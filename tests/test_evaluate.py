@@ -545,14 +545,17 @@ def test_committed_0_1_policies_still_reproduce_under_their_own_rule(name, steps
 @pytest.mark.slow
 @pytest.mark.parametrize("name,steps,least", [("benchmark-held147m", 146_800_640, 0.04),
                                               ("benchmark-held329m", 67_108_864, 0.09),
-                                              ("benchmark-held67m", 67_108_864, 0.08)])
+                                              ("benchmark-held67m", 67_108_864, 0.08),
+                                              ("benchmark-held335m", 335_544_320, 0.18)])
 def test_committed_held_success_policy_evaluates(name, steps, least):
   """The policies trained on the held rule: benchmark-held147m (MHSA-CL-PPO, 146.8M env steps on
   one H200, MJX-JAX) flips 15.2% of 10,000 benchmark episodes by the held rule, 98.8% of them
   still E-up at rest 1 s later; benchmark-held329m (benchmark-held262m + 67.1M env steps at 12x
   the paper's learning rates, one H100, MuJoCo Warp) 22.2%; benchmark-held67m (the same rates
-  from scratch, 67.1M env steps) 20.2%. On 64 episodes: the bars sit 2.4 standard errors below,
-  env_steps_trained counts the last run only."""
+  from scratch, 67.1M env steps) 20.2%; benchmark-held335m (the same rates straight to the final
+  criterion with the std capped, 335.5M env steps on one H200) 32.9%. On 64 episodes: the bars
+  sit 2.4 standard errors below, env_steps_trained counts the last run only (a resumed run's
+  whole count)."""
   res = ev.evaluate(str(ROOT / "checkpoints" / name), episodes=64, num_envs=64, seed=0)
   assert res["hold_steps"] == 10 and res["env_steps_trained"] == steps
   assert res["success_rate"] >= least, res

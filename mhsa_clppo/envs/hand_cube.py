@@ -354,9 +354,10 @@ def warp_cuda_output() -> Optional[str]:
   choice: PTX where the driver is at least as new as Warp's NVRTC, which the CUDA driver then
   turns into the card's code on first load, caching it in its own compute cache), "ptx", or
   "cubin" (NVRTC compiles straight to the card's code: nothing left for the driver; Warp keeps
-  PTX where its NVRTC cannot target the card). A start-up lever for a fresh machine
-  (docs/benchmark.md): the same kernel source either way, compiled by another compiler, so float
-  results may differ in rounding as between two GPUs."""
+  PTX where its NVRTC cannot target the card). Measured on a fresh H200, cubin made the kernel
+  build slower, not faster (docs/benchmark.md, Start-up), so "auto" stays the default. The same
+  kernel source either way, compiled by another compiler, so float results may differ in
+  rounding as between two GPUs."""
   v = os.environ.get(WARP_CUDA_OUTPUT_VAR, "auto")
   if v not in ("auto", "ptx", "cubin"):
     raise ValueError(f"{WARP_CUDA_OUTPUT_VAR} must be auto, ptx or cubin, got {v!r}")
