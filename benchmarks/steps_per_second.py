@@ -21,7 +21,7 @@ Measurements (each prints one JSON line; a summary JSON line and markdown tables
          the JAX/FFI path, mjx_step -> env the env's JAX logic (queue, slew, reward, resets)
   startup  `python train.py` (default args, --env-set, fresh --out) to its first log line,
          cold (empty XLA, Warp kernel and CUDA driver caches) and warm (the caches the cold run
-         wrote); every row records warp_cuda_output
+         wrote); every row records warp_cuda_output and warp_build_workers
 
 Physics (--physics jax warp auto, default auto): the env config's `physics`; every env and
 training row is measured once per backend, one after the other at each size, in the same run on
@@ -143,9 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--startup-ab", action="store_true",
                  help="also two cold starts against the default: MuJoCo Warp's kernels built "
                       "inside the jitted step (MHSA_CLPPO_WARP_PREBUILD=0) instead of the thread "
-                      "that builds them beside JAX's compiling, and Warp compiling straight to "
-                      "the card's code (MHSA_CLPPO_WARP_CUDA_OUTPUT=cubin) instead of PTX for "
-                      "the driver to translate")
+                      "that builds them beside JAX's compiling, and that thread building one "
+                      "module at a time (MHSA_CLPPO_WARP_BUILD_WORKERS=1) instead of several at "
+                      "once")
   p.add_argument("--startup-timeout", type=float, default=600.0)
   p.add_argument("--isolate", dest="isolate", action="store_true", default=None,
                  help="each measurement in its own process: own peak memory, OOM-safe "

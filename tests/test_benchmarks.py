@@ -7,6 +7,9 @@ env-only measurement on the CPU."""
 import argparse
 import json
 import os
+import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -17,6 +20,8 @@ from mhsa_clppo import envs
 from mhsa_clppo.bench import measure, mhsa_layer, plot_scaling, profile_sgd, report, startup
 from mhsa_clppo.bench import plan as bench_plan
 from tests.toy_env import ToyReach, default_config as toy_config
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 envs.register("ToyReach", ToyReach, toy_config)
 
@@ -359,6 +364,7 @@ def test_startup_parser_reads_first_log_line(tmp_path, monkeypatch):
   r = startup.train_py_first_update("t", tmp_path, {}, timeout_s=30)
   assert r["status"] == "ok" and r["first_log_s"] < 20 and r["target_met"]
   assert r["warp_cuda_output"] == "auto"   # the row says how Warp compiled
+  assert r["warp_build_workers"] == os.environ.get("MHSA_CLPPO_WARP_BUILD_WORKERS", "default")
   assert r["in_process"] == {"first_update_s": 12.5, "trace_s": 0.0, "compile_s": 0.0,
                              "programs": 0, "rest_s": 12.5, "warp_build_s": 25.7}
 
@@ -375,18 +381,18 @@ def test_startup_rows_isolate_both_caches_and_run_the_prebuild_ab(monkeypatch):
   args = argparse.Namespace(startup_ab=True, startup_strict_cold=True, startup_timeout=5,
                             env_set=["warp_graph_mode=jax"])
   rows = startup.run_startup(args)
-  assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-cubin", "cold-no-cache", "cold",
+  assert [r["label"] for r in rows] == ["cold-no-prebuild", "cold-serial-build", "cold-no-cache", "cold",
                                         "warm"]
   assert [a for _, _, a in calls] == [["--env-set", "warp_graph_mode=jax"]] * 5   # train.py's own flag
   assert all(r["env_set"] == ["warp_graph_mode=jax"] for r in rows)
   env = {label: e for label, e, _ in calls}
   assert env["cold-no-prebuild"]["MHSA_CLPPO_WARP_PREBUILD"] == "0"
   assert "MHSA_CLPPO_WARP_PREBUILD" not in env["cold"]
-  assert env["cold-cubin"]["MHSA_CLPPO_WARP_CUDA_OUTPUT"] == "cubin"
-  assert not any("MHSA_CLPPO_WARP_CUDA_OUTPUT" in env[k] for k in ("cold-no-prebuild", "cold", "warm"))
+  assert env["cold-serial-build"]["MHSA_CLPPO_WARP_BUILD_WORKERS"] == "1"
+  assert not any("MHSA_CLPPO_WARP_BUILD_WORKERS" in env[k] for k in ("cold-no-prebuild", "cold", "warm"))
   # every cold row starts from its own empty Warp kernel cache and CUDA driver cache (what a
   # fresh machine has); warm reads the cold row's; XLA's cache is off in cold-no-cache only
-  cold = ("cold-no-prebuild", "cold-cubin", "cold-no-cache", "cold")
+  cold = ("cold-no-prebuild", "cold-serial-build", "cold-no-cache", "cold")
   for var in ("WARP_CACHE_PATH", "CUDA_CACHE_PATH"):
     assert len({env[k][var] for k in cold}) == 4, var
   assert env["warm"] == env["cold"]
@@ -418,6 +424,81 @@ def test_warp_kernel_build_thread_steps_one_world_on_warps_cpu_device():
   b.start()
   b.join(timeout=600)
   assert b.error is None and b.seconds is not None and b.seconds > 0
+
+
+def test_recorded_loads_list_a_launch_without_running_it(monkeypatch):
+  """The build thread's listing step: a launch in the recording thread loads and runs nothing
+  and is listed once, as (module, device, block_dim as launch resolves it); the bodies of
+  capture_while / capture_if run once; the same launch from another thread meanwhile runs; the
+  patched names are restored afterwards."""
+  wp = pytest.importorskip("warp")
+  import threading
+  from mhsa_clppo.envs import warp_build
+  from tests import warp_kernels
+  a = wp.zeros(4, dtype=float, device="cpu")
+  ran = []
+
+  def fn():
+    for _ in range(2):
+      wp.launch(warp_kernels.add_one, dim=4, inputs=[a], device="cpu")
+    wp.launch(warp_kernels.add_one, dim=0, inputs=[a], device="cpu")   # empty: loads nothing
+    wp.capture_while(wp.zeros(1, dtype=wp.int32, device="cpu"), while_body=lambda: ran.append("w"))
+    wp.capture_if(wp.zeros(1, dtype=wp.int32, device="cpu"), on_true=lambda: ran.append("t"))
+    assert a.numpy().sum() == 0                # nothing ran in this thread
+    other = threading.Thread(
+        target=lambda: wp.launch(warp_kernels.add_one, dim=4, inputs=[a], device="cpu"))
+    other.start()
+    other.join()
+
+  launch = wp.launch
+  loads = warp_build.recorded_loads(fn)
+  assert wp.launch is launch
+  assert ran == ["w", "t"]
+  assert a.numpy().tolist() == [1.0] * 4       # the other thread's launch ran
+  assert len(loads) == 1
+  module, device, block_dim = loads[0]
+  assert module is warp_kernels.add_one.module and device.is_cpu and isinstance(block_dim, int)
+  monkeypatch.delenv("MHSA_CLPPO_WARP_BUILD_WORKERS", raising=False)
+  assert warp_build.build_workers() >= 1
+  monkeypatch.setenv("MHSA_CLPPO_WARP_BUILD_WORKERS", "0")
+  with pytest.raises(ValueError, match="MHSA_CLPPO_WARP_BUILD_WORKERS must be a whole number"):
+    warp_build.build_workers()
+
+
+@pytest.mark.slow
+def test_warp_build_compiles_ahead_every_module_a_step_loads():
+  """In a process of its own (no module loaded yet), with an empty Warp kernel cache, on Warp's
+  CPU device: the modules listed by the skipped-launch step and compiled 2 at once are all the
+  modules the real steps then load (none is loaded after them), and the steps run."""
+  pytest.importorskip("warp")
+  code = """
+import os, sys, tempfile
+import warp as wp
+wp.config.kernel_cache_dir = tempfile.mkdtemp()
+wp.config.quiet = True
+from warp._src import context
+from mhsa_clppo.envs import hand_cube, warp_build
+env = hand_cube.HandCubeFlip()
+loaded, orig = [], context.Module.load
+def spy(self, device, block_dim=None, *a, **k):
+  n = len(self.execs)
+  out = orig(self, device, block_dim, *a, **k)
+  if len(self.execs) > n:
+    loaded.append(self.name)
+  return out
+context.Module.load = spy
+with wp.ScopedDevice("cpu"):
+  ahead, why = warp_build.step_world(env.mj_model, 16, 80, env.n_substeps, 2)
+print("RESULT", ahead, why, len(loaded), len(set(loaded)))
+"""
+  env = dict(os.environ, MHSA_CLPPO_WARP_BUILD_WORKERS="2")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                       env=env, timeout=900)
+  assert out.returncode == 0, out.stderr[-3000:]
+  line = [l for l in out.stdout.splitlines() if l.startswith("RESULT")][-1].split()
+  ahead, why, loads, distinct = int(line[1]), line[2], int(line[3]), int(line[4])
+  assert why == "None" and ahead >= 30                  # 37 for this hand on MuJoCo Warp 3.x
+  assert loads == distinct == ahead                     # each loaded once, all of them ahead
 
 
 def test_isolated_worker_measures_in_its_own_process_and_records_failures():

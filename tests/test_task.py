@@ -369,6 +369,11 @@ def test_physics_backend_choice(monkeypatch):
   monkeypatch.setenv("MHSA_CLPPO_WARP_CUDA_OUTPUT", "sass")   # refused on any backend
   with pytest.raises(ValueError, match="MHSA_CLPPO_WARP_CUDA_OUTPUT must be auto, ptx or cubin, got 'sass'"):
     hand_cube.resolve_physics("jax")
+  monkeypatch.delenv("MHSA_CLPPO_WARP_CUDA_OUTPUT")
+  monkeypatch.setenv("MHSA_CLPPO_WARP_BUILD_WORKERS", "many")    # the same for the build's workers
+  with pytest.raises(ValueError, match="MHSA_CLPPO_WARP_BUILD_WORKERS must be a whole number >= 1, got 'many'"):
+    hand_cube.resolve_physics("jax")
+  monkeypatch.delenv("MHSA_CLPPO_WARP_BUILD_WORKERS")
   with pytest.raises(ValueError, match="the key is now 'physics'"):
     envs.load("UnderactuatedHandCubeFlip", config_overrides={"impl": "jax"})
 

@@ -17,7 +17,7 @@ from typing import Any, Dict, List, Optional
 from mhsa_clppo.bench import measure
 from mhsa_clppo.bench.report import emit, portable
 from mhsa_clppo.bench.targets import TARGETS
-from mhsa_clppo.envs import hand_cube
+from mhsa_clppo.envs import hand_cube, warp_build
 
 FIRST_LOG = re.compile(r"^\s*update\s+\d+/\d+\s*\|")
 FIRST_UPDATE_LINE = re.compile(r"first update finished (\d+(?:\.\d+)?) s after start")
@@ -35,7 +35,8 @@ def train_py_first_update(label: str, workdir: pathlib.Path, extra_env: Dict[str
   env = measure.repo_on_path(dict(os.environ, PYTHONUNBUFFERED="1", **extra_env))
   row = {"kind": "startup", "label": label, "cmd": portable(" ".join(cmd[1:])),
          "env": {k: portable(v) for k, v in extra_env.items()}, "status": "error",
-         "warp_cuda_output": env.get(hand_cube.WARP_CUDA_OUTPUT_VAR, "auto")}
+         "warp_cuda_output": env.get(hand_cube.WARP_CUDA_OUTPUT_VAR, "auto"),
+         "warp_build_workers": env.get(warp_build.WORKERS_VAR, "default")}
   t0 = time.perf_counter()
   proc = subprocess.Popen(cmd, cwd=measure.REPO, env=env, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -97,8 +98,8 @@ def run_startup(args) -> List[Dict[str, Any]]:
   kernels, WARP_CACHE_PATH, and for the CUDA driver's compiled PTX, CUDA_CACHE_PATH: what a fresh
   machine has) and `warm` (all three as the cold run left them); with --startup-ab first
   `cold-no-prebuild` (the same, MuJoCo Warp's kernels built on their first launch inside the
-  jitted step, MHSA_CLPPO_WARP_PREBUILD=0) and `cold-cubin` (Warp compiling straight to the
-  card's code, MHSA_CLPPO_WARP_CUDA_OUTPUT=cubin); with --startup-strict-cold also
+  jitted step, MHSA_CLPPO_WARP_PREBUILD=0) and `cold-serial-build` (the thread building them one
+  module at a time, MHSA_CLPPO_WARP_BUILD_WORKERS=1); with --startup-strict-cold also
   `cold-no-cache` (XLA's cache off, MHSA_CLPPO_NO_CACHE=1)."""
   rows = []
   with tempfile.TemporaryDirectory(prefix="sps-startup-") as tmp:
@@ -113,7 +114,7 @@ def run_startup(args) -> List[Dict[str, Any]]:
     plan = []
     if getattr(args, "startup_ab", False):
       plan.append(("cold-no-prebuild", {**empty("ab"), "MHSA_CLPPO_WARP_PREBUILD": "0"}))
-      plan.append(("cold-cubin", {**empty("cubin"), hand_cube.WARP_CUDA_OUTPUT_VAR: "cubin"}))
+      plan.append(("cold-serial-build", {**empty("serial"), warp_build.WORKERS_VAR: "1"}))
     if args.startup_strict_cold:
       strict = empty("strict")
       del strict["MHSA_CLPPO_CACHE"]

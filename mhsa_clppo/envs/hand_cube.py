@@ -60,7 +60,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 from mhsa_clppo import resources
-from mhsa_clppo.envs import contract
+from mhsa_clppo.envs import contract, warp_build
 
 ACTUATED_JOINTS = ("thumb_rot", "thumb_flex", "index_prox", "middle_prox", "ring_prox",
                    "little_prox")
@@ -331,6 +331,7 @@ def resolve_physics(physics: str) -> str:
   if physics not in PHYSICS:
     raise ValueError(f"physics must be one of {', '.join(PHYSICS)}, got {physics!r}")
   cuda_output = warp_cuda_output()   # checked on every backend: a typo is refused anywhere
+  warp_build.build_workers()         # the same for $MHSA_CLPPO_WARP_BUILD_WORKERS
   if physics == "jax" or (physics == "auto" and jax.default_backend() != "gpu"):
     return "jax"
   try:

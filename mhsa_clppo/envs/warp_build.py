@@ -7,6 +7,14 @@ mujoco_warp directly launches the same kernels; doing that in a thread while XLA
 update overlaps the two, and the jitted step then finds the kernels built (or in Warp's kernel
 cache, `WARP_CACHE_PATH`). With a warm cache the thread only loads them (about a second).
 
+A step loads its ~37 kernel modules one after another, each compiled the first time it
+launches; most are made by kernel factories for this model ("..__locals__.." modules), so they
+cannot be listed before a step runs. The thread therefore first runs one step with Warp's
+launches skipped (in this thread only), which lists the modules the step would load, compiles
+those with $MHSA_CLPPO_WARP_BUILD_WORKERS at once (default min(cores, 8); 1 = one after another,
+as before), and only then steps for real. On this project's 2-core CPU the list matched what the
+step then loaded (none was compiled after it: tests/test_benchmarks.py).
+
 The caller must `wait` for the build before it runs anything that launches Warp kernels: a
 step running its CUDA graph capture while the thread loads modules and launches kernels failed
 with CUDA_ERROR_ILLEGAL_ADDRESS (one H200). run.train starts it after the first env batch exists
@@ -17,10 +25,13 @@ MHSA_CLPPO_WARP_PREBUILD=0 turns it off (the A/B in the benchmark's start-up row
 from __future__ import annotations
 
 import atexit
+import concurrent.futures
+import contextlib
+import inspect
 import os
 import threading
 import time
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import jax
 import mujoco
@@ -38,23 +49,123 @@ class KernelBuild(threading.Thread):
     self.naconmax, self.njmax, self.n_substeps = naconmax, njmax, n_substeps
     self.seconds: Optional[float] = None
     self.error: Optional[str] = None
+    self.modules: Optional[int] = None   # modules compiled ahead, `workers` at once
+    self.ahead_error: Optional[str] = None
+    self.workers = build_workers()
 
   def run(self) -> None:
     t0 = time.perf_counter()
     try:
       import warp as wp  # pylint: disable=import-outside-toplevel
-      from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
       # ScopedDevice also makes the device's CUDA context current in this new thread.
       with wp.ScopedDevice(wp.device_from_jax(self.device)):
-        m = mjw.put_model(self.mj_model)
-        d = mjw.make_data(self.mj_model, nworld=1, naconmax=self.naconmax, njmax=self.njmax)
-        for _ in range(self.n_substeps):
-          mjw.step(m, d)
-        wp.synchronize_device()
+        self.modules, self.ahead_error = step_world(self.mj_model, self.naconmax, self.njmax,
+                                                    self.n_substeps, self.workers)
     except Exception as e:  # pylint: disable=broad-except
       # Nothing is lost: the jitted step builds whatever is missing itself, as without the thread.
       self.error = f"{type(e).__name__}: {e}"
     self.seconds = time.perf_counter() - t0
+
+
+WORKERS_VAR = "MHSA_CLPPO_WARP_BUILD_WORKERS"
+
+
+def build_workers() -> int:
+  """Modules the build thread compiles at once: $MHSA_CLPPO_WARP_BUILD_WORKERS, default
+  min(cores, 8). 1 is the serial build (each module on its first launch)."""
+  v = os.environ.get(WORKERS_VAR, "")
+  if not v:
+    return max(1, min(os.cpu_count() or 1, 8))
+  if not v.isdigit() or int(v) < 1:
+    raise ValueError(f"{WORKERS_VAR} must be a whole number >= 1, got {v!r}")
+  return int(v)
+
+
+def step_world(mj_model: mujoco.MjModel, naconmax: int, njmax: int, n_substeps: int,
+               workers: int) -> Tuple[int, Optional[str]]:
+  """n_substeps mujoco_warp steps of one world on Warp's current device, its modules compiled
+  `workers` at once first (workers > 1). Returns (modules compiled ahead, why compiling ahead
+  failed or None); after such a failure the steps load what is missing one module at a time."""
+  import warp as wp  # pylint: disable=import-outside-toplevel
+  from mujoco.mjx.third_party import mujoco_warp as mjw  # pylint: disable=import-outside-toplevel
+  m = mjw.put_model(mj_model)
+  d = mjw.make_data(mj_model, nworld=1, naconmax=naconmax, njmax=njmax)
+  ahead, why = 0, None
+  if workers > 1:
+    try:
+      loads = recorded_loads(lambda: mjw.step(m, d))
+      with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        # Module.load is what a launch calls; wp.force_load loads modules from threads so too.
+        for f in [pool.submit(mod.load, dev, block_dim=bd) for mod, dev, bd in loads]:
+          f.result()
+      ahead = len({id(mod) for mod, _, _ in loads})
+    except Exception as e:  # pylint: disable=broad-except
+      why = f"{type(e).__name__}: {e}"
+  for _ in range(n_substeps):
+    mjw.step(m, d)
+  wp.synchronize_device()
+  return ahead, why
+
+
+def recorded_loads(fn: Callable[[], object]) -> List[Tuple[object, object, Optional[int]]]:
+  """Runs fn() with Warp's kernel launches skipped in this thread (other threads' launches run
+  as usual), and returns the distinct (module, device, block_dim) that each skipped launch would
+  have loaded, generic kernels resolved to their overload as wp.launch resolves them. The loops
+  of wp.capture_while and wp.capture_if run their body once (with no launches, a loop condition
+  never changes). Whatever fn writes is left unwritten: run it on scratch data."""
+  import warp as wp  # pylint: disable=import-outside-toplevel
+  from warp._src import context  # pylint: disable=import-outside-toplevel
+  me = threading.get_ident()
+  loads, seen = [], set()
+  launch, capture_while, capture_if = context.launch, wp.capture_while, wp.capture_if
+  sig = inspect.signature(launch)
+  resolve = getattr(context, "_resolve_launch_block_dim", lambda dev, bd: bd)
+
+  def fake_launch(*args, **kwargs):
+    if threading.get_ident() != me:
+      return launch(*args, **kwargs)
+    a = sig.bind(*args, **kwargs)
+    a.apply_defaults()
+    kernel, dim = a.arguments["kernel"], a.arguments["dim"]
+    dims = [dim] if isinstance(dim, int) else list(dim)
+    if not all(int(n) > 0 for n in dims):
+      return None   # launch skips a zero-size grid without loading anything
+    if kernel.is_generic:
+      args_in = list(a.arguments["inputs"]) + list(a.arguments["outputs"])
+      kernel = kernel._add_normalized_overload(kernel.infer_argument_types(args_in))  # pylint: disable=protected-access
+    stream = a.arguments["stream"]
+    dev = stream.device if stream is not None else wp.get_device(a.arguments["device"])
+    # As launch resolves it: None is the module's default on CUDA, 1 on a CPU without CPU blocks.
+    bd = resolve(dev, a.arguments["block_dim"])
+    key = (id(kernel.module), dev.alias, bd)
+    if key not in seen:
+      seen.add(key)
+      loads.append((kernel.module, dev, bd))
+    return None
+
+  def fake_while(condition, while_body, stream=None, **kwargs):
+    if threading.get_ident() != me:
+      return capture_while(condition, while_body, stream=stream, **kwargs)
+    return while_body(**kwargs)
+
+  def fake_if(condition, on_true=None, on_false=None, stream=None, **kwargs):
+    if threading.get_ident() != me:
+      return capture_if(condition, on_true=on_true, on_false=on_false, stream=stream, **kwargs)
+    for body in (on_true, on_false):
+      if callable(body):
+        body(**kwargs)
+    return None
+
+  # wp.launch_tiled calls context.launch; mujoco_warp calls wp.launch: both names are patched.
+  patches = [(context, "launch", fake_launch), (wp, "launch", fake_launch),
+             (wp, "capture_while", fake_while), (wp, "capture_if", fake_if)]
+  with contextlib.ExitStack() as undo:
+    for obj, name, new in patches:
+      old = getattr(obj, name)
+      setattr(obj, name, new)
+      undo.callback(setattr, obj, name, old)
+    fn()
+  return loads
 
 
 def start(env) -> Optional[KernelBuild]:
@@ -89,8 +200,11 @@ def summary() -> Optional[str]:
     return None
   parts = []
   for b in _BUILDS.values():
+    ahead = (f" (compiling ahead failed: {b.ahead_error})" if b.ahead_error else
+             f" ({b.modules} modules, {b.workers} at once)" if b.modules else "")
     parts.append("still building" if b.seconds is None else
-                 f"failed after {b.seconds:.1f} s ({b.error})" if b.error else f"{b.seconds:.1f} s")
+                 f"failed after {b.seconds:.1f} s ({b.error})" if b.error else
+                 f"{b.seconds:.1f} s{ahead}")
   return f"MuJoCo Warp kernels built beside it in a thread: {', '.join(parts)}"
 
 
