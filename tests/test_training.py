@@ -462,6 +462,28 @@ def _sgd_inputs(agent, n=256):
   return (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt), data, k[4]
 
 
+def test_lr_final_scale_anneals_the_step_linearly_over_the_run():
+  """lr_final_scale < 1: the learning rates' factor falls linearly from 1 at the first update to
+  lr_final_scale at the last of total_steps (10 updates here) and stays there; one Adam step at
+  factor 0.5 moves every parameter half as far as at 1, at 0 not at all; 1 (the default, the
+  paper's constant rates) changes nothing; out of [0, 1] is refused."""
+  assert ppo.lr_scale(ppo.make_agent(toy_cfg()), jnp.asarray(5)) is None
+  agent = ppo.make_agent(toy_cfg(lr_final_scale=0.1, num_epochs=1, num_minibatches=1))
+  got = [float(ppo.lr_scale(agent, jnp.asarray(u))) for u in (0, 3, 9, 12)]
+  np.testing.assert_allclose(got, [1.0, 0.7, 0.1, 0.1], rtol=1e-6)
+  carry, data, key = _sgd_inputs(agent)
+  sgd = jax.jit(lambda c, d, k, s: ppo.sgd(agent, c, d, k, s))
+  moved = lambda s: jax.tree.map(lambda a, b: a - b, sgd(carry, data, key, jnp.float32(s))[0][:2],
+                                 carry[:2])
+  full, half, none = moved(1.0), moved(0.5), moved(0.0)
+  for f, h, z in zip(jax.tree.leaves(full), jax.tree.leaves(half), jax.tree.leaves(none)):
+    np.testing.assert_allclose(h, 0.5 * f, rtol=1e-4, atol=1e-9)
+    assert not np.any(z)
+  assert any(np.any(f) for f in jax.tree.leaves(full))
+  with pytest.raises(ValueError, match="lr_final_scale"):
+    ppo.make_agent(toy_cfg(lr_final_scale=1.5))
+
+
 @pytest.mark.slow
 def test_target_kl_stops_the_remaining_epochs():
   cfg = toy_cfg(num_epochs=3, lr_actor=1e-2)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import flax.linen as nn
 import jax
@@ -62,6 +62,10 @@ def default_config(algo: str = "mhsa-cl-ppo",
   # Gaussian without bound (entropy 10.8 -> 230 nats within 40M steps at entropy_coef 0.01).
   c.max_std = 0.0
   c.max_grad_norm = 0.5           # global-norm clipping (standard PPO practice; not in the paper)
+  # < 1: both learning rates fall linearly over the run, from the full rate at the first update to
+  # this fraction of it at total_steps (PureJaxRL's ANNEAL_LR, which goes to 0); 1 = the paper's
+  # constant rates. The schedule follows total_steps, so a resume to a longer budget stretches it.
+  c.lr_final_scale = 1.0
   c.normalize_advantages = True
   c.hidden = 256
   c.num_heads = 3                 # h
@@ -112,6 +116,7 @@ RANGES = {
     **dict.fromkeys(("entropy_coef", "target_kl", "max_std", "curriculum.min_phase_episodes"), NONNEG),
     **dict.fromkeys(("init_std", "curriculum.window", "curriculum.ramp_episodes"), POSITIVE),
     "gae_lambda": UNIT, "clip_eps": (0, 1, False, False), "curriculum.advance_threshold": RATE,
+    "lr_final_scale": UNIT,
 }
 
 
@@ -259,8 +264,21 @@ def critic_input(obs_n: jax.Array, privileged_normalizer, privileged) -> jax.Arr
   return jnp.concatenate([obs_n, networks.normalize(privileged_normalizer, privileged)], axis=-1)
 
 
-def _minibatch_step(agent: Agent, carry, mb):
-  """One Adam step of actor and critic on a minibatch (obs already normalised) [M, ...]."""
+def lr_scale(agent: Agent, update: jax.Array) -> Optional[jax.Array]:
+  """The learning rates' factor [] in update number `update` (0 = the first): None for the
+  paper's constant rates (lr_final_scale 1), else linear from 1 to lr_final_scale at the run's
+  last update (total_steps), and lr_final_scale after it."""
+  end = float(agent.cfg.get("lr_final_scale", 1.0))
+  if end == 1.0:
+    return None
+  total = max(1, -(-int(agent.cfg.total_steps) // agent.steps_per_update))   # updates, rounded up
+  frac = jnp.clip(update.astype(jnp.float32) / max(1, total - 1), 0.0, 1.0)
+  return 1.0 - (1.0 - end) * frac
+
+
+def _minibatch_step(agent: Agent, scale, carry, mb):
+  """One Adam step of actor and critic on a minibatch (obs already normalised) [M, ...], its
+  size times `scale` (lr_scale; None = 1)."""
   actor_params, critic_params, actor_opt, critic_opt = carry
   cfg = agent.cfg
   obs = mb["obs"]
@@ -284,22 +302,25 @@ def _minibatch_step(agent: Agent, carry, mb):
   v_loss, c_g = jax.value_and_grad(critic_loss)(critic_params)
   a_up, actor_opt = agent.actor_tx.update(a_g, actor_opt, actor_params)
   c_up, critic_opt = agent.critic_tx.update(c_g, critic_opt, critic_params)
+  if scale is not None:   # Adam's step is -lr * m / (sqrt(v) + eps): scaling it scales lr
+    a_up, c_up = jax.tree.map(lambda u: u * scale, (a_up, c_up))
   carry = (optax.apply_updates(actor_params, a_up), optax.apply_updates(critic_params, c_up),
            actor_opt, critic_opt)
   return carry, dict(a_m, value_loss=v_loss)
 
 
-def sgd_epoch(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
+def sgd_epoch(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array, scale=None):
   """One epoch: M shuffled minibatches over data [N, ...]; returns (carry, metrics [M])."""
   n = data["obs"].shape[0]
   perm = jax.random.permutation(key, n)
   mbs = jax.tree.map(lambda x: x[perm].reshape((agent.cfg.num_minibatches, -1) + x.shape[1:]),
                      data)
-  return jax.lax.scan(functools.partial(_minibatch_step, agent), carry, mbs)
+  return jax.lax.scan(functools.partial(_minibatch_step, agent, scale), carry, mbs)
 
 
-def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
-  """K epochs x M shuffled minibatches over data [N, ...] (obs normalised).
+def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array, scale=None):
+  """K epochs x M shuffled minibatches over data [N, ...] (obs normalised), each step's size
+  times `scale` (lr_scale; None = 1).
 
   carry = (actor_params, critic_params, actor_opt, critic_opt); returns (carry, metrics [K, M]),
   plus metrics["epochs"] [K] (1 for an epoch run). With cfg.target_kl > 0 the epochs after the
@@ -308,14 +329,14 @@ def sgd(agent: Agent, carry, data: Dict[str, jax.Array], key: jax.Array):
   target = float(agent.cfg.get("target_kl", 0.0))
   keys = jax.random.split(key, agent.cfg.num_epochs)
   if target <= 0:
-    carry, m = jax.lax.scan(lambda c, k: sgd_epoch(agent, c, data, k), carry, keys)
+    carry, m = jax.lax.scan(lambda c, k: sgd_epoch(agent, c, data, k, scale), carry, keys)
     return carry, dict(m, epochs=jnp.ones(keys.shape[0]))
-  shapes = jax.eval_shape(lambda c, k: sgd_epoch(agent, c, data, k)[1], carry, keys[0])
+  shapes = jax.eval_shape(lambda c, k: sgd_epoch(agent, c, data, k, scale)[1], carry, keys[0])
   skipped = jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
 
   def epoch(c, k):
     params, stopped = c
-    run = lambda p: (*sgd_epoch(agent, p, data, k), jnp.ones(()))
+    run = lambda p: (*sgd_epoch(agent, p, data, k, scale), jnp.ones(()))
     params, m, ran = jax.lax.cond(stopped, lambda p: (p, skipped, jnp.zeros(())), run, params)
     # A skipped epoch's KL is NaN (compares False): once stopped, it stays stopped.
     return (params, stopped | (jnp.mean(m["approx_kl"]) > target)), dict(m, epochs=ran)
@@ -357,7 +378,8 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
   data = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), data)
 
   carry = (state.actor_params, state.critic_params, state.actor_opt, state.critic_opt)
-  carry, sgd_metrics = sgd(agent, carry, data, k_sgd)
+  scale = lr_scale(agent, state.update)
+  carry, sgd_metrics = sgd(agent, carry, data, k_sgd, scale)
   actor_params, critic_params, actor_opt, critic_opt = carry
 
   new_state = LearnerState(actor_params, critic_params, actor_opt, critic_opt, normalizer, curric,
@@ -368,6 +390,8 @@ def update(agent: Agent, state: LearnerState) -> Tuple[LearnerState, Dict[str, j
              "epochs": epochs,
              "phase": curric.phase, "align_target": curric.target,
              "cl_success_rate": cl.success_rate(curric), "value_mean": ret.mean()}
+  if scale is not None:
+    metrics["lr_scale"] = scale
   return new_state, metrics
 
 
