@@ -105,20 +105,19 @@ def run_startup(args) -> List[Dict[str, Any]]:
   with tempfile.TemporaryDirectory(prefix="sps-startup-") as tmp:
     tmp = pathlib.Path(tmp)
 
-    def empty(name: str) -> Dict[str, str]:
-      """Cache folders of a cold row, its own. The driver's cache matters only where Warp emits
-      PTX: a machine that has run Warp before keeps the card's code there, ~/.nv/ComputeCache."""
-      return {"MHSA_CLPPO_CACHE": str(tmp / f"xla-{name}"), "WARP_CACHE_PATH": str(tmp / f"warp-{name}"),
-              "CUDA_CACHE_PATH": str(tmp / f"cuda-{name}")}
+    def empty(name: str, xla: bool = True) -> Dict[str, str]:
+      """Cache folders of a cold row, its own (xla=False: no XLA cache folder, for a row that
+      turns XLA's cache off). The driver's cache matters only where Warp emits PTX: a machine
+      that has run Warp before keeps the card's code there, ~/.nv/ComputeCache."""
+      folders = {"WARP_CACHE_PATH": str(tmp / f"warp-{name}"), "CUDA_CACHE_PATH": str(tmp / f"cuda-{name}")}
+      return {"MHSA_CLPPO_CACHE": str(tmp / f"xla-{name}"), **folders} if xla else folders
 
     plan = []
     if getattr(args, "startup_ab", False):
       plan.append(("cold-no-prebuild", {**empty("ab"), "MHSA_CLPPO_WARP_PREBUILD": "0"}))
       plan.append(("cold-serial-build", {**empty("serial"), warp_build.WORKERS_VAR: "1"}))
     if args.startup_strict_cold:
-      strict = empty("strict")
-      del strict["MHSA_CLPPO_CACHE"]
-      plan.append(("cold-no-cache", {**strict, "MHSA_CLPPO_NO_CACHE": "1"}))
+      plan.append(("cold-no-cache", {**empty("strict", xla=False), "MHSA_CLPPO_NO_CACHE": "1"}))
     # Empty cache folders are a cold start (nothing to load); the cold run fills them for the
     # warm one.
     caches = empty("cache")
